@@ -1,0 +1,1 @@
+"""Calibration of tool mass and centre of mass from joint torques."""

@@ -1,0 +1,68 @@
+"""The ``iiwa-comanip`` console script: one subcommand per module in :mod:`iiwa_comanip.commands`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Sequence
+
+from iiwa_comanip import __version__
+from iiwa_comanip.errors import ComanipError
+
+#: subcommand name -> module under iiwa_comanip.commands (loaded when the parser is built;
+#: modules keep heavy imports inside ``run``).
+COMMANDS: dict[str, str] = {
+    "run": "run",
+    "demo": "demo",
+    "simulate": "simulate",
+    "experiment": "experiment",
+    "mock-drives": "mock_drives",
+    "calibrate-tool": "calibrate_tool",
+    "teach-path": "teach_path",
+    "bench": "bench",
+    "twist": "twist",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="iiwa-comanip",
+        description="Path-driven dual-arm mobile co-manipulation controller for two KUKA LBR iiwa "
+                    "on a Mecanum platform.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        try:
+            module = importlib.import_module(f"iiwa_comanip.commands.{module_name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"iiwa_comanip.commands.{module_name}":
+                continue  # not built yet
+            raise
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except ComanipError as exc:
+        print(f"iiwa-comanip {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

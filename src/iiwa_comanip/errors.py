@@ -1,0 +1,104 @@
+"""The exception hierarchy: one root, typed subclasses carrying fields.
+
+Library code raises these; only the CLI turns them into a message and an exit code.
+The control loop never lets one escape: the supervisor turns hardware errors into a
+latched fault and a stop.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class ComanipError(Exception):
+    """Root of every error this package raises on purpose."""
+
+
+class ConfigError(ComanipError):
+    """A configuration value is missing, of the wrong type, or out of range.
+
+    The message names the file, the key, the value found and what is allowed.
+    """
+
+    def __init__(self, file: str, key: str, value: Any, allowed: str, detail: str = "") -> None:
+        self.file = str(file)
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        self.detail = detail
+        msg = f"{self.file}: {key} = {value!r}: {allowed}"
+        if detail:
+            msg += f" ({detail})"
+        super().__init__(msg)
+
+
+class PathError(ComanipError):
+    """A path (list of poses) is unusable; ``pose_index`` or ``key`` says where."""
+
+    def __init__(self, reason: str, *, file: str | None = None, pose_index: int | None = None,
+                 key: str | None = None) -> None:
+        self.reason = reason
+        self.file = file
+        self.pose_index = pose_index
+        self.key = key
+        where = []
+        if file:
+            where.append(str(file))
+        if pose_index is not None:
+            where.append(f"pose {pose_index}")
+        if key:
+            where.append(f"key {key!r}")
+        super().__init__((": ".join(where) + ": " if where else "") + reason)
+
+
+class ModelError(ComanipError):
+    """The robot description cannot be loaded or does not have what the config names."""
+
+
+class HardwareError(ComanipError):
+    """Root of errors from real or mock devices."""
+
+
+class CanBusError(HardwareError):
+    """Sending or receiving on the CAN bus failed (bus-off, no buffer, interface down)."""
+
+    def __init__(self, channel: str, reason: str) -> None:
+        self.channel = channel
+        self.reason = reason
+        super().__init__(f"CAN {channel}: {reason}")
+
+
+class DriveError(HardwareError):
+    """A wheel drive failed: EMCY, fault bit, missing heartbeat, refused transition, SDO error."""
+
+    def __init__(self, node_id: int, code: str, reason: str) -> None:
+        self.node_id = node_id
+        self.code = code
+        self.reason = reason
+        super().__init__(f"drive node {node_id}: {code}: {reason}")
+
+
+class BusLoadError(HardwareError):
+    """The configured CAN cycle would load the bus above the allowed fraction."""
+
+    def __init__(self, load_fraction: float, limit_fraction: float, detail: str = "") -> None:
+        self.load_fraction = load_fraction
+        self.limit_fraction = limit_fraction
+        super().__init__(
+            f"CAN bus load {load_fraction:.1%} exceeds the limit {limit_fraction:.0%}" + (f": {detail}" if detail else ""))
+
+
+class ArmLinkError(HardwareError):
+    """The arm link socket cannot be opened or used."""
+
+
+class StartRefused(ComanipError):
+    """A Start command was refused; ``reason`` is shown to the operator."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+class CalibrationError(ComanipError):
+    """A calibration could not produce a trustworthy result."""

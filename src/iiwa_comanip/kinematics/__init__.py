@@ -1,0 +1,1 @@
+"""Platform kinematics (Mecanum IK/FK, saturation, odometry)."""

@@ -1,0 +1,1 @@
+"""Runtime: fixed-rate loop, controller, safety supervisor, config, daemon, recorder."""

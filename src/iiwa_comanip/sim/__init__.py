@@ -1,0 +1,1 @@
+"""Simulation: plant (platform + arms + part), operator models, the paper's experiment."""
