@@ -1,0 +1,172 @@
+"""Safety supervisor: every cycle, look for a reason to stop; latch it as a fault.
+
+The supervisor is pure: it is handed what the cycle measured (:class:`SafetyInputs`) and
+returns the first violated rule as a :class:`Fault`, or ``None``. The controller latches the
+fault (state FAULT, e-stop profile of the limiter, quick stop of the drives) until an operator
+Reset, which is only accepted once no rule is violated any more.
+
+An operator who lets go gives zero force: the platform stays still. That is not a fault.
+
+Rules, in the order they are checked (the first one found is reported):
+
+====================  ==========================================================================
+code                  condition
+====================  ==========================================================================
+``ARM_STALE``         an arm's latest sample is missing or older than ``arm_sample_max_age_s``
+``ARM_MALFORMED``     the arm link rejected a malformed packet since the last cycle
+``NON_FINITE``        NaN or inf in q, tau, an estimated wrench, the pose or a commanded twist
+``FORCE_LIMIT``       an arm's estimated external force ``|F_e|`` > ``max_force_n`` [N]
+``ARM_DISAGREEMENT``  ``|F_e,left - F_e,right|`` > ``arm_disagreement_n`` [N] (planar components)
+``SINGULARITY``       smallest singular value of an arm's TCP Jacobian < ``min_conditioning``
+``DRIVE_FAULT``       a wheel drive reports a fault (EMCY, fault bit, refused transition, heartbeat lost)
+``CAN_ERROR``         sending on or reading from the CAN bus failed
+``LOOP_OVERRUN``      ``overrun_streak`` consecutive cycles overran their period
+``POSE_FAULT``        the pose source reports a fault (stale, jump, NaN)
+``OUTSIDE_LANE``      while co-manipulating, deviation > ``d + lane_tolerance_m`` [m]
+====================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Mapping, Sequence
+
+
+class FaultCode(str, Enum):
+    """Why the supervisor stopped the platform."""
+
+    ARM_STALE = "ARM_STALE"
+    ARM_MALFORMED = "ARM_MALFORMED"
+    NON_FINITE = "NON_FINITE"
+    FORCE_LIMIT = "FORCE_LIMIT"
+    ARM_DISAGREEMENT = "ARM_DISAGREEMENT"
+    SINGULARITY = "SINGULARITY"
+    DRIVE_FAULT = "DRIVE_FAULT"
+    CAN_ERROR = "CAN_ERROR"
+    LOOP_OVERRUN = "LOOP_OVERRUN"
+    POSE_FAULT = "POSE_FAULT"
+    OUTSIDE_LANE = "OUTSIDE_LANE"
+    INTERNAL = "INTERNAL"
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """A latched reason to stop: ``code`` for machines, ``message`` for people."""
+
+    code: FaultCode
+    message: str
+    t_s: float = 0.0
+
+    def as_dict(self) -> dict[str, object]:
+        return {"code": self.code.value, "message": self.message, "t_s": round(self.t_s, 3)}
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyLimits:
+    """Bounds of the supervisor's rules (config section ``[safety]``)."""
+
+    arm_sample_max_age_s: float = 0.05
+    max_force_n: float = 150.0
+    arm_disagreement_n: float = 120.0
+    min_conditioning: float = 0.02
+    overrun_streak: int = 10
+    lane_tolerance_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("arm_sample_max_age_s", "max_force_n", "arm_disagreement_n", "min_conditioning",
+                     "lane_tolerance_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if self.overrun_streak < 1:
+            raise ValueError(f"overrun_streak must be >= 1, got {self.overrun_streak!r}")
+
+
+@dataclass(slots=True)
+class ArmCheck:
+    """What one cycle measured on one arm."""
+
+    age_s: float | None                 #: age of the latest sample [s]; None = no sample yet
+    finite: bool = True                 #: q, tau and the wrench estimate are all finite
+    force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: F_e in the base frame [N]
+    sigma_min: float = 1.0              #: smallest singular value of the TCP Jacobian
+
+
+@dataclass(slots=True)
+class SafetyInputs:
+    """Everything the supervisor looks at in one cycle."""
+
+    t_s: float
+    arms: Mapping[str, ArmCheck]
+    malformed_packets: int = 0          #: arm-link packets rejected as malformed since the last cycle
+    other_finite: bool = True           #: pose and commanded twist are finite
+    drive_faults: Sequence[str] = ()    #: readable reasons, one per active drive fault
+    can_errors: Sequence[str] = ()      #: readable reasons of CAN send/bus errors
+    overrun_streak: int = 0
+    pose_faults: Sequence[str] = ()
+    comanipulating: bool = False
+    deviation_m: float = 0.0
+    lane_half_width_m: float = math.inf
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+class Supervisor:
+    """Checks :class:`SafetyInputs` against :class:`SafetyLimits`; pure, no state but the limits."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+
+    def check(self, inp: SafetyInputs) -> Fault | None:
+        """The first violated rule (table in the module docstring), or ``None``."""
+        lim = self.limits
+        t = inp.t_s
+        for arm, a in inp.arms.items():
+            if a.age_s is None:
+                return Fault(FaultCode.ARM_STALE, f"no sample from the {arm} arm", t)
+            if a.age_s > lim.arm_sample_max_age_s:
+                return Fault(FaultCode.ARM_STALE,
+                             f"{arm} arm sample is {a.age_s * 1e3:.0f} ms old "
+                             f"(limit {lim.arm_sample_max_age_s * 1e3:.0f} ms)", t)
+        if inp.malformed_packets > 0:
+            return Fault(FaultCode.ARM_MALFORMED,
+                         f"arm link rejected {inp.malformed_packets} malformed packet(s)", t)
+        for arm, a in inp.arms.items():
+            if not a.finite or not all(math.isfinite(c) for c in a.force_n) or not math.isfinite(a.sigma_min):
+                return Fault(FaultCode.NON_FINITE, f"NaN or inf in the {arm} arm's data", t)
+        if not inp.other_finite:
+            return Fault(FaultCode.NON_FINITE, "NaN or inf in the pose or the commanded twist", t)
+        for arm, a in inp.arms.items():
+            f = math.sqrt(a.force_n[0] ** 2 + a.force_n[1] ** 2 + a.force_n[2] ** 2)
+            if f > lim.max_force_n:
+                return Fault(FaultCode.FORCE_LIMIT,
+                             f"{arm} arm force {f:.0f} N exceeds the safety maximum {lim.max_force_n:.0f} N", t)
+        if len(inp.arms) == 2:
+            a, b = inp.arms.values()
+            dx = a.force_n[0] - b.force_n[0]
+            dy = a.force_n[1] - b.force_n[1]
+            diff = math.hypot(dx, dy)
+            if diff > lim.arm_disagreement_n:
+                return Fault(FaultCode.ARM_DISAGREEMENT,
+                             f"the arms' force estimates differ by {diff:.0f} N "
+                             f"(limit {lim.arm_disagreement_n:.0f} N)", t)
+        for arm, a in inp.arms.items():
+            if a.sigma_min < lim.min_conditioning:
+                return Fault(FaultCode.SINGULARITY,
+                             f"{arm} arm near a singularity (sigma_min {a.sigma_min:.3g} "
+                             f"< {lim.min_conditioning:.3g})", t)
+        if inp.drive_faults:
+            return Fault(FaultCode.DRIVE_FAULT, "; ".join(inp.drive_faults), t)
+        if inp.can_errors:
+            return Fault(FaultCode.CAN_ERROR, "; ".join(inp.can_errors), t)
+        if inp.overrun_streak >= lim.overrun_streak:
+            return Fault(FaultCode.LOOP_OVERRUN,
+                         f"{inp.overrun_streak} consecutive loop overruns (limit {lim.overrun_streak})", t)
+        if inp.pose_faults:
+            return Fault(FaultCode.POSE_FAULT, "; ".join(inp.pose_faults), t)
+        if inp.comanipulating and inp.deviation_m > inp.lane_half_width_m + lim.lane_tolerance_m:
+            return Fault(FaultCode.OUTSIDE_LANE,
+                         f"platform {inp.deviation_m:.3f} m from the path, outside the lane "
+                         f"(d = {inp.lane_half_width_m:.3f} m + {lim.lane_tolerance_m:.3f} m)", t)
+        return None
