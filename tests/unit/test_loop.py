@@ -1,0 +1,190 @@
+"""RateLoop driven by a fake clock: absolute schedule, overruns, skips without a burst, lateness stats."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from iiwa_comanip.runtime.loop import RateLoop
+
+
+class FakeClock:
+    """A clock that moves only when the loop sleeps, the 'work' advances it, or it is read (``read_step_s``)."""
+
+    def __init__(self, t0: float = 100.0, oversleep_s: float = 0.0, read_step_s: float = 0.0) -> None:
+        self.t = t0
+        self.oversleep_s = oversleep_s
+        self.read_step_s = read_step_s
+        self.sleeps: list[float] = []
+        self.reads = 0
+
+    def clock(self) -> float:
+        self.reads += 1
+        self.t += self.read_step_s
+        return self.t
+
+    def sleep(self, d: float) -> None:
+        assert d > 0.0
+        self.sleeps.append(d)
+        self.t += d + self.oversleep_s
+
+    def work(self, d: float) -> None:
+        self.t += d
+
+
+def make(rate_hz: float = 200.0, **kw: float) -> tuple[RateLoop, FakeClock]:
+    busy = kw.pop("busy_wait_s", 0.0)
+    fc = FakeClock(**kw)
+    return RateLoop(rate_hz, clock=fc.clock, sleep=fc.sleep, busy_wait_s=busy), fc
+
+
+def test_on_time_ticks_follow_the_absolute_schedule() -> None:
+    loop, fc = make(200.0)
+    first = loop.wait_next()
+    assert first.index == 0 and first.dt_s == 0.0 and first.t_s == 100.0
+    for k in range(1, 50):
+        fc.work(0.001)
+        tick = loop.wait_next()
+        assert tick.index == k
+        assert tick.t_s == pytest.approx(100.0 + k * 0.005, abs=1e-12)
+        assert tick.dt_s == pytest.approx(0.005)
+        assert tick.lateness_s == pytest.approx(0.0, abs=1e-12)
+        assert not tick.overrun and tick.skipped == 0
+    s = loop.stats()
+    assert (s.ticks, s.overruns, s.skipped, s.overrun_streak) == (50, 0, 0, 0)
+    assert s.work_max_us == pytest.approx(1000.0)
+
+
+def test_oversleep_does_not_accumulate_drift() -> None:
+    """Each sleep wakes 300 us late; the schedule stays absolute, so tick k is still at t0 + k T."""
+    loop, fc = make(200.0, oversleep_s=0.0003)
+    loop.wait_next()
+    for _ in range(100):
+        fc.work(0.001)
+        tick = loop.wait_next()
+    assert tick.index == 100
+    assert tick.t_s == pytest.approx(100.0 + 100 * 0.005, abs=1e-9)
+    assert tick.lateness_s == pytest.approx(0.0003, abs=1e-9)
+    s = loop.stats()
+    assert s.overruns == 0 and s.skipped == 0
+    assert s.lateness_p50_us == pytest.approx(300.0, abs=1e-3)
+    assert s.lateness_max_us == pytest.approx(300.0, abs=1e-3)
+
+
+def test_busy_wait_tail_sleeps_short_then_spins_to_the_deadline() -> None:
+    loop, fc = make(100.0, busy_wait_s=0.0005, read_step_s=0.00001)
+    t0 = loop.wait_next().t_s
+    t_call = fc.t + 0.00001                  # the clock reading inside wait_next
+    tick = loop.wait_next()
+    # sleep requested = time to the deadline minus the busy-wait tail; then spin until the deadline
+    assert fc.sleeps[-1] == pytest.approx(t0 + 0.01 - 0.0005 - t_call, abs=1e-9)
+    assert tick.now_s >= tick.t_s
+    assert tick.lateness_s < 0.00002
+    assert fc.reads > 40  # ~50 spin reads of 10 us each
+
+
+def test_late_cycle_runs_at_once_and_counts_an_overrun() -> None:
+    loop, fc = make(200.0)
+    loop.wait_next()
+    fc.work(0.007)                       # 7 ms of work in a 5 ms period: late for tick 1, not for tick 2
+    tick = loop.wait_next()
+    assert tick.index == 1 and tick.overrun and tick.skipped == 0
+    assert tick.lateness_s == pytest.approx(0.002)
+    assert fc.sleeps == []               # no waiting when already late
+    fc.work(0.001)
+    tick = loop.wait_next()              # catches up on the absolute schedule: tick 2 at t0 + 10 ms
+    assert tick.index == 2 and not tick.overrun
+    assert tick.now_s == pytest.approx(100.010)
+    s = loop.stats()
+    assert s.overruns == 1 and s.skipped == 0 and s.overrun_streak == 0 and s.max_overrun_streak == 1
+
+
+def test_stall_skips_ahead_without_a_catch_up_burst() -> None:
+    loop, fc = make(200.0)
+    loop.wait_next()
+    fc.work(0.0312)                      # a 31.2 ms stall: ticks 1..6 (t <= 30 ms) are in the past
+    tick = loop.wait_next()
+    assert tick.index == 7 and tick.skipped == 6 and tick.overrun
+    assert tick.t_s == pytest.approx(100.035)
+    assert tick.dt_s == pytest.approx(0.035)
+    assert tick.lateness_s == pytest.approx(0.0, abs=1e-12)   # waited for the next future tick
+    # no burst: the following ticks are released one period apart
+    releases = [tick.now_s]
+    for _ in range(5):
+        fc.work(0.001)
+        releases.append(loop.wait_next().now_s)
+    gaps = [b - a for a, b in zip(releases, releases[1:])]
+    assert gaps == pytest.approx([0.005] * 5)
+    s = loop.stats()
+    assert s.skipped == 6 and s.overruns == 1 and s.ticks == 7
+
+
+def test_overrun_streak_counts_consecutive_overruns_and_resets() -> None:
+    loop, fc = make(200.0)
+    loop.wait_next()
+    for expected in (1, 2, 3):
+        fc.work(0.0055)
+        assert loop.wait_next().overrun
+        assert loop.overrun_streak == expected
+    fc.work(0.0005)
+    assert not loop.wait_next().overrun
+    s = loop.stats()
+    assert s.overrun_streak == 0 and s.max_overrun_streak == 3 and s.overruns == 3
+
+
+def test_lateness_percentiles_from_the_ring_window() -> None:
+    lat = iter([0.0] + [i * 1e-6 for i in range(1, 101)])   # lateness 1..100 us, injected via oversleep
+    fc = FakeClock()
+
+    def sleep(d: float) -> None:
+        fc.t += d + next(lat)
+
+    loop = RateLoop(100.0, clock=fc.clock, sleep=sleep, busy_wait_s=0.0, window=50)
+    next(lat)
+    loop.wait_next()
+    for _ in range(100):
+        fc.work(0.001)
+        loop.wait_next()
+    s = loop.stats()
+    assert s.samples == 50                                 # only the last 50 ticks: 51..100 us
+    assert s.lateness_p50_us == pytest.approx(75.5, abs=1e-3)
+    assert s.lateness_max_window_us == pytest.approx(100.0, abs=1e-3)
+    assert s.lateness_max_us == pytest.approx(100.0, abs=1e-3)
+    assert s.lateness_p99_us == pytest.approx(99.51, abs=1e-3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(works=st.lists(st.floats(min_value=0.0, max_value=0.05), min_size=1, max_size=60))
+def test_schedule_invariants_for_any_work_pattern(works: list[float]) -> None:
+    """Indices strictly increase, ticks are never released early nor two within less than a period
+    unless the cycle overran, and skipped ticks plus released ticks cover the schedule."""
+    loop, fc = make(200.0)
+    prev = loop.wait_next()
+    for w in works:
+        fc.work(w)
+        tick = loop.wait_next()
+        assert tick.index == prev.index + 1 + tick.skipped
+        assert tick.now_s >= tick.t_s
+        assert tick.lateness_s < loop.period_s                 # never a whole period late: it skips
+        assert tick.dt_s == pytest.approx((tick.index - prev.index) * loop.period_s)
+        if not tick.overrun:
+            assert tick.now_s - prev.now_s >= loop.period_s - prev.lateness_s - 1e-9
+        prev = tick
+    s = loop.stats()
+    assert s.ticks + s.skipped == prev.index + 1
+
+
+def test_invalid_arguments() -> None:
+    with pytest.raises(ValueError, match="rate_hz"):
+        RateLoop(0.0)
+    with pytest.raises(ValueError, match="busy_wait_s"):
+        RateLoop(100.0, busy_wait_s=-1.0)
+
+
+def test_stats_dict_and_line() -> None:
+    loop, fc = make(200.0)
+    loop.wait_next()
+    d = loop.stats().as_dict()
+    assert d["ticks"] == 1 and d["rate_hz"] == 200.0 and "lateness_p99_us" in d
+    assert "200 Hz: 1 ticks, 0 overruns, 0 skipped" in loop.stats().summary_line()
