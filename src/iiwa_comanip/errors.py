@@ -51,6 +51,30 @@ class PathError(ComanipError):
         super().__init__((": ".join(where) + ": " if where else "") + reason)
 
 
+class FieldError(ValueError):
+    """A value object's field is out of range or of the wrong type (raised by ``__post_init__`` / ``from_mapping``).
+
+    A plain ``ValueError`` (not a :class:`ComanipError`) because it comes from constructing a value,
+    not from a file: the config loader catches it and raises :class:`ConfigError` with the file,
+    using ``key`` (the field name), ``value`` and ``allowed``.
+    """
+
+    def __init__(self, key: str, value: Any, allowed: str) -> None:
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{key} = {value!r}: {allowed}")
+
+
+class LimiterError(ComanipError):
+    """The motion limiter got a non-finite target or ruckig refused the input; ``result`` is ruckig's code."""
+
+    def __init__(self, reason: str, result: str = "") -> None:
+        self.reason = reason
+        self.result = result
+        super().__init__(f"motion limiter: {reason}" + (f" ({result})" if result else ""))
+
+
 class ModelError(ComanipError):
     """The robot description cannot be loaded or does not have what the config names."""
 
@@ -102,3 +126,22 @@ class StartRefused(ComanipError):
 
 class CalibrationError(ComanipError):
     """A calibration could not produce a trustworthy result."""
+
+
+class UiError(ComanipError):
+    """The operator interface server could not start (address in use, bad bind, child died)."""
+
+    def __init__(self, bind: str, reason: str) -> None:
+        self.bind = bind
+        self.reason = reason
+        super().__init__(f"UI server on {bind}: {reason}")
+
+
+class ArmPacketError(ArmLinkError):
+    """An arm link datagram is malformed; ``reason`` is one of the receiver's counter names
+    (``bad_size``, ``bad_magic``, ``bad_version``, ``bad_crc``, ``non_finite``, ``unknown_arm``)."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"arm link datagram: {reason}" + (f" ({detail})" if detail else ""))
