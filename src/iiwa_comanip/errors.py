@@ -79,6 +79,10 @@ class ModelError(ComanipError):
     """The robot description cannot be loaded or does not have what the config names."""
 
 
+class ModelInputError(ModelError, ValueError):
+    """A model call got an array of the wrong length (q, tau, wrench); the message gives both lengths."""
+
+
 class HardwareError(ComanipError):
     """Root of errors from real or mock devices."""
 
