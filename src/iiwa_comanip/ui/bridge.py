@@ -1,0 +1,442 @@
+"""The loop side of the operator interface: hand statuses to the UI server, take commands back.
+
+The web server runs in its own process (``multiprocessing`` *spawn* context), so HTTP and
+WebSocket work never takes the control loop's GIL. Two channels join the processes:
+
+* **status, loop -> server**: a single-slot shared-memory buffer. :meth:`UiBridge.publish`
+  JSON-encodes the status at most ``status_rate_hz`` times a second (the call is a clock
+  read and a return otherwise), then copies the bytes into the slot under a lock taken with
+  ``acquire(block=False)``. If the server holds the lock at that instant, or is dead, the status
+  is dropped (the next one replaces it anyway): there is no back-pressure and no wait.
+* **commands, server -> loop**: a ``multiprocessing`` queue of ``(id, kind, args)`` tuples.
+  :meth:`UiBridge.poll_commands` drains it with ``get_nowait``. The server validates every
+  request (401/400/413/422/429) before anything reaches the queue; the controller may still
+  refuse a command and says why in the next status (``last_command_result``).
+
+Slot layout (little endian): ``u64 seq | u32 length | payload[length]``; ``seq`` counts the
+statuses written, so the server sends a status to clients only when it is new.
+
+The token: :meth:`UiBridge.start` applies ``IIWA_COMANIP_UI_TOKEN`` (if set) over the configured
+token and hands the result to the child inside the pickled process object, which *spawn* sends
+through a pipe: the token never appears in any process's argv or environment.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import queue
+import struct
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Literal, Mapping, TypedDict
+
+from iiwa_comanip.errors import ConfigError, UiError
+
+log = logging.getLogger(__name__)
+
+#: environment variable that overrides the configured token (keeps secrets out of files and argv)
+TOKEN_ENV = "IIWA_COMANIP_UI_TOKEN"
+
+#: the publish rate is capped here whatever the config says (encoding cost in the loop)
+MAX_PUBLISH_RATE_HZ = 30.0
+
+SLOT_HEADER = struct.Struct("<QI")
+DEFAULT_SLOT_BYTES = 256 * 1024
+
+States = Literal["IDLE", "COMANIPULATING", "ARRIVED", "CANCELLED", "FAULT"]
+STATES: tuple[str, ...] = ("IDLE", "COMANIPULATING", "ARRIVED", "CANCELLED", "FAULT")
+ROUTES: tuple[str, ...] = ("forward", "reverse")
+COMMAND_KINDS: tuple[str, ...] = ("start", "cancel", "reset", "profile")
+PROJECTOR_ROTATIONS: tuple[int, ...] = (0, 90, 180, 270)
+
+
+# --------------------------------------------------------------------------- status schema
+class Pose2D(TypedDict):
+    """Platform pose in the map frame: ``x``, ``y`` [m], ``yaw`` [rad] (``map_H_base`` in SE(2))."""
+    x: float
+    y: float
+    yaw: float
+
+
+class Twist2D(TypedDict):
+    """Platform twist in the base frame: ``vx``, ``vy`` [m/s], ``wz`` [rad/s]."""
+    vx: float
+    vy: float
+    wz: float
+
+
+class Forces(TypedDict):
+    """Estimated operator force per arm, ``[fx, fy, fz]`` [N] in the base frame."""
+    left: list[float]
+    right: list[float]
+
+
+class Arrow(TypedDict):
+    """Eq. 28: direction to the next path pose in the base (robot) frame.
+
+    ``angle_rad = atan2(dY, dX)`` with ``(dX, dY) = map_H_base^-1 * map_T_path[i+1]``,
+    counter-clockwise from x forward; ``distance_m = hypot(dX, dY)``; ``next_index = i + 1``.
+    """
+    angle_rad: float
+    distance_m: float
+    next_index: int
+
+
+class Movement(TypedDict):
+    """Movement direction from V_p (paper section 3.4): ``angle_rad = atan2(vy, vx)``, ``speed_m_s``."""
+    angle_rad: float
+    speed_m_s: float
+
+
+class Leds(TypedDict):
+    """LED sides on (True) or off at this instant."""
+    front: bool
+    rear: bool
+    left: bool
+    right: bool
+
+
+class Fault(TypedDict):
+    """A latched fault: ``code`` (stable identifier) and ``message`` (for the operator)."""
+    code: str
+    message: str
+
+
+class LoopStats(TypedDict):
+    """Control-loop statistics: rate [Hz], lateness percentiles and maximum [us], counters."""
+    rate_hz: float
+    p50_us: float
+    p99_us: float
+    max_us: float
+    overruns: int
+    skipped: int
+
+
+class CueEvent(TypedDict):
+    """A cue the browser plays once: ``seq`` grows by one per event; ``kind`` is one of
+    ``start``, ``arrived``, ``cancelled``, ``fault``; ``stamp`` [s] is the loop clock."""
+    seq: int
+    kind: str
+    stamp: float
+
+
+class CommandResult(TypedDict):
+    """The controller's answer to a UI command: ``id`` from :class:`UiCommand`, ``kind``,
+    ``accepted`` and, when refused, ``reason`` (e.g. "platform 0.42 m outside the lane")."""
+    id: int
+    kind: str
+    accepted: bool
+    reason: str
+
+
+class UiStatus(TypedDict, total=False):
+    """What the loop publishes (every key optional for the UI; the pages show what is there).
+
+    ``state``: one of :data:`STATES`; ``path`` / ``route`` / ``profile``: names (``None`` when
+    idle); ``lane_half_width_m`` [m]; ``progress_pct`` [0-100]; ``deviation_m`` [m] distance to
+    the path polyline; ``events``: the last few :class:`CueEvent` (at least the latest of each
+    kind); ``stamp`` [s] monotonic loop time of the status.
+    """
+    state: str
+    path: str | None
+    route: str | None
+    profile: str | None
+    lane_half_width_m: float
+    progress_pct: float
+    deviation_m: float
+    pose: Pose2D
+    twist: Twist2D
+    forces: Forces
+    arrow: Arrow
+    movement: Movement
+    leds: Leds
+    faults: list[Fault]
+    loop: LoopStats
+    events: list[CueEvent]
+    last_command_result: CommandResult | None
+    stamp: float
+
+
+# --------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class UiConfig:
+    """Operator interface settings (``[ui]`` in the robot config).
+
+    ``projector_rotation_deg`` and ``projector_flip`` correct for how the projector is mounted:
+    the robot-frame picture (x forward = up, y left = left) is first mirrored left-right if
+    ``projector_flip``, then rotated counter-clockwise on the image by ``projector_rotation_deg``.
+    """
+    token: str
+    bind_host: str = "127.0.0.1"
+    port: int = 8080
+    projector_rotation_deg: int = 0
+    projector_flip: bool = False
+    status_rate_hz: float = 20.0
+    max_body_bytes: int = 4096
+    command_rate_per_s: float = 5.0       #: sustained rate of start/reset/profile commands
+    command_burst: int = 5                #: bucket size for those commands
+    cancel_rate_per_s: float = 20.0       #: cancel has its own bucket: start spam never starves it
+    auth_failures_per_s: float = 2.0      #: failed-token attempts before 429 (slows guessing)
+    max_lane_half_width_m: float = 3.0    #: largest lane half width a Start may ask for [m]
+    slot_bytes: int = DEFAULT_SLOT_BYTES  #: status slot size; larger statuses are dropped
+
+    def __post_init__(self) -> None:
+        where = "[ui]"
+        if not isinstance(self.token, str) or not self.token:
+            raise ConfigError(where, "ui.token", "<empty>" if not self.token else "<non-string>",
+                              f"a non-empty string (or set {TOKEN_ENV})")
+        if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
+            raise ConfigError(where, "ui.port", self.port, "an integer in [0, 65535] (0 = any free port)")
+        if self.projector_rotation_deg not in PROJECTOR_ROTATIONS:
+            raise ConfigError(where, "ui.projector_rotation_deg", self.projector_rotation_deg,
+                              "one of 0, 90, 180, 270")
+        if not 15.0 <= float(self.status_rate_hz) <= 60.0:
+            raise ConfigError(where, "ui.status_rate_hz", self.status_rate_hz, "a rate in [15, 60] Hz")
+        if not 64 <= self.max_body_bytes <= 1 << 20:
+            raise ConfigError(where, "ui.max_body_bytes", self.max_body_bytes, "an integer in [64, 1048576]")
+        for key in ("command_rate_per_s", "cancel_rate_per_s", "auth_failures_per_s", "max_lane_half_width_m"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(where, f"ui.{key}", v, "a positive number")
+        if self.command_burst < 1:
+            raise ConfigError(where, "ui.command_burst", self.command_burst, "an integer >= 1")
+        if self.slot_bytes < 4096:
+            raise ConfigError(where, "ui.slot_bytes", self.slot_bytes, "an integer >= 4096")
+
+    @property
+    def bind(self) -> str:
+        return f"{self.bind_host}:{self.port}"
+
+
+def parse_bind(text: str) -> tuple[str, int]:
+    """``"HOST:PORT"`` (``[v6]:PORT`` for IPv6) -> ``(host, port)``; for ``--ui-bind``."""
+    host, sep, port_s = text.rpartition(":")
+    if not sep or not host or not port_s.isdigit() or not 0 <= int(port_s) <= 65535:
+        raise ConfigError("--ui-bind", "ui-bind", text, "HOST:PORT, e.g. 0.0.0.0:8080")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    return host, int(port_s)
+
+
+def apply_overrides(cfg: UiConfig, ui_bind: str | None = None,
+                    environ: Mapping[str, str] | None = None) -> UiConfig:
+    """The command line's ``--ui-bind HOST:PORT`` and ``IIWA_COMANIP_UI_TOKEN`` over the config."""
+    environ = os.environ if environ is None else environ
+    changes: dict[str, Any] = {}
+    if ui_bind:
+        changes["bind_host"], changes["port"] = parse_bind(ui_bind)
+    token = environ.get(TOKEN_ENV)
+    if token:
+        changes["token"] = token
+    return replace(cfg, **changes) if changes else cfg
+
+
+# --------------------------------------------------------------------------- commands
+@dataclass(frozen=True)
+class UiCommand:
+    """A validated operator command. ``kind``: ``start`` (args ``path``, ``route``, ``profile``,
+    ``lane_half_width_m``), ``cancel`` (no args), ``reset`` (no args), ``profile`` (``profile``).
+    ``id`` numbers commands from one server run so ``last_command_result`` can refer to them."""
+    kind: str
+    args: dict[str, Any] = field(default_factory=dict)
+    id: int = 0
+
+
+# --------------------------------------------------------------------------- the status slot
+class StatusSlot:
+    """Single-slot shared buffer: the writer never waits, the reader copies the latest.
+
+    ``buf`` is any writable buffer (a ``multiprocessing.RawArray`` across processes);
+    ``lock`` a ``multiprocessing.Lock`` (or anything with ``acquire(block, timeout)``/``release``).
+    """
+
+    def __init__(self, buf: Any, lock: Any) -> None:
+        self._buf = buf
+        self._view = memoryview(buf).cast("B")
+        self._lock = lock
+        self._seq = 0
+        self.capacity = len(self._view) - SLOT_HEADER.size
+
+    def try_write(self, payload: bytes) -> bool:
+        """Copy ``payload`` in if the lock is free right now; False (dropped) otherwise."""
+        n = len(payload)
+        if n > self.capacity or not self._lock.acquire(False):
+            return False
+        try:
+            self._seq += 1
+            self._view[SLOT_HEADER.size:SLOT_HEADER.size + n] = payload
+            SLOT_HEADER.pack_into(self._view, 0, self._seq, n)
+        finally:
+            self._lock.release()
+        return True
+
+    def read(self, last_seq: int = -1, timeout_s: float = 0.05) -> tuple[int, bytes | None]:
+        """``(seq, payload)``; payload is ``None`` when nothing new since ``last_seq``
+        (or the lock was not had within ``timeout_s``). Reader side only."""
+        if not self._lock.acquire(True, timeout_s):
+            return last_seq, None
+        try:
+            seq, n = SLOT_HEADER.unpack_from(self._view, 0)
+            if seq == last_seq or seq == 0:
+                return seq, None
+            return seq, bytes(self._view[SLOT_HEADER.size:SLOT_HEADER.size + n])
+        finally:
+            self._lock.release()
+
+
+def _json_default(obj: Any) -> Any:
+    """numpy scalars and arrays (and anything with ``tolist``/``item``) -> plain Python."""
+    tolist = getattr(obj, "tolist", None)
+    if tolist is not None:
+        return tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+def encode_status(status: Mapping[str, Any]) -> bytes:
+    """Status -> compact JSON bytes (NaN/inf written as ``NaN``/``Infinity``; the server turns
+    them into ``null`` before a browser sees them)."""
+    return json.dumps(status, separators=(",", ":"), default=_json_default).encode()
+
+
+# --------------------------------------------------------------------------- the bridge
+class UiBridge:
+    """Created by the daemon; :meth:`publish` and :meth:`poll_commands` are called by the loop.
+
+    ``clock`` is the monotonic clock [s] used for the publish rate limit (injectable for tests).
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._ctx = mp.get_context("spawn")
+        self._proc: mp.process.BaseProcess | None = None
+        self._slot: StatusSlot | None = None
+        self._commands: Any = None
+        self._period_s = 1.0 / 20.0
+        self._next_publish_s = -math.inf
+        self._url = ""
+        self.published = 0          #: statuses written to the slot
+        self.dropped = 0            #: statuses dropped (slot busy, too large, not encodable)
+        self.bad_commands = 0       #: queue items that were not well-formed commands
+
+    # -- daemon side ------------------------------------------------------------------
+    def start(self, ui_config: UiConfig, paths: list[str], profiles: list[str],
+              ready_timeout_s: float = 20.0) -> None:
+        """Spawn the server process and wait until it listens (not called from the loop).
+
+        Raises :class:`~iiwa_comanip.errors.UiError` if it cannot bind or does not come up.
+        """
+        if self._proc is not None:
+            raise UiError(ui_config.bind, "already started")
+        cfg = apply_overrides(ui_config)
+        from iiwa_comanip.ui import server  # the child imports it again; here only to fail early
+
+        buf = self._ctx.RawArray("B", cfg.slot_bytes)
+        lock = self._ctx.Lock()
+        self._slot = StatusSlot(buf, lock)
+        self._commands = self._ctx.Queue(maxsize=64)
+        ready_rx, ready_tx = self._ctx.Pipe(duplex=False)
+        self._period_s = 1.0 / min(float(cfg.status_rate_hz), MAX_PUBLISH_RATE_HZ)
+        self._proc = self._ctx.Process(
+            target=server.child_main, name="iiwa-comanip-ui", daemon=True,
+            args=(cfg, list(paths), list(profiles), buf, lock, self._commands, ready_tx))
+        self._proc.start()
+        ready_tx.close()
+        try:
+            if not ready_rx.poll(ready_timeout_s):
+                self.stop()
+                raise UiError(cfg.bind, f"server did not start within {ready_timeout_s:g} s")
+            try:
+                msg = ready_rx.recv()
+            except EOFError:
+                self.stop()
+                raise UiError(cfg.bind, "server process exited while starting") from None
+        finally:
+            ready_rx.close()
+        if "error" in msg:
+            self.stop()
+            raise UiError(cfg.bind, msg["error"])
+        host = msg["host"]
+        shown = f"[{host}]" if ":" in host else host
+        self._url = f"http://{shown}:{msg['port']}"
+        log.info("UI server at %s (pid %d)", self._url, self._proc.pid)
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        """Stop the server process (terminate, then kill); safe to call twice."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout_s)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout_s)
+        if self._commands is not None:
+            self._commands.close()
+            self._commands.cancel_join_thread()
+
+    @property
+    def url(self) -> str:
+        """``http://host:port`` the server listens on ("" before :meth:`start`)."""
+        return self._url
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def is_alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive()
+
+    # -- loop side ----------------------------------------------------------------------
+    def wants_status(self) -> bool:
+        """True when the next :meth:`publish` would be sent (build the dict only then)."""
+        return self._slot is not None and self._clock() >= self._next_publish_s
+
+    def publish(self, status: Mapping[str, Any]) -> bool:
+        """Offer a status; O(1) unless due, never blocks, never raises. True if written."""
+        slot = self._slot
+        if slot is None:
+            return False
+        now = self._clock()
+        if now < self._next_publish_s:
+            return False
+        # absolute schedule without catch-up bursts
+        self._next_publish_s = max(self._next_publish_s + self._period_s, now)
+        try:
+            payload = encode_status(status)
+        except (TypeError, ValueError, OverflowError, RecursionError):
+            self.dropped += 1
+            return False
+        try:
+            ok = slot.try_write(payload)
+        except (OSError, ValueError):
+            ok = False
+        if ok:
+            self.published += 1
+        else:
+            self.dropped += 1
+        return ok
+
+    def poll_commands(self, max_n: int = 8) -> list[UiCommand]:
+        """Commands received since the last call (at most ``max_n``); never blocks or raises."""
+        q = self._commands
+        if q is None:
+            return []
+        out: list[UiCommand] = []
+        while len(out) < max_n:
+            try:
+                item = q.get_nowait()
+            except (queue.Empty, OSError, ValueError, EOFError):
+                break
+            try:
+                cid, kind, args = item
+                if kind not in COMMAND_KINDS or not isinstance(args, dict):
+                    raise ValueError(kind)
+                out.append(UiCommand(kind=kind, args=args, id=int(cid)))
+            except (TypeError, ValueError):
+                self.bad_commands += 1
+        return out

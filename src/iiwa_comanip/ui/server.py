@@ -1,0 +1,501 @@
+"""The operator interface server: a FastAPI app run by uvicorn in its own process.
+
+Endpoints (every error is JSON ``{"error": "..."}``):
+
+======================  ======  ===================================================================
+``/api/status``         GET     latest status (:class:`~iiwa_comanip.ui.bridge.UiStatus`), 503 before the first
+``/api/paths``          GET     ``{"paths": [...]}`` the names a Start may use
+``/api/profiles``       GET     ``{"profiles": [...]}``
+``/api/ui-config``      GET     projector rotation/flip, status rate, max lane half width
+``/api/stream``         WS      the status as JSON text at up to ``status_rate_hz`` (default 20 Hz)
+``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?}``
+``/api/cancel``         POST    empty body or ``{}``
+``/api/reset``          POST    empty body or ``{}``
+``/api/profile``        POST    ``{"profile"}``
+``/``, ``/tablet``,     GET     the pages (``static/``), served from the package: no CDN, no build step
+``/projector``
+======================  ======  ===================================================================
+
+GET endpoints and the stream are open: they only read, and the tablet must show the state
+before a token is typed. Commands need ``Authorization: Bearer <token>`` (``hmac.compare_digest``).
+A command request goes through, in order: token (401; failed attempts beyond
+``auth_failures_per_s`` get 429), rate limit (429; cancel has its own bucket so start spam never
+starves it), body size (413, from ``Content-Length`` and while reading), JSON (400), schema (400
+wrong types or keys, 422 unknown path/profile/route or out-of-range value), then the command is
+queued for the loop and the answer is 202 with its ``id``. The controller may still refuse it: the
+outcome is ``last_command_result`` in a later status. Nothing reaches the robot on any error.
+
+Cross-site requests cannot send commands: the Bearer header needs a CORS preflight that this
+server never grants. The pages get ``Content-Security-Policy: default-src 'self'``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import itertools
+import json
+import logging
+import math
+import os
+import queue
+import socket
+import threading
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+from fastapi import FastAPI, Request, WebSocket
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiConfig
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(str(resources.files("iiwa_comanip.ui") / "static"))
+MAX_STREAM_CLIENTS = 32
+
+SECURITY_HEADERS = [
+    (b"content-security-policy",
+     b"default-src 'self'; connect-src 'self'; img-src 'self' data:; object-src 'none'; "
+     b"base-uri 'none'; frame-ancestors 'none'"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"cache-control", b"no-store"),
+]
+
+
+class ApiError(Exception):
+    """An HTTP error answered as ``{"error": message}``."""
+
+    def __init__(self, status: int, message: str) -> None:
+        self.status = status
+        self.message = message
+        super().__init__(message)
+
+
+class TokenBucket:
+    """``rate_per_s`` tokens a second up to ``burst``; :meth:`take` is False when empty."""
+
+    def __init__(self, rate_per_s: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate_per_s = float(rate_per_s)
+        self.burst = float(burst)
+        self._clock = clock
+        self._tokens = float(burst)
+        self._t = clock()
+
+    def take(self) -> bool:
+        now = self._clock()
+        self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate_per_s)
+        self._t = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+
+# --------------------------------------------------------------------------- validation
+_START_KEYS = {"path", "route", "profile", "lane_half_width_m"}
+
+
+def _parse_json_object(body: bytes, allow_empty: bool) -> dict[str, Any]:
+    if allow_empty and not body.strip():
+        return {}
+    try:
+        obj = json.loads(body.decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ApiError(400, f"body is not valid JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ApiError(400, f"body must be a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not allowed")
+
+
+def _check_keys(obj: dict[str, Any], allowed: set[str], required: set[str]) -> None:
+    unknown = sorted(set(obj) - allowed)
+    if unknown:
+        raise ApiError(400, f"unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    missing = sorted(required - set(obj))
+    if missing:
+        raise ApiError(400, f"missing key(s) {missing}")
+
+
+def _name(obj: dict[str, Any], key: str, known: list[str], optional: bool) -> str | None:
+    v = obj.get(key)
+    if v is None and optional:
+        return None
+    if not isinstance(v, str):
+        raise ApiError(400, f"{key} must be a string, got {type(v).__name__}")
+    if v not in known:
+        raise ApiError(422, f"unknown {key} {v!r}; known: {known}")
+    return v
+
+
+def validate_start(obj: dict[str, Any], paths: list[str], profiles: list[str],
+                   max_lane_half_width_m: float) -> dict[str, Any]:
+    """Start body -> command args, or :class:`ApiError` 400/422."""
+    _check_keys(obj, _START_KEYS, {"path", "route"})
+    path = _name(obj, "path", paths, optional=False)
+    route = _name(obj, "route", list(ROUTES), optional=False)
+    profile = _name(obj, "profile", profiles, optional=True)
+    lane = obj.get("lane_half_width_m")
+    if lane is not None:
+        if isinstance(lane, bool) or not isinstance(lane, (int, float)):
+            raise ApiError(400, f"lane_half_width_m must be a number, got {type(lane).__name__}")
+        lane = float(lane)
+        if not (math.isfinite(lane) and 0.0 < lane <= max_lane_half_width_m):
+            raise ApiError(422, f"lane_half_width_m = {lane!r}: allowed (0, {max_lane_half_width_m:g}] m")
+    return {"path": path, "route": route, "profile": profile, "lane_half_width_m": lane}
+
+
+def validate_profile(obj: dict[str, Any], profiles: list[str]) -> dict[str, Any]:
+    _check_keys(obj, {"profile"}, {"profile"})
+    return {"profile": _name(obj, "profile", profiles, optional=False)}
+
+
+def validate_empty(obj: dict[str, Any]) -> dict[str, Any]:
+    _check_keys(obj, set(), set())
+    return {}
+
+
+def sanitize_status(payload: bytes) -> str:
+    """Loop JSON (may hold NaN/Infinity) -> strict JSON text (non-finite numbers -> null)."""
+    obj = json.loads(payload, parse_constant=lambda _c: None)
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False)
+
+
+# --------------------------------------------------------------------------- server state
+class StatusCache:
+    """The latest status text, refreshed from the slot by one poller; clients wait on it."""
+
+    def __init__(self) -> None:
+        self.seq = -1
+        self.text: str | None = None
+        self.received_s = 0.0
+        self._changed: asyncio.Event | None = None
+
+    def _event(self) -> asyncio.Event:
+        if self._changed is None:
+            self._changed = asyncio.Event()
+        return self._changed
+
+    def update(self, seq: int, payload: bytes) -> None:
+        try:
+            text = sanitize_status(payload)
+        except (ValueError, RecursionError):
+            return
+        self.seq, self.text, self.received_s = seq, text, time.monotonic()
+        ev, self._changed = self._event(), asyncio.Event()
+        ev.set()
+
+    async def wait_newer(self, seq: int, timeout_s: float) -> bool:
+        if self.seq != seq:
+            return True
+        try:
+            await asyncio.wait_for(self._event().wait(), timeout_s)
+        except asyncio.TimeoutError:
+            return False
+        return True
+
+
+class ServerCore:
+    """Everything the app needs, injectable for tests.
+
+    ``read_status(last_seq) -> (seq, payload | None)`` (a :meth:`StatusSlot.read`);
+    ``submit(item)`` puts ``(id, kind, args)`` towards the loop, raising ``queue.Full`` when full.
+    """
+
+    def __init__(self, cfg: UiConfig, paths: list[str], profiles: list[str],
+                 read_status: Callable[[int], tuple[int, bytes | None]],
+                 submit: Callable[[tuple[int, str, dict[str, Any]]], None],
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = cfg
+        self.paths = list(paths)
+        self.profiles = list(profiles)
+        self.read_status = read_status
+        self.submit = submit
+        self.cache = StatusCache()
+        self._token = cfg.token.encode("utf-8")
+        self._ids = itertools.count(1)
+        self.command_bucket = TokenBucket(cfg.command_rate_per_s, cfg.command_burst, clock)
+        self.cancel_bucket = TokenBucket(cfg.cancel_rate_per_s, max(2.0, cfg.cancel_rate_per_s), clock)
+        self.auth_bucket = TokenBucket(cfg.auth_failures_per_s, max(3.0, cfg.auth_failures_per_s), clock)
+        self.stream_clients = 0
+
+    def refresh(self) -> None:
+        seq, payload = self.read_status(self.cache.seq)
+        if payload is not None:
+            self.cache.update(seq, payload)
+
+    def check_token(self, header: str | None) -> bool:
+        scheme, _, given = (header or "").partition(" ")
+        ok = hmac.compare_digest(given.strip().encode("utf-8"), self._token)
+        return ok and scheme.lower() == "bearer"
+
+
+# --------------------------------------------------------------------------- the app
+class _SecurityHeaders:
+    """Plain ASGI middleware adding :data:`SECURITY_HEADERS` to every HTTP response."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_headers(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                message.setdefault("headers", [])
+                message["headers"] = list(message["headers"]) + SECURITY_HEADERS
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    length = request.headers.get("content-length")
+    if length is not None:
+        if not length.isdigit():
+            raise ApiError(400, "bad Content-Length")
+        if int(length) > limit:
+            raise ApiError(413, f"body of {length} bytes exceeds the limit of {limit} bytes")
+    chunks: list[bytes] = []
+    n = 0
+    async for chunk in request.stream():
+        n += len(chunk)
+        if n > limit:
+            raise ApiError(413, f"body exceeds the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
+    """The ASGI app (FastAPI wrapped in the security-header middleware) over ``core``.
+
+    A background task refreshes the status cache every ``poll_period_s`` (default: a third of
+    the status period); ``GET /api/status`` also refreshes it."""
+    cfg = core.cfg
+    period_s = poll_period_s if poll_period_s is not None else 1.0 / (3.0 * cfg.status_rate_hz)
+
+    async def poller() -> None:
+        while True:
+            core.refresh()
+            await asyncio.sleep(period_s)
+
+    from contextlib import asynccontextmanager
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):  # type: ignore[no-untyped-def]
+        task = asyncio.create_task(poller())
+        try:
+            yield
+        finally:
+            task.cancel()
+
+    app = FastAPI(title="iiwa-comanip operator interface", docs_url=None, redoc_url=None,
+                  openapi_url=None, lifespan=lifespan)
+    app.state.core = core
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_req: Request, exc: ApiError) -> JSONResponse:
+        return JSONResponse({"error": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_req: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse({"error": str(exc.detail)}, status_code=exc.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_req: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse({"error": "malformed request"}, status_code=400)
+
+    # -- read-only -----------------------------------------------------------------------
+    @app.get("/api/status")
+    async def status() -> Response:
+        core.refresh()
+        if core.cache.text is None:
+            raise ApiError(503, "no status from the control loop yet")
+        return Response(core.cache.text, media_type="application/json")
+
+    @app.get("/api/paths")
+    async def paths() -> dict[str, Any]:
+        return {"paths": core.paths}
+
+    @app.get("/api/profiles")
+    async def profiles() -> dict[str, Any]:
+        return {"profiles": core.profiles}
+
+    @app.get("/api/ui-config")
+    async def ui_config() -> dict[str, Any]:
+        return {"projector_rotation_deg": cfg.projector_rotation_deg,
+                "projector_flip": cfg.projector_flip,
+                "status_rate_hz": cfg.status_rate_hz,
+                "max_lane_half_width_m": cfg.max_lane_half_width_m,
+                "routes": list(ROUTES)}
+
+    @app.websocket("/api/stream")
+    async def stream(ws: WebSocket) -> None:
+        if core.stream_clients >= MAX_STREAM_CLIENTS:
+            await ws.close(code=1013)
+            return
+        core.stream_clients += 1
+        try:
+            await ws.accept()
+            min_period_s = 1.0 / cfg.status_rate_hz
+            seq = -2
+            next_s = 0.0
+            while True:
+                await core.cache.wait_newer(seq, 1.0)
+                now = time.monotonic()
+                if now < next_s:
+                    await asyncio.sleep(next_s - now)
+                if core.cache.text is None or core.cache.seq == seq:
+                    continue
+                seq = core.cache.seq
+                next_s = time.monotonic() + 0.8 * min_period_s  # tolerate publish jitter
+                await ws.send_text(core.cache.text)
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            pass
+        finally:
+            core.stream_clients -= 1
+            if ws.application_state == WebSocketState.CONNECTED:
+                try:
+                    await ws.close()
+                except (RuntimeError, OSError):
+                    pass
+
+    # -- commands ------------------------------------------------------------------------
+    async def command(request: Request, kind: str) -> JSONResponse:
+        if not core.check_token(request.headers.get("authorization")):
+            if not core.auth_bucket.take():
+                raise ApiError(429, "too many failed authorization attempts")
+            raise ApiError(401, "missing or wrong token (Authorization: Bearer <token>)")
+        bucket = core.cancel_bucket if kind == "cancel" else core.command_bucket
+        if not bucket.take():
+            raise ApiError(429, f"too many {kind} commands; slow down")
+        body = await _read_body(request, cfg.max_body_bytes)
+        if kind == "start":
+            args = validate_start(_parse_json_object(body, False), core.paths, core.profiles,
+                                  cfg.max_lane_half_width_m)
+        elif kind == "profile":
+            args = validate_profile(_parse_json_object(body, False), core.profiles)
+        else:
+            args = validate_empty(_parse_json_object(body, True))
+        cid = next(core._ids)
+        try:
+            core.submit((cid, kind, args))
+        except queue.Full:
+            raise ApiError(503, "the control loop is not taking commands") from None
+        return JSONResponse({"accepted": True, "id": cid, "kind": kind, "args": args}, status_code=202)
+
+    @app.post("/api/start")
+    async def start(request: Request) -> JSONResponse:
+        return await command(request, "start")
+
+    @app.post("/api/cancel")
+    async def cancel(request: Request) -> JSONResponse:
+        return await command(request, "cancel")
+
+    @app.post("/api/reset")
+    async def reset(request: Request) -> JSONResponse:
+        return await command(request, "reset")
+
+    @app.post("/api/profile")
+    async def profile(request: Request) -> JSONResponse:
+        return await command(request, "profile")
+
+    # -- pages ---------------------------------------------------------------------------
+    @app.get("/")
+    async def root() -> RedirectResponse:
+        return RedirectResponse("/tablet")
+
+    @app.get("/tablet")
+    async def tablet() -> FileResponse:
+        return FileResponse(STATIC_DIR / "tablet.html", media_type="text/html")
+
+    @app.get("/projector")
+    async def projector() -> FileResponse:
+        return FileResponse(STATIC_DIR / "projector.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return _SecurityHeaders(app)  # type: ignore[return-value]
+
+
+# --------------------------------------------------------------------------- the child process
+def _drop_realtime() -> None:
+    """The server must never compete with the loop: normal scheduling, lower priority, any CPU
+    (a child inherits SCHED_FIFO and the affinity of a parent that set them before spawning)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except (OSError, AttributeError, ValueError):
+        pass
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+        sock.listen(128)
+    except OSError:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock
+
+
+def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, lock: Any,
+               commands: Any, ready_tx: Any) -> None:
+    """Entry point of the server process (spawned by :class:`~iiwa_comanip.ui.bridge.UiBridge`)."""
+    import multiprocessing as mp
+
+    import uvicorn
+
+    _drop_realtime()
+    try:
+        sock = _bind(cfg.bind_host, cfg.port)
+    except OSError as exc:
+        ready_tx.send({"error": f"cannot listen: {exc}"})
+        ready_tx.close()
+        return
+    slot = StatusSlot(buf, lock)
+    core = ServerCore(cfg, paths, profiles, slot.read, commands.put_nowait)
+    app = create_app(core)
+    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
+                            ws="websockets-sansio", ws_max_size=4096, limit_concurrency=128,
+                            timeout_keep_alive=5)
+    server = uvicorn.Server(config)
+
+    parent = mp.parent_process()
+
+    def watch_parent() -> None:
+        if parent is None:
+            return
+        parent.join()  # returns when the parent's sentinel closes: the daemon is gone
+        server.should_exit = True
+        time.sleep(2.0)
+        os._exit(0)
+
+    threading.Thread(target=watch_parent, name="ui-parent-watch", daemon=True).start()
+    host, port = sock.getsockname()[:2]
+    ready_tx.send({"host": host, "port": port})
+    ready_tx.close()
+    server.run(sockets=[sock])

@@ -1,0 +1,75 @@
+// Projector page: the arrow of eq. 28 (direction to the next path pose, robot frame) and the
+// movement direction (V_p), drawn on the floor in front of the robot.
+//
+// Drawing convention: robot-frame angle theta is counter-clockwise from x forward; x forward is
+// "up" on the picture and y left is "left", so theta is also counter-clockwise on the picture.
+// SVG rotates clockwise for positive angles (its y axis points down), hence rotate(-theta).
+// Mounting correction (config): mirror left-right if projector_flip, then rotate the picture
+// counter-clockwise by projector_rotation_deg: transform = rotate(-rot) scale(-1, 1).
+"use strict";
+
+const RAD2DEG = 180 / Math.PI;
+const MIN_MOVE_M_S = 0.02;   // below this the movement indicator is hidden
+const NEAR_M = 0.3;          // arrow turns white when the next pose is this close
+
+const els = {
+  scene: document.getElementById("scene"),
+  arrow: document.getElementById("arrow"),
+  movement: document.getElementById("movement"),
+  arrived: document.getElementById("arrived"),
+  fault: document.getElementById("fault"),
+  distance: document.getElementById("distance"),
+  link: document.getElementById("link"),
+};
+
+function show(el, on) { el.classList.toggle("hidden", !on); }
+
+function applyMounting(cfg) {
+  const rot = Number(cfg.projector_rotation_deg) || 0;
+  const flip = !!cfg.projector_flip;
+  els.scene.setAttribute("transform", "rotate(" + (-rot) + ")" + (flip ? " scale(-1,1)" : ""));
+  els.scene.dataset.rotationDeg = String(rot);
+  els.scene.dataset.flip = String(flip);
+}
+
+function render(st) {
+  const state = st.state || "IDLE";
+  document.body.dataset.state = state;
+  const arrow = st.arrow;
+  const active = state === "COMANIPULATING" && arrow && typeof arrow.angle_rad === "number";
+  show(els.arrow, active);
+  if (active) {
+    const deg = arrow.angle_rad * RAD2DEG;
+    els.arrow.setAttribute("transform", "rotate(" + (-deg) + ")");
+    els.arrow.dataset.angleDeg = deg.toFixed(3);
+    els.arrow.classList.toggle("near", arrow.distance_m < NEAR_M);
+    els.distance.textContent = fmt(arrow.distance_m, 1, "m");
+  } else {
+    els.distance.textContent = "";
+  }
+  const mv = st.movement;
+  const moving = active && mv && typeof mv.angle_rad === "number" && mv.speed_m_s >= MIN_MOVE_M_S;
+  show(els.movement, moving);
+  if (moving) {
+    const mdeg = mv.angle_rad * RAD2DEG;
+    els.movement.setAttribute("transform", "rotate(" + (-mdeg) + ")");
+    els.movement.dataset.angleDeg = mdeg.toFixed(3);
+  }
+  show(els.arrived, state === "ARRIVED");
+  show(els.fault, state === "FAULT");
+}
+
+function setLink(up) {
+  els.link.className = up ? "up" : "down";
+  if (!up) { show(els.arrow, false); show(els.movement, false); }
+}
+
+document.addEventListener("click", () => {
+  if (!document.fullscreenElement && document.documentElement.requestFullscreen) {
+    document.documentElement.requestFullscreen().catch(() => {});
+  }
+});
+
+getJson("/api/ui-config").then(applyMounting).catch(() => {}).finally(() => {
+  connectStatusStream(render, setLink);
+});
