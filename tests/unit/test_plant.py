@@ -146,3 +146,93 @@ def test_ramp_never_exceeds_limits(target: list[float], dt: float) -> None:
     assert np.all(np.abs(v - prev) <= 25.0 * dt + 1e-9)
     # never overshoots the target
     assert np.all((v - np.array(target)) * (prev - np.array(target)) >= -1e-12)
+
+
+# --------------------------------------------------------------------------- simulated arms
+from iiwa_comanip.layers.force import ToolParams  # noqa: E402
+from iiwa_comanip.sim.arms import PartParams, SimulatedArms  # noqa: E402
+
+TOOLS = {"left": ToolParams(2.0, (0.0, 0.01, 0.08)), "right": ToolParams(1.5, (0.01, 0.0, 0.06))}
+
+
+@pytest.fixture(scope="module")
+def model():  # type: ignore[no-untyped-def]
+    from iiwa_comanip.model import RobotModel
+    return RobotModel.from_urdf(None)
+
+
+def _base_forces(model, arms: SimulatedArms, wrench):  # type: ignore[no-untyped-def]
+    """Per arm: (F_e, T_e) in the base frame after removing the tool weight (eq. 1-4)."""
+    out = {}
+    G = np.array((0.0, 0.0, -9.81))
+    for arm, (q, tau) in arms.sample(wrench).items():
+        w = model.estimate_tcp_wrench(arm, q, tau)
+        R = model.tcp_rotation(arm, q)
+        t = TOOLS[arm]
+        F = R @ w[:3] - t.mass_kg * G
+        T = R @ (w[3:] - t.mass_kg * np.cross(t.com_m, R.T @ G))
+        out[arm] = (F, T)
+    return out
+
+
+def test_zero_operator_wrench_estimates_the_tool_weight(model) -> None:  # type: ignore[no-untyped-def]
+    arms = SimulatedArms(model, TOOLS, PartParams(mass_kg=0.0))
+    for arm, (q, tau) in arms.sample((0.0, 0.0, 0.0)).items():
+        assert q == pytest.approx(model.hold_q(arm))
+        w = model.estimate_tcp_wrench(arm, q, tau)
+        t = TOOLS[arm]
+        f = t.mass_kg * (model.tcp_rotation(arm, q).T @ np.array((0, 0, -9.81)))
+        assert w == pytest.approx(np.concatenate((f, np.cross(t.com_m, f))), abs=1e-6)
+    # the part's weight shows only as f_z / tilting torques: nothing planar after compensation
+    arms = SimulatedArms(model, TOOLS, PartParams(mass_kg=4.0))
+    for F, T in _base_forces(model, arms, (0.0, 0.0, 0.0)).values():
+        assert F == pytest.approx((0.0, 0.0, -2.0 * 9.81), abs=1e-6)
+        assert T[2] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_torques_equal_model_joint_torques_of_the_shared_wrench(model) -> None:  # type: ignore[no-untyped-def]
+    arms = SimulatedArms(model, TOOLS, PartParams(grip="first_end"))
+    wrench = (30.0, -12.0, 4.0)
+    W = arms.tcp_wrenches(wrench)
+    for arm, (q, tau) in arms.sample(wrench).items():
+        assert tau == pytest.approx(model.joint_torques(arm, q, W[arm]), abs=1e-9)
+
+
+@pytest.mark.parametrize("grip", ["centre", "first_end", "last_end"])
+def test_operator_force_and_moment_recovered_from_torques(model, grip: str) -> None:  # type: ignore[no-untyped-def]
+    arms = SimulatedArms(model, TOOLS, PartParams(grip=grip, mass_kg=3.0))
+    fx, fy, tz = 35.0, -20.0, 6.0
+    est = _base_forces(model, arms, (fx, fy, tz))
+    F_sum = sum(F for F, _ in est.values())
+    assert F_sum[:2] == pytest.approx((fx, fy), abs=1e-6)
+    # with no moment about the centre, each arm takes half of the force
+    if grip == "centre":
+        for F, T in _base_forces(model, arms, (fx, fy, 0.0)).values():
+            assert F[:2] == pytest.approx((fx / 2, fy / 2), abs=1e-6)
+            assert T[2] == pytest.approx(0.0, abs=1e-6)
+    # the moment about the part centre is carried by TCP torques + the couple of the arm forces
+    c = arms.part_centre
+    mz = sum(T[2] + float(np.cross(arms.base_p_tcp[a] - c, F)[2]) for a, (F, T) in est.items())
+    r = arms.grip_point - c
+    assert mz == pytest.approx(tz + r[0] * fy - r[1] * fx, abs=1e-6)
+
+
+def test_noise_and_bias_within_bounds_and_seeded(model) -> None:  # type: ignore[no-untyped-def]
+    def make(seed: int) -> SimulatedArms:
+        return SimulatedArms(model, TOOLS, torque_noise_nm=0.3, torque_bias_nm=0.2,
+                             rng=np.random.default_rng(seed))
+    a, b = make(7), make(7)
+    ideal = SimulatedArms(model, TOOLS)
+    wrench = (40.0, 0.0, 0.0)
+    diffs = []
+    for _ in range(300):
+        sa, sb, si = a.sample(wrench), b.sample(wrench), ideal.sample(wrench)
+        assert sa["left"][1] == pytest.approx(sb["left"][1], abs=0)
+        diffs.append(sa["left"][1] - si["left"][1] - a.bias["left"])
+    assert np.std(diffs) == pytest.approx(0.3, rel=0.1)
+    # the summed planar force is still recovered to within a few newtons
+    est = _base_forces(model, a, wrench)
+    F_sum = sum(F for F, _ in est.values())
+    assert F_sum[:2] == pytest.approx((40.0, 0.0), abs=5.0)
+    with pytest.raises(ConfigError, match="rng"):
+        SimulatedArms(model, TOOLS, torque_noise_nm=0.3)
