@@ -1,0 +1,141 @@
+"""User interface management layer (paper sec. 3.4, eq. 28, and the LEDs of sec. 4).
+
+Two cues (sec. 3.4):
+
+- *Direction to the next path pose* (eq. 28): ``D_{i+1} = map_H_base⁻¹ · map_T_path_{i+1}``, the
+  next path pose's position in the platform's base frame. For the planar pose ``(x, y, yaw)``::
+
+      [dx, dy] = R(−yaw) · ([x_{i+1}, y_{i+1}] − [x, y])
+
+  (``dz`` is 0 on the floor and dropped). The projector draws the arrow at ``atan2(dy, dx)``.
+- *Movement direction*, from the twist ``V_p``: the LEDs at the front/rear blink while the platform
+  moves forward/backward, the side ones while it moves left/right (sec. 4). Speeds within
+  ``dead_band_m_s`` of zero light nothing; a pure rotation lights nothing (the paper has no cue for it).
+
+Audio cues mark the start and the arrival (sec. 3.4); :class:`FeedbackEvent` names them (plus fault
+and cancel) and :class:`EventEdges` turns persistent conditions into one event per transition.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import Sequence
+
+
+# --------------------------------------------------------------------------- eq. 28
+@dataclass(frozen=True, slots=True)
+class Direction:
+    """The next path pose in the base frame: ``dx`` forward, ``dy`` left [m], bearing [rad], distance [m]."""
+
+    dx: float
+    dy: float
+    angle_rad: float
+    distance_m: float
+
+
+def direction_to_next(map_pose: Sequence[float], map_next_xy: Sequence[float]) -> Direction:
+    """Eq. 28: ``map_H_base⁻¹ · map_T_path_{i+1}`` for ``map_pose = (x, y, yaw)`` and ``map_next_xy = (x, y)``.
+
+    The bearing is ``atan2(dy, dx)`` in ``(−π, π]``, 0 straight ahead, positive to the left; it is 0
+    when the platform is on the pose (distance 0).
+    """
+    x, y, yaw = map_pose
+    ex = map_next_xy[0] - x
+    ey = map_next_xy[1] - y
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx = c * ex + s * ey
+    dy = -s * ex + c * ey
+    return Direction(dx, dy, math.atan2(dy, dx), math.hypot(dx, dy))
+
+
+# --------------------------------------------------------------------------- LEDs
+@dataclass(frozen=True, slots=True)
+class LedState:
+    """Which LED groups are lit this cycle."""
+
+    front: bool = False
+    rear: bool = False
+    left: bool = False
+    right: bool = False
+
+
+_LED_STATES = {(f, b, l, r): LedState(f, b, l, r)
+               for f in (False, True) for b in (False, True) for l in (False, True) for r in (False, True)}
+LEDS_OFF = _LED_STATES[(False, False, False, False)]
+
+
+class LedPattern:
+    """Movement-direction LEDs (sec. 4): blink the side(s) the platform moves toward.
+
+    ``V_p = (vx, vy, wz)`` in the base frame; a group is *active* while its speed component exceeds
+    ``dead_band_m_s`` in its direction (front: ``vx > db``, rear: ``vx < −db``, left: ``vy > db``,
+    right: ``vy < −db``; diagonal motion activates two groups). Active groups blink together with
+    period ``blink_period_s``, lit for the first half of each period counted from the moment the
+    platform started moving (so a light comes on at once). The caller's clock ``t_s`` drives it: no
+    threads, no time calls. A clock that goes backwards restarts the phase.
+    """
+
+    def __init__(self, dead_band_m_s: float, blink_period_s: float) -> None:
+        if not (math.isfinite(dead_band_m_s) and dead_band_m_s >= 0.0):
+            raise ValueError(f"LedPattern dead_band_m_s = {dead_band_m_s!r}: a finite number >= 0 [m/s]")
+        if not (math.isfinite(blink_period_s) and blink_period_s > 0.0):
+            raise ValueError(f"LedPattern blink_period_s = {blink_period_s!r}: a finite number > 0 [s]")
+        self.dead_band_m_s = float(dead_band_m_s)
+        self.blink_period_s = float(blink_period_s)
+        self._t0: float | None = None     # start of the blink phase; None while nothing is active
+
+    def reset(self) -> None:
+        self._t0 = None
+
+    def update(self, V_p: Sequence[float], t_s: float) -> LedState:
+        vx, vy = V_p[0], V_p[1]
+        db = self.dead_band_m_s
+        front, rear, left, right = vx > db, vx < -db, vy > db, vy < -db   # NaN compares False: all off
+        if not (front or rear or left or right):
+            self._t0 = None
+            return LEDS_OFF
+        if self._t0 is None or t_s < self._t0:
+            self._t0 = t_s
+        if (t_s - self._t0) % self.blink_period_s >= 0.5 * self.blink_period_s:
+            return LEDS_OFF
+        return _LED_STATES[(front, rear, left, right)]
+
+
+# --------------------------------------------------------------------------- events
+class FeedbackEvent(str, Enum):
+    """Cues for audio and UI (sec. 3.4: start and destination reached; fault and cancel are ours)."""
+
+    START = "start"
+    DESTINATION_REACHED = "destination_reached"
+    FAULT = "fault"
+    CANCELLED = "cancelled"
+
+
+_NO_EVENTS: tuple[FeedbackEvent, ...] = ()
+
+
+class EventEdges:
+    """Rising-edge detector: ``update(*active)`` returns each event once, when its condition becomes true.
+
+    ``active`` are the events whose condition holds now (e.g. ``START`` while co-manipulating,
+    ``FAULT`` while a fault is latched). An event is emitted again only after its condition was false
+    for at least one update. Events come out in the enum's order.
+    """
+
+    def __init__(self) -> None:
+        self._prev: frozenset[FeedbackEvent] = frozenset()
+
+    def reset(self) -> None:
+        self._prev = frozenset()
+
+    def update(self, *active: FeedbackEvent) -> tuple[FeedbackEvent, ...]:
+        now = frozenset(active)
+        if now == self._prev:
+            return _NO_EVENTS
+        new = now - self._prev
+        self._prev = now
+        if not new:
+            return _NO_EVENTS
+        return tuple(e for e in FeedbackEvent if e in new)

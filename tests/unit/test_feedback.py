@@ -1,0 +1,120 @@
+"""Feedback layer: eq. 28 direction to the next pose, LED pattern, event edges."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from iiwa_comanip.layers.feedback import (LEDS_OFF, EventEdges, FeedbackEvent, LedPattern, LedState,
+                                          direction_to_next)
+
+E = FeedbackEvent
+
+
+# ----------------------------------------------------------------------------- eq. 28
+@pytest.mark.parametrize("pose, nxt, expected", [
+    ((0.0, 0.0, 0.0), (2.0, 0.0), (2.0, 0.0, 0.0, 2.0)),                  # straight ahead
+    ((0.0, 0.0, math.pi / 2), (2.0, 0.0), (0.0, -2.0, -math.pi / 2, 2.0)),  # robot faces +y: pose is to its right
+    ((1.0, 1.0, math.pi / 2), (1.0, 3.0), (2.0, 0.0, 0.0, 2.0)),          # faces +y, pose ahead
+    ((1.0, 1.0, math.pi), (1.0, 3.0), (0.0, -2.0, -math.pi / 2, 2.0)),    # faces −x: +y is to its right
+    ((3.0, 4.0, -math.pi / 2), (3.0, 6.0), (-2.0, 0.0, math.pi, 2.0)),    # faces −y: pose behind
+    ((0.0, 0.0, math.pi / 4), (1.0, 1.0), (math.sqrt(2), 0.0, 0.0, math.sqrt(2))),
+    ((0.0, 0.0, 0.0), (-3.0, 4.0), (-3.0, 4.0, math.atan2(4, -3), 5.0)),
+])
+def test_known_directions(pose: tuple[float, float, float], nxt: tuple[float, float],
+                          expected: tuple[float, float, float, float]) -> None:
+    d = direction_to_next(pose, nxt)
+    assert (d.dx, d.dy, d.angle_rad, d.distance_m) == pytest.approx(expected, abs=1e-12)
+
+
+def test_on_the_pose() -> None:
+    d = direction_to_next((1.0, 2.0, 0.3), (1.0, 2.0))
+    assert (d.dx, d.dy, d.angle_rad, d.distance_m) == (0.0, 0.0, 0.0, 0.0)
+
+
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-7, 7), st.floats(-50, 50), st.floats(-50, 50))
+def test_inverse_transform(x: float, y: float, yaw: float, nx: float, ny: float) -> None:
+    """map_H_base · D = map_T_next: going back to the map frame recovers the next pose."""
+    d = direction_to_next((x, y, yaw), (nx, ny))
+    c, s = math.cos(yaw), math.sin(yaw)
+    assert (x + c * d.dx - s * d.dy, y + s * d.dx + c * d.dy) == pytest.approx((nx, ny), abs=1e-9)
+    assert d.distance_m == pytest.approx(math.hypot(nx - x, ny - y), abs=1e-9)
+
+
+# ----------------------------------------------------------------------------- LEDs
+def test_direction_mapping_and_dead_band() -> None:
+    leds = LedPattern(dead_band_m_s=0.03, blink_period_s=0.5)
+    assert leds.update((0.5, 0.0, 0.0), 0.0) == LedState(front=True)
+    leds.reset()
+    assert leds.update((-0.5, 0.0, 0.0), 0.0) == LedState(rear=True)
+    leds.reset()
+    assert leds.update((0.0, 0.2, 0.0), 0.0) == LedState(left=True)
+    leds.reset()
+    assert leds.update((0.0, -0.2, 0.0), 0.0) == LedState(right=True)
+    leds.reset()
+    assert leds.update((0.1, -0.1, 0.0), 0.0) == LedState(front=True, right=True)
+    # inside the dead band, and pure rotation: nothing
+    assert leds.update((0.03, -0.029, 0.0), 0.1) == LEDS_OFF
+    assert leds.update((0.0, 0.0, 0.8), 0.2) == LEDS_OFF
+    assert leds.update((math.nan, 0.0, 0.0), 0.3) == LEDS_OFF
+    # just outside the dead band
+    assert leds.update((0.0301, 0.0, 0.0), 0.4) == LedState(front=True)
+
+
+def test_blink_timing_follows_the_callers_clock() -> None:
+    leds = LedPattern(dead_band_m_s=0.03, blink_period_s=0.5)
+    v = (0.0, 0.3, 0.0)
+    t0 = 10.0
+    seq = [leds.update(v, t0 + k * 0.125).left for k in range(9)]
+    # on for the first half period from the start of motion, off for the second, and again
+    assert seq == [True, True, False, False, True, True, False, False, True]
+    # stopping and starting again restarts the phase: lit at once
+    assert leds.update((0.0, 0.0, 0.0), 11.25) == LEDS_OFF
+    assert leds.update(v, 11.3).left is True
+    assert leds.update(v, 11.3 + 0.25).left is False
+
+
+def test_blink_phase_is_shared_when_direction_changes() -> None:
+    leds = LedPattern(dead_band_m_s=0.0, blink_period_s=1.0)
+    assert leds.update((0.2, 0.0, 0.0), 0.0) == LedState(front=True)
+    assert leds.update((0.2, 0.2, 0.0), 0.25) == LedState(front=True, left=True)
+    assert leds.update((0.0, 0.2, 0.0), 0.75) == LEDS_OFF          # off half of the same phase
+    assert leds.update((0.0, 0.2, 0.0), 1.1) == LedState(left=True)
+
+
+def test_clock_going_backwards_restarts_phase() -> None:
+    leds = LedPattern(0.01, 0.5)
+    leds.update((0.2, 0.0, 0.0), 5.0)
+    assert leds.update((0.2, 0.0, 0.0), 5.3).front is False
+    assert leds.update((0.2, 0.0, 0.0), 1.0).front is True
+
+
+def test_led_pattern_validation() -> None:
+    with pytest.raises(ValueError, match="blink_period_s"):
+        LedPattern(0.03, 0.0)
+    with pytest.raises(ValueError, match="dead_band_m_s"):
+        LedPattern(-0.1, 0.5)
+
+
+# ----------------------------------------------------------------------------- events
+def test_events_emitted_once_per_transition() -> None:
+    edges = EventEdges()
+    assert edges.update() == ()
+    assert edges.update(E.START) == (E.START,)
+    assert edges.update(E.START) == ()
+    assert edges.update(E.START) == ()
+    assert edges.update(E.DESTINATION_REACHED) == (E.DESTINATION_REACHED,)
+    assert edges.update(E.DESTINATION_REACHED) == ()
+    assert edges.update() == ()
+    assert edges.update(E.START) == (E.START,)                      # a new start after the condition cleared
+    assert edges.update(E.CANCELLED, E.FAULT) == (E.FAULT, E.CANCELLED)  # enum order
+    assert edges.update(E.FAULT) == ()
+    edges.reset()
+    assert edges.update(E.FAULT) == (E.FAULT,)
+
+
+def test_event_values() -> None:
+    assert [e.value for e in FeedbackEvent] == ["start", "destination_reached", "fault", "cancelled"]
