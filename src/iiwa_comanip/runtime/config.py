@@ -507,7 +507,7 @@ def _check_value(tp: Any, value: Any, key: str, meta: Mapping[str, Any], ctx: _C
 
 def _unknown(ctx: _Ctx, key: str, value: Any, known: list[str]) -> ConfigError:
     leaf = key.rsplit(".", 1)[-1]
-    close = difflib.get_close_matches(leaf, known, n=1)
+    close = difflib.get_close_matches(leaf, known, n=1) or [k for k in known if k.startswith(leaf)][:1]
     return ctx.error(key, value, "unknown key; allowed: " + ", ".join(known),
                      f"did you mean {close[0]!r}?" if close else "")
 
