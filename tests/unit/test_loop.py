@@ -120,6 +120,36 @@ def test_stall_skips_ahead_without_a_catch_up_burst() -> None:
     assert s.skipped == 6 and s.overruns == 1 and s.ticks == 7
 
 
+def test_oversleep_past_the_next_tick_releases_the_latest_due_tick() -> None:
+    loop, fc = make(200.0)
+    loop.wait_next()
+    fc.work(0.001)
+    fc.oversleep_s = 0.0115              # the sleep to t_1 = 5 ms wakes at 16.5 ms: ticks 1 and 2 are past
+    tick = loop.wait_next()
+    assert tick.index == 3 and tick.skipped == 2 and not tick.overrun
+    assert tick.lateness_s == pytest.approx(0.0015)
+    assert tick.dt_s == pytest.approx(0.015)
+    fc.oversleep_s = 0.0
+    fc.work(0.001)
+    assert loop.wait_next().index == 4
+    s = loop.stats()
+    assert (s.skipped, s.overruns) == (2, 0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(oversleeps=st.lists(st.floats(min_value=0.0, max_value=0.03), min_size=1, max_size=40))
+def test_released_ticks_are_never_a_period_late(oversleeps: list[float]) -> None:
+    loop, fc = make(200.0)
+    prev = loop.wait_next()
+    for o in oversleeps:
+        fc.oversleep_s = o
+        fc.work(0.001)
+        tick = loop.wait_next()
+        assert 0.0 <= tick.lateness_s < loop.period_s
+        assert tick.index == prev.index + 1 + tick.skipped
+        prev = tick
+
+
 def test_overrun_streak_counts_consecutive_overruns_and_resets() -> None:
     loop, fc = make(200.0)
     loop.wait_next()

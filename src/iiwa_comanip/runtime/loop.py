@@ -17,6 +17,9 @@ When :meth:`RateLoop.wait_next` is called for tick ``k`` at time ``now``:
   of back-to-back cycles: it skips ahead to the first tick ``t_j > now``, counts ``j - k`` **skipped**
   ticks and one overrun, and waits for ``t_j``. The tick reports ``dt_s = (j - k_prev) * T`` so the
   control layers integrate the real elapsed schedule time.
+* The sleep itself wakes after ``t_{k+1}`` (an overloaded machine without real-time priority): the latest
+  due tick ``t_j <= now`` is released at once instead, the ticks in between count as skipped (not as an
+  overrun: the cycle's work was on time). So a released tick is always less than one period late.
 
 Lateness ``now - t_k`` (after the wait) is kept in a fixed-size ring (the last ``window`` ticks);
 percentiles are computed only when :meth:`RateLoop.stats` is called, never per tick. Consecutive overruns
@@ -186,6 +189,15 @@ class RateLoop:
             now = clock()
             while now < target:                       # busy-wait tail
                 now = clock()
+            if now >= target + period:                # overslept past the next tick (loaded machine):
+                j = int((now - t0) / period)          # release the latest due tick instead, so that
+                while t0 + (j + 1) * period <= now:   # lateness < T and dt_s matches the elapsed time
+                    j += 1
+                while t0 + j * period > now:
+                    j -= 1
+                skipped += j - k
+                k = j
+                target = t0 + k * period
         return self._release(k, target, skipped=skipped, overrun=overrun, work_s=work_s, now=now)
 
     def __iter__(self) -> Iterator[Tick]:
