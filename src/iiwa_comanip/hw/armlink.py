@@ -204,7 +204,7 @@ class ArmLinkReceiver:
     ``bind_port=0`` picks a free port (see :attr:`port`).
     """
 
-    def __init__(self, bind_host: str = "0.0.0.0", port: int = 30200, arms: Sequence[str] = DEFAULT_ARMS,
+    def __init__(self, bind_host: str = "0.0.0.0", port: int = 30300, arms: Sequence[str] = DEFAULT_ARMS,
                  max_age_s: float = 0.05, *, max_per_poll: int = 1000, drift_rate: float = 1e-3,
                  rcvbuf_bytes: int | None = 1 << 18) -> None:
         if max_age_s <= 0:
@@ -328,7 +328,7 @@ class ArmLinkSender:
     datagram in :attr:`send_errors` and returns False.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 30200, arms: Sequence[str] = DEFAULT_ARMS) -> None:
+    def __init__(self, host: str = "127.0.0.1", port: int = 30300, arms: Sequence[str] = DEFAULT_ARMS) -> None:
         self.arms: tuple[str, ...] = tuple(arms)
         self._index = {a: i for i, a in enumerate(self.arms)}
         self._addr = (host, int(port))
