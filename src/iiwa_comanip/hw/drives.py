@@ -88,6 +88,9 @@ INT32_MAX: Final[int] = 2**31 - 1
 #: RPDO1 / TPDO1 payload: u16 control/statusword + i32 velocity, little endian (6 bytes).
 PDO_STRUCT: Final[struct.Struct] = struct.Struct("<Hi")
 
+#: Receive-thread poll period: bounds how long ``close`` waits for the thread [s].
+NOTIFIER_CYCLE_S: Final[float] = 0.1
+
 VELOCITY_UNITS: Final[tuple[str, ...]] = ("counts_per_s", "rpm")
 
 
@@ -401,6 +404,7 @@ class WheelDrives:
         # Master state.
         self._goal = Goal.DISABLED
         self._fault_reset_pending = False
+        self._reset_grace_until = 0.0
         self._pdo_live = False      # NMT started: TPDOs expected, monitors armed
         self._running = False       # enable() succeeded: faults quick-stop everything
         self._armed_t = 0.0
@@ -409,6 +413,7 @@ class WheelDrives:
         self._faults_lock = threading.Lock()
         self._heartbeat_task: canopen.network.PeriodicMessageTask | None = None
         self._closed = False
+        self._network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         self._network.connect()
 
     # ------------------------------------------------------------------ notifier thread
@@ -473,9 +478,12 @@ class WheelDrives:
                     self._record_node(i, FaultCode.TPDO_TIMEOUT,
                                       f"no TPDO (statusword) for more than {cfg.tpdo_timeout_s:g} s")
         if states and self._running:
+            in_reset = now < self._reset_grace_until
             for i in range(self._n):
                 sw = self._statusword[i]
                 if sw & cia402.SW_FAULT:
+                    if in_reset:
+                        continue            # the fault reset is on its way
                     state = cia402.state_of(sw)
                     self._record_node(i, FaultCode.FAULT_BIT, f"statusword 0x{sw:04X} ({state.label})"
                                       + (f"; last {self._last_emcy[i]}" if self._last_emcy[i] else ""))
@@ -556,6 +564,7 @@ class WheelDrives:
             node.emcy.reset()
             self._last_emcy[i] = ""
         self._fault_reset_pending = True
+        self._reset_grace_until = self._clock() + self.config.transition_timeout_s
 
     # ------------------------------------------------------------------ blocking steps
 
@@ -674,10 +683,13 @@ class WheelDrives:
             zeros = (0.0,) * self._n
             done = cia402.GOAL_STATES[Goal.DISABLED]
             end = self._clock() + limit
-            while self._clock() < end:
+            stale_s = self.config.tpdo_timeout_s
+            while (now := self._clock()) < end:
                 self.send(zeros)
                 time.sleep(period)
-                if all(cia402.state_of(s) in done for s in self._statusword):
+                # a drive that no longer answers cannot be waited for (it stops by itself)
+                if all(cia402.state_of(s) in done or now - t > stale_s
+                       for s, t in zip(self._statusword, self._tpdo_t)):
                     break
             else:
                 log.warning("wheel drives: not all stopped within %.3g s: %s", limit,

@@ -43,7 +43,7 @@ from canopen.objectdictionary import ODVariable
 from iiwa_comanip.hw import cia402
 from iiwa_comanip.hw.cia402 import Command, State
 from iiwa_comanip.hw.drives import (
-    HEARTBEAT_COB_BASE, NMT_COB_ID, NMT_RESET_COMMUNICATION, NMT_RESET_NODE, SYNC_COB_ID, DriveConfig,
+    HEARTBEAT_COB_BASE, NMT_COB_ID, NOTIFIER_CYCLE_S, NMT_RESET_COMMUNICATION, NMT_RESET_NODE, SYNC_COB_ID, DriveConfig,
 )
 from iiwa_comanip.hw.emcy import error_register_for
 
@@ -117,6 +117,7 @@ class MockDrives:
         if self._started:
             return self
         net = self._network
+        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         net.connect()
         now = self._clock()
         for wheel, node_id in enumerate(self.config.node_ids):
