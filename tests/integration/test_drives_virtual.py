@@ -398,3 +398,35 @@ def test_mock_velocity_ramp_uses_sdo_written_acceleration() -> None:
     finally:
         r.drives.shutdown(timeout_s=0.2)     # the frozen clock would keep the ramp from ending
         r.close()
+
+
+# ------------------------------------------------------------------ the subcommand
+
+
+def test_mock_drives_subcommand_runs_until_sigterm() -> None:
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "iiwa_comanip", "mock-drives", "--interface", "virtual",
+         "--channel", f"cli-{uuid.uuid4().hex}", "--nodes", "5,6,7,8"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("mock-drives: ready nodes=5,6,7,8 on virtual:"), line
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert "mock-drives: stopped" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_mock_drives_subcommand_rejects_bad_nodes() -> None:
+    from iiwa_comanip.cli import main
+
+    assert main(["mock-drives", "--interface", "virtual", "--channel", "x", "--nodes", "1,2,2,3"]) == 1

@@ -462,33 +462,36 @@ class WheelDrives:
         self._record(self.config.node_ids[i], code, reason, emcy_code=emcy_code)
 
     def _check(self, now: float, *, states: bool) -> None:
-        """Time- and state-based fault checks (the loop thread; cheap when healthy)."""
+        """Time- and state-based fault checks (the loop thread; a few comparisons when healthy)."""
         cfg = self.config
         if self._pdo_live:
-            hb_limit = cfg.drive_heartbeat_timeout_s
+            # monitors count from the latest of "armed" (NMT start) and the last frame
+            armed = self._armed_t
+            hb_deadline = now - cfg.drive_heartbeat_timeout_s
+            tpdo_deadline = now - cfg.tpdo_timeout_s
+            settled = armed < hb_deadline
+            hb_t, hb_state, tpdo_t = self._hb_t, self._hb_state, self._tpdo_t
             for i in range(self._n):
-                if now - max(self._hb_t[i], self._armed_t) > hb_limit:
+                if hb_t[i] < hb_deadline and armed < hb_deadline:
                     self._record_node(i, FaultCode.HEARTBEAT_LOST,
-                                      f"no heartbeat for more than {hb_limit:g} s")
-                elif (self._hb_state[i] not in (None, NMT_STATE_OPERATIONAL)
-                      and now - self._armed_t > hb_limit):
+                                      f"no heartbeat for more than {cfg.drive_heartbeat_timeout_s:g} s")
+                elif settled and hb_state[i] != NMT_STATE_OPERATIONAL and hb_state[i] is not None:
                     self._record_node(i, FaultCode.NMT_STATE,
-                                      f"NMT state 0x{self._hb_state[i]:02X} instead of OPERATIONAL")
-                if now - max(self._tpdo_t[i], self._armed_t) > cfg.tpdo_timeout_s:
+                                      f"NMT state 0x{hb_state[i]:02X} instead of OPERATIONAL")
+                if tpdo_t[i] < tpdo_deadline and armed < tpdo_deadline:
                     self._record_node(i, FaultCode.TPDO_TIMEOUT,
                                       f"no TPDO (statusword) for more than {cfg.tpdo_timeout_s:g} s")
         if states and self._running:
             in_reset = now < self._reset_grace_until
-            for i in range(self._n):
-                sw = self._statusword[i]
+            want_enabled = self._goal is Goal.OPERATION_ENABLED
+            for i, sw in enumerate(self._statusword):
                 if sw & cia402.SW_FAULT:
                     if in_reset:
                         continue            # the fault reset is on its way
                     state = cia402.state_of(sw)
                     self._record_node(i, FaultCode.FAULT_BIT, f"statusword 0x{sw:04X} ({state.label})"
                                       + (f"; last {self._last_emcy[i]}" if self._last_emcy[i] else ""))
-                elif (self._goal is Goal.OPERATION_ENABLED
-                      and cia402.state_of(sw) is not State.OPERATION_ENABLED):
+                elif want_enabled and sw & 0x6F != 0x27:        # not OPERATION ENABLED
                     self._record_node(i, FaultCode.LEFT_ENABLED,
                                       f"drive left OPERATION ENABLED: now {cia402.state_of(sw).label}")
 
@@ -537,12 +540,12 @@ class WheelDrives:
         now = self._clock()
         self._check(now, states=True)
         sw = tuple(self._statusword)
-        states = tuple(cia402.STATE_BY_LOW_BITS[s & 0x7F] for s in sw)
+        table = cia402.STATE_BY_LOW_BITS
+        states = (table[sw[0] & 0x7F], table[sw[1] & 0x7F], table[sw[2] & 0x7F], table[sw[3] & 0x7F])
         vel = self._velocity_units
         inv = self._inv_scale
-        wheel = tuple(vel[i] * inv[i] for i in range(self._n))
-        enabled = (self._goal is Goal.OPERATION_ENABLED
-                   and all(s is State.OPERATION_ENABLED for s in states))
+        wheel = (vel[0] * inv[0], vel[1] * inv[1], vel[2] * inv[2], vel[3] * inv[3])
+        enabled = self._goal is Goal.OPERATION_ENABLED and states.count(State.OPERATION_ENABLED) == 4
         return DriveFeedback(wheel, states, sw, self._faults_view, enabled, now)
 
     def quick_stop(self) -> None:
