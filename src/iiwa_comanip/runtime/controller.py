@@ -1,0 +1,423 @@
+"""The controller: one control cycle composing the paper's four layers, and the operator's state machine.
+
+One :meth:`Controller.step` is the whole cycle of ``docs/architecture.md``::
+
+    q, tau per arm ─► RobotModel.compute ─► ForceLayer (eq. 1-10) ─► MovingAverage (eq. 11)
+        ─► Lane.step (eq. 12-27) ─► MotionLimiter ─► Mecanum IK + saturation ─► wheel commands
+                                  └► feedback (eq. 28, LEDs, events)
+
+It is identical in simulation, HIL and on the robot: the caller (daemon or simulator) gathers the
+inputs from whatever backends it has and sends the outputs to them. The controller does no I/O.
+
+State machine::
+
+    IDLE ──start──► COMANIPULATING ──destination reached──► ARRIVED
+      ▲                 │  └──cancel──► CANCELLED
+      │                 └──any fault──► FAULT (latched) ──reset (conditions cleared)──► IDLE
+      └── start is accepted from IDLE, ARRIVED and CANCELLED
+
+Outside COMANIPULATING the limiter brings the commanded twist to zero with the profile's limits;
+in FAULT it uses its emergency-stop profile and asks the drives for a quick stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from iiwa_comanip.errors import ModelError, StartRefused
+from iiwa_comanip.kinematics import mecanum
+from iiwa_comanip.layers import feedback
+from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState
+from iiwa_comanip.layers.filter import MovingAverage
+from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
+from iiwa_comanip.layers.path import Braking, Lane, Path
+from iiwa_comanip.limiter import MotionLimiter, MotionLimits
+from iiwa_comanip.runtime.supervisor import ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor
+
+log = logging.getLogger(__name__)
+
+ZERO3 = (0.0, 0.0, 0.0)
+
+
+class ControllerState(str, Enum):
+    IDLE = "IDLE"
+    COMANIPULATING = "COMANIPULATING"
+    ARRIVED = "ARRIVED"
+    CANCELLED = "CANCELLED"
+    FAULT = "FAULT"
+
+
+class ArmSampleLike(Protocol):
+    q: Any
+    tau: Any
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    """Everything the controller needs besides the model, tools, profiles and paths."""
+
+    dt_s: float
+    geometry: mecanum.MecanumGeometry
+    safety: SafetyLimits = SafetyLimits()
+    lane_mode: str = "projection"
+    arrival_radius_m: float = 0.15
+    min_lane_half_width_m: float = 0.05
+    max_lane_half_width_m: float = 2.0
+    led_dead_band_m_s: float = 0.03
+    led_blink_period_s: float = 0.5
+    require_vacuum: bool = False
+    #: braking model of the lane's wall margin: fraction of the profile's acceleration limit assumed
+    #: available for braking, and the latency [s] between a command and the wheels following it.
+    brake_fraction: float = 0.8
+    brake_latency_s: float = 0.03
+
+
+@dataclass(slots=True)
+class CycleInputs:
+    """What the caller measured for this cycle."""
+
+    t_s: float
+    arm_samples: Mapping[str, ArmSampleLike | None]
+    arm_ages_s: Mapping[str, float | None]
+    pose: tuple[float, float, float]                  #: map_H_base as (x [m], y [m], yaw [rad])
+    malformed_packets: int = 0
+    drive_faults: Sequence[str] = ()
+    can_errors: Sequence[str] = ()
+    overrun_streak: int = 0
+    pose_faults: Sequence[str] = ()
+    vacuum_ok: bool | None = None                     #: None = no vacuum inputs wired
+
+
+@dataclass(slots=True)
+class CycleOutputs:
+    """What the caller sends to the backends, and what the recorder and UI show."""
+
+    wheel_rad_s: tuple[float, float, float, float]    #: FL, FR, RR, RL [rad/s]
+    twist_cmd: tuple[float, float, float]             #: limited twist sent to IK (vx, vy, wz)
+    quick_stop: bool                                  #: drives must quick-stop (latched fault)
+    leds: LedState
+    events: list[FeedbackEvent]
+    state: ControllerState
+    V: tuple[float, float, float] = ZERO3             #: force-layer twist (eq. 7-10)
+    V_f: tuple[float, float, float] = ZERO3           #: filtered twist (eq. 11)
+    V_p: tuple[float, float, float] = ZERO3           #: lane-corrected twist (eq. 27)
+    forces_n: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    progress: float = 0.0
+    deviation_m: float = 0.0
+    arrow: feedback.Direction | None = None
+    next_index: int = 0
+
+
+@dataclass(slots=True)
+class _Mission:
+    path_name: str
+    route: str
+    path: Path
+    lane: Lane
+    lane_half_width_m: float
+
+
+class Controller:
+    """Composes the layers for one cycle and owns the co-manipulation state machine."""
+
+    def __init__(self, model: Any, tools: Mapping[str, ToolParams], profiles: Mapping[str, ForceProfile],
+                 paths: Mapping[str, Path], params: ControllerParams, default_profile: str | None = None) -> None:
+        if not profiles:
+            raise ValueError("at least one force profile is needed")
+        self.model = model
+        self.arms: tuple[str, ...] = tuple(model.arm_names)
+        missing = [a for a in self.arms if a not in tools]
+        if missing:
+            raise ValueError(f"no tool parameters for arm(s) {missing}")
+        self.tools = dict(tools)
+        self.profiles = dict(profiles)
+        self.paths = dict(paths)
+        self.params = params
+        self.profile_name = default_profile or next(iter(self.profiles))
+        if self.profile_name not in self.profiles:
+            raise ValueError(f"default profile {self.profile_name!r} not in {sorted(self.profiles)}")
+        profile = self.profiles[self.profile_name]
+        self.force_layer = ForceLayer(self.tools, profile)
+        self.filter = MovingAverage(profile.filter_size)
+        self.limiter = MotionLimiter(params.dt_s, self._limits(profile))
+        self.leds = LedPattern(params.led_dead_band_m_s, params.led_blink_period_s)
+        self.supervisor = Supervisor(params.safety)
+        self.state = ControllerState.IDLE
+        self.fault: Fault | None = None
+        self.mission: _Mission | None = None
+        self.last_reason = "started"
+        self.last_command_result: dict[str, Any] = {"command": None, "ok": True, "message": ""}
+        self._pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._events: list[FeedbackEvent] = []
+        self.last_output: CycleOutputs | None = None
+        self._conditions_clear = True
+
+    # ------------------------------------------------------------------ commands
+    def start(self, path_name: str, route: str = "forward", profile: str | None = None,
+              lane_half_width_m: float = 0.25, vacuum_ok: bool | None = None) -> None:
+        """Start co-manipulation along ``path_name``; raises :class:`StartRefused` with the reason."""
+        try:
+            self._start(path_name, route, profile, lane_half_width_m, vacuum_ok)
+        except StartRefused as exc:
+            self.last_command_result = {"command": "start", "ok": False, "message": exc.reason}
+            log.warning("start refused: %s", exc.reason)
+            raise
+        self.last_command_result = {"command": "start", "ok": True, "message": self.last_reason}
+
+    def _start(self, path_name: str, route: str, profile: str | None, d: float, vacuum_ok: bool | None) -> None:
+        if self.state is ControllerState.FAULT:
+            raise StartRefused(f"a fault is active ({self.fault.code.value if self.fault else '?'}): reset first")
+        if self.state is ControllerState.COMANIPULATING:
+            raise StartRefused("co-manipulation is already running: cancel it first")
+        if path_name not in self.paths:
+            raise StartRefused(f"unknown path {path_name!r}; known: {', '.join(sorted(self.paths))}")
+        if route not in ("forward", "reverse"):
+            raise StartRefused(f"route must be 'forward' or 'reverse', got {route!r}")
+        if profile is not None and profile not in self.profiles:
+            raise StartRefused(f"unknown profile {profile!r}; known: {', '.join(sorted(self.profiles))}")
+        if not (isinstance(d, (int, float)) and math.isfinite(d)
+                and self.params.min_lane_half_width_m <= d <= self.params.max_lane_half_width_m):
+            raise StartRefused(f"lane half-width {d!r} m outside [{self.params.min_lane_half_width_m}, "
+                               f"{self.params.max_lane_half_width_m}] m")
+        if self.params.require_vacuum and vacuum_ok is not True:
+            raise StartRefused("the grippers' vacuum is not established on both arms")
+        if profile is not None:
+            self._apply_profile(profile)
+        path = self.paths[path_name]
+        if route == "reverse":
+            path = path.reversed()
+        lane = Lane(path, d, mode=self.params.lane_mode, arrival_radius_m=self.params.arrival_radius_m,
+                    braking=self._braking(self.profiles[self.profile_name]))
+        x, y, _ = self._pose
+        if not lane.contains(x, y):
+            dev = lane.distance_to_path(x, y)
+            raise StartRefused(f"the platform is {dev:.2f} m from path {path_name!r} ({route}), "
+                               f"outside the lane of half-width {d:.2f} m: bring it into the lane first")
+        lane.reset(self._pose)
+        self.mission = _Mission(path_name, route, path, lane, float(d))
+        self.filter.reset()
+        self._transition(ControllerState.COMANIPULATING,
+                         f"start: path {path_name} {route}, profile {self.profile_name}, d = {d:.2f} m")
+        self._events.append(FeedbackEvent.START)
+
+    def cancel(self, reason: str = "cancelled by the operator") -> None:
+        if self.state is ControllerState.COMANIPULATING:
+            self._transition(ControllerState.CANCELLED, reason)
+            self._events.append(FeedbackEvent.CANCELLED)
+        self.last_command_result = {"command": "cancel", "ok": True, "message": reason}
+
+    def reset(self) -> None:
+        """Clear a latched fault; refused while its condition persists."""
+        if self.state is not ControllerState.FAULT:
+            self.last_command_result = {"command": "reset", "ok": True, "message": "no fault to reset"}
+            return
+        if not self._conditions_clear:
+            msg = f"fault condition still present: {self.fault.message if self.fault else ''}"
+            self.last_command_result = {"command": "reset", "ok": False, "message": msg}
+            log.warning("reset refused: %s", msg)
+            return
+        log.info("fault %s reset by the operator", self.fault.code.value if self.fault else "?")
+        self.fault = None
+        self.mission = None
+        self.limiter.reset()
+        self.filter.reset()
+        self._transition(ControllerState.IDLE, "reset by the operator")
+        self.last_command_result = {"command": "reset", "ok": True, "message": "fault reset"}
+
+    def set_profile(self, name: str) -> None:
+        if name not in self.profiles:
+            self.last_command_result = {"command": "profile", "ok": False, "message": f"unknown profile {name!r}"}
+            return
+        self._apply_profile(name)
+        self.last_command_result = {"command": "profile", "ok": True, "message": f"profile {name}"}
+
+    def latch(self, code: FaultCode, message: str, t_s: float = 0.0) -> None:
+        """Latch a fault from outside the cycle (e.g. an exception caught by the daemon)."""
+        self._latch(Fault(code, message, t_s))
+        self._conditions_clear = False
+
+    # ------------------------------------------------------------------ the cycle
+    def step(self, inp: CycleInputs) -> CycleOutputs:
+        """One control cycle; never raises for bad data (it latches a fault instead)."""
+        p = self.params
+        self._pose = inp.pose
+        arm_checks: dict[str, ArmCheck] = {}
+        rotations: dict[str, np.ndarray] = {}
+        wrenches: dict[str, np.ndarray] = {}
+        all_finite = True
+        for arm in self.arms:
+            sample = inp.arm_samples.get(arm)
+            age = inp.arm_ages_s.get(arm)
+            if sample is None:
+                arm_checks[arm] = ArmCheck(age_s=None)
+                all_finite = False
+                continue
+            try:
+                est = self.model.compute(arm, sample.q, sample.tau)
+            except (ModelError, ValueError):     # wrong-length sample: treat as not finite
+                arm_checks[arm] = ArmCheck(age_s=age, finite=False)
+                all_finite = False
+                continue
+            finite = bool(np.isfinite(est.tcp_wrench).all())
+            rotations[arm] = est.base_R_tcp
+            wrenches[arm] = est.tcp_wrench
+            arm_checks[arm] = ArmCheck(age_s=age, finite=finite, sigma_min=float(est.sigma_min))
+            all_finite = all_finite and finite
+
+        V = V_f = V_p = ZERO3
+        forces: dict[str, tuple[float, float, float]] = {}
+        if all_finite:
+            fout = self.force_layer.step(rotations, wrenches)
+            for arm in self.arms:
+                f = fout.arm_F_e[arm]
+                forces[arm] = (float(f[0]), float(f[1]), float(f[2]))
+                arm_checks[arm].force_n = forces[arm]
+            V = fout.twist
+        pose_finite = all(math.isfinite(c) for c in inp.pose)
+
+        progress = deviation = 0.0
+        arrow = None
+        next_index = 0
+        mission = self.mission
+        comanip = self.state is ControllerState.COMANIPULATING
+        if mission is not None and pose_finite:
+            if comanip:
+                V_f = self.filter.update(V)
+                ps = mission.lane.step(inp.pose, V_f, p.dt_s)
+                V_p = ps.twist
+            else:
+                ps = mission.lane.observe(inp.pose) if hasattr(mission.lane, "observe") else None
+            if ps is not None:
+                progress, deviation, next_index = ps.progress, ps.deviation_m, ps.next_index
+                nx, ny = mission.path.poses[next_index][:2]
+                arrow = feedback.direction_to_next(inp.pose, (nx, ny))
+                if comanip and ps.arrived:
+                    self._transition(ControllerState.ARRIVED, f"destination of {mission.path_name} reached")
+                    self._events.append(FeedbackEvent.DESTINATION_REACHED)
+                    V_p = ZERO3
+
+        fault = self.supervisor.check(SafetyInputs(
+            t_s=inp.t_s, arms=arm_checks, malformed_packets=inp.malformed_packets,
+            other_finite=pose_finite and all(math.isfinite(c) for c in V_p),
+            drive_faults=inp.drive_faults, can_errors=inp.can_errors, overrun_streak=inp.overrun_streak,
+            pose_faults=inp.pose_faults, comanipulating=comanip, deviation_m=deviation,
+            lane_half_width_m=mission.lane_half_width_m if mission else math.inf))
+        self._conditions_clear = fault is None
+        if fault is not None and self.state is not ControllerState.FAULT:
+            self._latch(fault)
+
+        emergency = self.state is ControllerState.FAULT
+        target = V_p if self.state is ControllerState.COMANIPULATING else ZERO3
+        cmd = self.limiter.step(target, emergency=emergency)
+        cmd = (float(cmd[0]), float(cmd[1]), float(cmd[2]))
+        if not all(math.isfinite(c) for c in cmd):
+            cmd = ZERO3
+        wheels = mecanum.ik(p.geometry, *cmd)
+        wheels, _scale = mecanum.saturate(p.geometry, wheels)
+        wheel_t = (float(wheels[0]), float(wheels[1]), float(wheels[2]), float(wheels[3]))
+        leds = self.leds.update(cmd, inp.t_s)
+        events, self._events = self._events, []
+        out = CycleOutputs(wheel_rad_s=wheel_t, twist_cmd=cmd, quick_stop=emergency, leds=leds, events=events,
+                           state=self.state, V=tuple(V), V_f=tuple(V_f), V_p=tuple(V_p), forces_n=forces,
+                           progress=progress, deviation_m=deviation, arrow=arrow, next_index=next_index)
+        self.last_output = out
+        return out
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """A JSON-ready snapshot for the UI and logs (call at UI rate, not every cycle)."""
+        out = self.last_output
+        m = self.mission
+        x, y, yaw = self._pose
+        st: dict[str, Any] = {
+            "state": self.state.value,
+            "reason": self.last_reason,
+            "path": m.path_name if m else None,
+            "route": m.route if m else None,
+            "profile": self.profile_name,
+            "lane_half_width_m": m.lane_half_width_m if m else None,
+            "progress_pct": round(100.0 * out.progress, 2) if out else 0.0,
+            "deviation_m": round(out.deviation_m, 4) if out else 0.0,
+            "pose": {"x": x, "y": y, "yaw": yaw},
+            "twist": dict(zip(("vx", "vy", "wz"), out.twist_cmd)) if out else {"vx": 0.0, "vy": 0.0, "wz": 0.0},
+            "forces": {k: list(v) for k, v in out.forces_n.items()} if out else {},
+            "arrow": ({"angle_rad": out.arrow.angle_rad, "distance_m": out.arrow.distance_m,
+                       "next_index": out.next_index} if out and out.arrow else None),
+            "movement": None,
+            "leds": ({"front": out.leds.front, "rear": out.leds.rear, "left": out.leds.left,
+                      "right": out.leds.right} if out else None),
+            "faults": [self.fault.as_dict()] if self.fault else [],
+            "last_command_result": self.last_command_result,
+        }
+        if out:
+            vx, vy, _ = out.twist_cmd
+            speed = math.hypot(vx, vy)
+            st["movement"] = {"angle_rad": math.atan2(vy, vx) if speed > 1e-6 else 0.0, "speed_m_s": speed}
+        return st
+
+    # ------------------------------------------------------------------ internals
+    def _transition(self, new: ControllerState, reason: str) -> None:
+        log.info("state %s -> %s: %s", self.state.value, new.value, reason)
+        self.state = new
+        self.last_reason = reason
+
+    def _latch(self, fault: Fault) -> None:
+        self.fault = fault
+        self._transition(ControllerState.FAULT, f"fault {fault.code.value}: {fault.message}")
+        self._events.append(FeedbackEvent.FAULT)
+
+    def _apply_profile(self, name: str) -> None:
+        profile = self.profiles[name]
+        self.profile_name = name
+        self.force_layer.set_profile(profile)
+        if profile.filter_size != self.filter.size:
+            self.filter = MovingAverage(profile.filter_size)
+        self.limiter.set_limits(self._limits(profile))
+        if self.mission is not None and hasattr(self.mission.lane, "set_braking"):
+            self.mission.lane.set_braking(self._braking(profile))
+
+    @staticmethod
+    def _limits(profile: ForceProfile) -> MotionLimits:
+        return MotionLimits.from_profile(profile)
+
+    def _braking(self, profile: ForceProfile) -> Braking:
+        return Braking(decel_m_s2=self.params.brake_fraction * profile.max_accel_m_s2,
+                       jerk_m_s3=profile.max_jerk_m_s3, latency_s=self.params.brake_latency_s)
+
+
+def build_controller(config: Any, model: Any | None = None) -> Controller:
+    """A :class:`Controller` from a loaded :class:`~iiwa_comanip.runtime.config.Config`."""
+    from pathlib import Path
+
+    from iiwa_comanip.model import SHIPPED_ARMS, ArmSpec, RobotModel
+    from iiwa_comanip.resources import urdf_path
+
+    robot = config.robot
+    if model is None:
+        arms = {}
+        for name, a in robot.arms.items():
+            shipped = SHIPPED_ARMS.get(name)
+            same = (shipped is not None and tuple(a.joints) == shipped.joint_names and a.mount is None
+                    and (robot.urdf is None or Path(robot.urdf).resolve() == urdf_path().resolve()))
+            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
+        mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
+        model = RobotModel.from_urdf(robot.urdf, arms=arms, mounts=mounts or None)
+    plat = config.platform
+    geometry = mecanum.MecanumGeometry(wheel_radius_m=plat.wheel_radius_m, lx_m=plat.lx_m, ly_m=plat.ly_m,
+                                       max_wheel_speed_rad_s=plat.max_wheel_speed_rad_s)
+    s = config.safety
+    params = ControllerParams(
+        dt_s=1.0 / config.loop.rate_hz, geometry=geometry,
+        safety=SafetyLimits(arm_sample_max_age_s=s.arm_sample_max_age_s, max_force_n=s.max_force_n,
+                            arm_disagreement_n=s.arm_disagreement_n, min_conditioning=s.min_conditioning,
+                            overrun_streak=s.overrun_streak, lane_tolerance_m=s.lane_tolerance_m),
+        lane_mode=config.paths.lane_mode, arrival_radius_m=config.paths.arrival_radius_m,
+        led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s)
+    return Controller(model, config.tools, config.profiles.profiles, config.paths.paths, params,
+                      default_profile=config.profiles.default)

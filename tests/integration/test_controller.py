@@ -1,0 +1,157 @@
+"""The controller's cycle and state machine with the real model and layers, a simulated part and platform."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from iiwa_comanip.errors import StartRefused
+from iiwa_comanip.layers.feedback import FeedbackEvent
+from iiwa_comanip.runtime.config import load_config
+from iiwa_comanip.runtime.controller import ControllerState, CycleInputs, build_controller
+from iiwa_comanip.runtime.supervisor import FaultCode
+from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+from iiwa_comanip.sim.plant import PlatformParams, PlatformPlant
+
+
+class Sample:
+    def __init__(self, q, tau):
+        self.q, self.tau = q, tau
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(None)
+
+
+@pytest.fixture()
+def rig(config):
+    ctl = build_controller(config)
+    path = config.paths.paths["paper_route"]
+    plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+    arms = SimulatedArms(ctl.model, config.tools, PartParams(), torque_noise_nm=0.2,
+                         rng=np.random.default_rng(3))
+    return ctl, plant, arms
+
+
+def run(ctl, plant, arms, seconds, wrench=(0.0, 0.0, 0.0), t0=0.0, age=0.004, **kw):
+    dt = ctl.params.dt_s
+    outs = []
+    for k in range(int(round(seconds / dt))):
+        t = t0 + k * dt
+        samples = {a: Sample(q, tau) for a, (q, tau) in arms.sample(wrench).items()}
+        out = ctl.step(CycleInputs(t_s=t, arm_samples=samples, arm_ages_s={a: age for a in samples},
+                                   pose=plant.true_pose, **kw))
+        plant.command(out.wheel_rad_s)
+        plant.step(dt)
+        outs.append(out)
+    return outs
+
+
+def test_released_part_keeps_the_platform_still(rig) -> None:
+    ctl, plant, arms = rig
+    start = plant.true_pose
+    outs = run(ctl, plant, arms, 1.0)
+    assert ctl.state is ControllerState.IDLE and ctl.fault is None
+    assert max(abs(w) for o in outs for w in o.wheel_rad_s) == 0.0
+    assert plant.true_pose == pytest.approx(start, abs=1e-12)
+
+
+def test_push_along_the_path_moves_forward_inside_the_lane(rig) -> None:
+    ctl, plant, arms = rig
+    run(ctl, plant, arms, 0.1)
+    ctl.start("paper_route", "forward", "transit", 0.25)
+    assert ctl.state is ControllerState.COMANIPULATING
+    path = ctl.mission.path
+    ux, uy = path.segment_direction(0)
+    outs = run(ctl, plant, arms, 3.0, wrench=(60.0 * ux, 60.0 * uy, 0.0), t0=0.1)
+    assert outs[0].events == [FeedbackEvent.START]
+    x, y, _ = plant.true_pose
+    x0, y0, _ = path.poses[0]
+    advance = (x - x0) * ux + (y - y0) * uy
+    assert advance > 1.0, advance                    # 60 N of push for 3 s moves the part metres
+    assert max(o.deviation_m for o in outs) <= 0.25
+    assert outs[-1].progress > outs[10].progress > 0.0
+    assert any(o.leds.front for o in outs) and not any(o.leds.rear for o in outs)
+    # the operator lets go: the platform stops, no fault
+    outs = run(ctl, plant, arms, 3.0, t0=3.1)
+    assert ctl.state is ControllerState.COMANIPULATING and ctl.fault is None
+    assert outs[-1].twist_cmd == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+
+
+def test_start_refused_outside_the_lane_with_reason(rig) -> None:
+    ctl, plant, arms = rig
+    x, y, yaw = plant.true_pose
+    plant.__init__(PlatformParams.from_geometry(ctl.params.geometry), (x, y + 1.0, yaw))
+    run(ctl, plant, arms, 0.05)
+    with pytest.raises(StartRefused, match="outside the lane"):
+        ctl.start("paper_route", "forward", "transit", 0.25)
+    assert ctl.state is ControllerState.IDLE
+    assert ctl.last_command_result["ok"] is False
+
+
+@pytest.mark.parametrize("kw", [dict(path_name="nowhere"), dict(route="sideways"), dict(profile="fast"),
+                                dict(lane_half_width_m=0.0), dict(lane_half_width_m=math.nan)])
+def test_start_refused_for_bad_arguments(rig, kw) -> None:
+    ctl, plant, arms = rig
+    run(ctl, plant, arms, 0.05)
+    args = dict(path_name="paper_route", route="forward", profile="transit", lane_half_width_m=0.25) | kw
+    with pytest.raises(StartRefused):
+        ctl.start(**args)
+    assert ctl.state is ControllerState.IDLE
+
+
+def test_cancel_stops_smoothly(rig) -> None:
+    ctl, plant, arms = rig
+    run(ctl, plant, arms, 0.05)
+    ctl.start("paper_route", "forward", "transit", 0.5)
+    ux, uy = ctl.mission.path.segment_direction(0)
+    run(ctl, plant, arms, 2.0, wrench=(60.0 * ux, 60.0 * uy, 0.0))
+    ctl.cancel()
+    assert ctl.state is ControllerState.CANCELLED
+    outs = run(ctl, plant, arms, 3.0, wrench=(60.0 * ux, 60.0 * uy, 0.0))
+    speeds = [math.hypot(*o.twist_cmd[:2]) for o in outs]
+    assert speeds[0] > 0.1 and speeds[-1] == pytest.approx(0.0, abs=1e-9)
+    assert all(b <= a + 1e-9 for a, b in zip(speeds, speeds[1:]))     # monotonic deceleration
+    assert not any(o.quick_stop for o in outs)
+
+
+def test_stale_arm_latches_a_fault_until_reset(rig) -> None:
+    ctl, plant, arms = rig
+    run(ctl, plant, arms, 0.05)
+    ctl.start("paper_route", "forward", "transit", 0.5)
+    ux, uy = ctl.mission.path.segment_direction(0)
+    run(ctl, plant, arms, 1.5, wrench=(60.0 * ux, 60.0 * uy, 0.0))
+    outs = run(ctl, plant, arms, 1.0, wrench=(60.0 * ux, 60.0 * uy, 0.0), age=0.2)
+    assert ctl.state is ControllerState.FAULT and ctl.fault.code is FaultCode.ARM_STALE
+    assert outs[0].quick_stop and FeedbackEvent.FAULT in outs[0].events
+    assert outs[-1].wheel_rad_s == pytest.approx((0.0,) * 4, abs=1e-9)
+    with pytest.raises(StartRefused, match="fault"):
+        ctl.start("paper_route", "forward", "transit", 0.5)
+    ctl.reset()                                      # condition still present: refused
+    assert ctl.state is ControllerState.FAULT and ctl.last_command_result["ok"] is False
+    run(ctl, plant, arms, 0.05)
+    ctl.reset()
+    assert ctl.state is ControllerState.IDLE and ctl.fault is None
+
+
+def test_arrival_on_the_short_path(rig, config) -> None:
+    ctl, plant, arms = rig
+    path = config.paths.paths["straight_demo"]
+    plant.__init__(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+    run(ctl, plant, arms, 0.05)
+    ctl.start("straight_demo", "forward", "transit", 0.5)
+    events = []
+    t = 0.0
+    for _ in range(600):                             # up to 60 s, pushing toward the next path pose (eq. 28)
+        out = ctl.last_output
+        a = out.arrow.angle_rad if out is not None and out.arrow is not None else 0.0
+        outs = run(ctl, plant, arms, 0.1, wrench=(80.0 * math.cos(a), 80.0 * math.sin(a), 0.0), t0=t)
+        t += 0.1
+        events += [e for o in outs for e in o.events]
+        if ctl.state is not ControllerState.COMANIPULATING:
+            break
+    assert ctl.state is ControllerState.ARRIVED, (ctl.state, ctl.fault)
+    assert FeedbackEvent.DESTINATION_REACHED in events
