@@ -149,3 +149,17 @@ class ArmPacketError(ArmLinkError):
         self.reason = reason
         self.detail = detail
         super().__init__(f"arm link datagram: {reason}" + (f" ({detail})" if detail else ""))
+
+
+class PoseStreamError(HardwareError):
+    """The external pose stream socket cannot be opened or used."""
+
+
+class PosePacketError(PoseStreamError):
+    """An external pose datagram is malformed; ``reason`` is one of the receiver's counter names
+    (``bad_size``, ``bad_magic``, ``bad_version``, ``bad_crc``, ``non_finite``, ``bad_covariance``)."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"pose stream datagram: {reason}" + (f" ({detail})" if detail else ""))
