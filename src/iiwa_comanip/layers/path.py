@@ -38,11 +38,15 @@ A platform already outside the lane (e.g. after a localisation jump) may only mo
 distance to the path does not grow.
 
 *Segment tracking*: the active segment ``i`` (the paper's path frame L, and ``i + 1`` the next path
-pose of eq. 28) moves only to a neighbour: from ``a = i`` to ``b = i + 1`` when the platform has passed
-the end of ``a`` (its projection parameter ``t_a >= len_a``) or is closer to ``b`` than to ``a``; back
-from ``b`` to ``a`` when it is before the start of ``b`` while not past the end of ``a``, or closer to
-``a`` than to ``b`` by a hysteresis margin. It never jumps across a hairpin to a segment that is merely
-closer. Progress is the arc length of the projection on the active segment.
+pose of eq. 28) only advances, one neighbour at a time: from ``a = i`` to ``b = i + 1`` when the platform
+has passed the end of ``a`` (its projection parameter ``t_a >= len_a``) or is closer to ``b`` than to
+``a`` (repeated, so very short segments are passed in one cycle). It never goes back (an operator
+pulling back keeps the next pose ahead, and progress cannot fall below the start of the active
+segment) and never jumps across a hairpin to a segment that is merely closer: to reach the return
+strand the platform must first be nearer the bottom of the U than its own strand. Progress is the
+arc length of the projection on the active segment, clamped to the segment: it is monotonic when
+the platform is pushed along the path, and jumps forward when the segment advances at the inside
+of a bend (the operator took the shortcut).
 
 Cost: two passes over the segments per cycle in pure Python floats (no array allocation);
 about 10-20 us for a 10-pose path on a desktop core (see the report in docs/architecture.md).
@@ -71,8 +75,6 @@ __all__ = [
 
 #: Two consecutive path positions closer than this are a duplicate [m].
 MIN_SEGMENT_M = 1e-6
-#: Hysteresis of the backward segment switch [m] (avoids chattering at a bend).
-_HYSTERESIS_M = 1e-4
 #: The projection aims this fraction of the radius inside the wall, so rounding never lands outside.
 _INSIDE = 1.0 - 1e-12
 
@@ -417,23 +419,12 @@ class Lane:
         last = p.num_segments - 1
         i = self._seg
         t_i, d2_i = self._proj(i, x, y)
-        advanced = False
         while i < last:
             t_n, d2_n = self._proj(i + 1, x, y)
             if t_i >= p._len[i] or d2_n < d2_i:
                 i, t_i, d2_i = i + 1, t_n, d2_n
-                advanced = True
             else:
                 break
-        if not advanced:
-            while i > 0:
-                t_p, d2_p = self._proj(i - 1, x, y)
-                back_by_t = t_i < 0.0 and t_p < p._len[i - 1]
-                back_by_d = math.sqrt(d2_p) < math.sqrt(d2_i) - _HYSTERESIS_M
-                if back_by_t or back_by_d:
-                    i, t_i, d2_i = i - 1, t_p, d2_p
-                else:
-                    break
         self._seg = i
         return t_i
 

@@ -1,0 +1,398 @@
+"""Path management layer (eq. 12-27): lane invariants, segment tracking, paper mode, braking margin."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from iiwa_comanip.errors import PathError, StartRefused
+from iiwa_comanip.layers.path import (
+    Braking,
+    Lane,
+    OutsideLaneError,
+    Path,
+    max_speed_for_distance,
+    stopping_distance_m,
+)
+
+SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+# ----------------------------------------------------------------------------------- strategies
+
+
+@st.composite
+def polylines(draw: st.DrawFn) -> Path:
+    """Random polylines with sharp bends, hairpins (turns near +-180 deg) and very short segments."""
+    n = draw(st.integers(2, 7))
+    heading = draw(st.floats(-math.pi, math.pi))
+    x = draw(st.floats(-5, 5))
+    y = draw(st.floats(-5, 5))
+    poses = [(x, y, heading)]
+    for _ in range(n - 1):
+        length = draw(st.one_of(st.floats(0.01, 0.05), st.floats(0.05, 3.0)))
+        poses.append((poses[-1][0] + length * math.cos(heading), poses[-1][1] + length * math.sin(heading), heading))
+        turn = draw(st.one_of(st.floats(-3.1, 3.1), st.sampled_from([math.radians(a) for a in (-178, 178, 120, -110, 90)])))
+        heading += turn
+    return Path.from_poses(poses)
+
+
+def point_in_lane(path: Path, d: float, s_frac: float, off_r: float, off_a: float) -> tuple[float, float]:
+    px, py = path.point_at(s_frac * path.length_m)
+    r = 0.999 * d * off_r
+    return px + r * math.cos(off_a), py + r * math.sin(off_a)
+
+
+def advance(pose: tuple[float, float, float], twist: tuple[float, float, float], dt: float) -> tuple[float, float, float]:
+    """p + map_R_base (vx, vy) dt, yaw + wz dt."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (x + (c * twist[0] - s * twist[1]) * dt, y + (s * twist[0] + c * twist[1]) * dt, yaw + twist[2] * dt)
+
+
+unit = st.floats(0.0, 1.0)
+angle = st.floats(-math.pi, math.pi)
+half_width = st.floats(0.05, 1.0)
+twist = st.tuples(st.floats(-2.0, 2.0), st.floats(-2.0, 2.0), st.floats(-1.0, 1.0))
+dts = st.floats(0.001, 0.2)
+modes = st.sampled_from(["projection", "paper"])
+brakings = st.one_of(st.none(), st.builds(Braking, st.floats(0.2, 3.0), st.sampled_from([math.inf, 5.0, 20.0]),
+                                          st.floats(0.0, 0.05)))
+
+
+# ------------------------------------------------------------------------------------------ Path
+
+
+def test_path_precomputes_geometry() -> None:
+    p = Path.from_poses([(0, 0, 0), (3, 0, 0), (3, 4, 1.0)])
+    assert p.num_poses == 3 and p.num_segments == 2
+    assert p.length_m == pytest.approx(7.0)
+    assert p.segment_start_m(1) == pytest.approx(3.0)
+    assert p.segment_direction(1) == pytest.approx((0.0, 1.0))
+    assert p.point_at(5.0) == pytest.approx((3.0, 2.0))
+    assert p.point_at(-1.0) == (0.0, 0.0) and p.point_at(99.0) == pytest.approx((3.0, 4.0))
+    assert p.turn_angles_rad() == pytest.approx((math.pi / 2,))
+    assert p.distance_to(1.5, -0.5) == pytest.approx(0.5)
+    assert p.distance_to(4.0, 5.0) == pytest.approx(math.sqrt(2))   # beyond the end: distance to the end point
+    assert p.closest(2.0, 1.0)[0] == 0   # tie between both segments goes to the lower index
+
+
+def test_reversed_route() -> None:
+    p = Path.from_poses([(0, 0, 0.0), (3, 0, 0.5), (3, 4, math.pi / 2)])
+    r = p.reversed()
+    assert [q[:2] for q in r.poses] == [(3, 4), (3, 0), (0, 0)]
+    assert [q[2] for q in r.poses] == pytest.approx([-math.pi / 2, 0.5 - math.pi, math.pi])
+    assert r.length_m == pytest.approx(p.length_m)
+    assert r.turn_angles_rad() == pytest.approx((-math.pi / 2,))
+    assert r.reversed() == Path.from_poses([(0, 0, 0.0), (3, 0, 0.5 - 2 * math.pi + 2 * math.pi), (3, 4, math.pi / 2)])
+
+
+@pytest.mark.parametrize(("poses", "index", "words"), [
+    ([(0, 0, 0)], None, "at least 2 poses"),
+    ([], None, "at least 2 poses"),
+    ([(0, 0, 0), (1, 0, 0), (1, 0, 0.3)], 2, "same position as pose 1"),
+    ([(0, 0, 0), (1, 0, 0), (1 + 1e-7, 0, 0)], 2, "same position"),
+    ([(0, 0, 0), (math.nan, 0, 0)], 1, "x = nan"),
+    ([(0, 0, 0), (1, 0, 0), (2, math.inf, 0)], 2, "y = inf"),
+    ([(0, 0, math.nan), (1, 0, 0)], 0, "yaw = nan"),
+    ([(0, 0, 0), (1, 0)], 1, "expected 3 values"),
+    ([(0, 0, 0), ("a", 0, 0)], 1, "expected (x [m], y [m], yaw [rad]) numbers"),
+])
+def test_bad_paths_name_the_pose(poses: list, index: int | None, words: str) -> None:
+    with pytest.raises(PathError) as exc:
+        Path.from_poses(poses)
+    assert exc.value.pose_index == index
+    assert words in str(exc.value)
+    if index is not None:
+        assert f"pose {index}" in str(exc.value)
+
+
+def test_non_consecutive_duplicates_allowed() -> None:
+    loop = Path.from_poses([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 0, 0)])
+    assert loop.num_segments == 3
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, math.nan, math.inf])
+def test_bad_half_width(bad: float) -> None:
+    p = Path.from_poses([(0, 0, 0), (1, 0, 0)])
+    with pytest.raises(PathError, match="half_width_m") as exc:
+        Lane(p, bad)
+    assert exc.value.key == "half_width_m"
+
+
+def test_bad_lane_options() -> None:
+    p = Path.from_poses([(0, 0, 0), (1, 0, 0)])
+    with pytest.raises(PathError, match="mode"):
+        Lane(p, 0.2, mode="literal")  # type: ignore[arg-type]
+    with pytest.raises(PathError, match="arrival_radius_m"):
+        Lane(p, 0.2, arrival_radius_m=0.0)
+    with pytest.raises(ValueError, match="decel_m_s2"):
+        Braking(0.0)
+    with pytest.raises(ValueError, match="jerk_m_s3"):
+        Braking(1.0, math.nan)
+    with pytest.raises(ValueError, match="latency_s"):
+        Braking(1.0, latency_s=-1.0)
+    lane = Lane(p, 0.2)
+    with pytest.raises(ValueError, match="dt_s"):
+        lane.step((0, 0, 0), (0.1, 0, 0), 0.0)
+
+
+# ------------------------------------------------------------------------------------ start/reset
+
+
+def test_reset_refuses_outside_and_picks_first_segment() -> None:
+    loop = Path.from_poses([(0, 0, 0), (2, 0, 0), (2, 2, 0), (0.1, 0.1, 0)])   # closed route
+    lane = Lane(loop, 0.3)
+    assert lane.contains(0.05, 0.0) and not lane.contains(1.3, 0.5)
+    assert lane.reset((0.05, 0.0, 0.0)) == 0        # near the start AND the end: the start wins
+    with pytest.raises(OutsideLaneError) as exc:
+        lane.reset((1.3, 0.5, 0.0))
+    assert isinstance(exc.value, StartRefused)
+    assert exc.value.deviation_m == pytest.approx(0.5) and "outside the lane" in str(exc.value)
+    with pytest.raises(OutsideLaneError):
+        lane.reset((math.nan, 0.0, 0.0))
+    assert lane.reset((1.0, 1.1, 0.0)) == 2           # only the closing segment is near
+    assert lane.reset((0.3, 0.1, 0.0)) == 0           # near segments 0 and 2: the lowest index
+    assert lane.reset((0.3, 0.1, 0.0), segment=2) == 2  # unless told
+
+
+# -------------------------------------------------------------------------------- lane invariants
+
+
+@SETTINGS
+@given(polylines(), half_width, unit, unit, angle, angle, twist, dts, modes, brakings)
+def test_one_step_stays_in_lane_and_never_adds_motion(path: Path, d: float, s: float, r: float, a: float,
+                                                      yaw: float, V_f: tuple[float, float, float], dt: float,
+                                                      mode: str, braking: Braking | None) -> None:
+    lane = Lane(path, d, mode=mode, braking=braking)  # type: ignore[arg-type]
+    x, y = point_in_lane(path, d, s, r, a)
+    lane.reset((x, y, yaw))
+    out = lane.step((x, y, yaw), V_f, dt)
+    nx, ny, _ = advance((x, y, yaw), out.twist, dt)
+    assert path.distance_to(nx, ny) <= d + 1e-9
+    assert math.hypot(out.twist[0], out.twist[1]) <= math.hypot(V_f[0], V_f[1]) + 1e-12
+    assert out.twist[2] == V_f[2]
+    assert 0.0 <= out.progress <= 1.0 and out.next_index == out.segment + 1
+    assert out.deviation_m == pytest.approx(path.distance_to(x, y))
+    if not out.limited:
+        assert out.twist == V_f
+
+
+@SETTINGS
+@given(polylines(), half_width, unit, unit, angle, st.integers(0, 2**32 - 1), modes, brakings)
+def test_random_walk_never_leaves_the_lane(path: Path, d: float, s: float, r: float, a: float, seed: int,
+                                           mode: str, braking: Braking | None) -> None:
+    """Many cycles with random operator pushes, and sometimes a straight shove: deviation <= d at bends too."""
+    rng = random.Random(seed)
+    lane = Lane(path, d, mode=mode, braking=braking)  # type: ignore[arg-type]
+    pose = (*point_in_lane(path, d, s, r, a), rng.uniform(-math.pi, math.pi))
+    lane.reset(pose)
+    V = (rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5))
+    for _ in range(150):
+        if rng.random() < 0.1:
+            V = (rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5))
+        dt = rng.choice((0.005, 0.02, 0.1))
+        out = lane.step(pose, V, dt)
+        assert math.hypot(out.twist[0], out.twist[1]) <= math.hypot(V[0], V[1]) + 1e-12
+        pose = advance(pose, out.twist, dt)
+        assert path.distance_to(pose[0], pose[1]) <= d + 1e-9
+
+
+@SETTINGS
+@given(polylines(), half_width, unit, angle, st.floats(1.05, 3.0), angle, twist, dts, modes)
+def test_outside_the_lane_distance_does_not_grow(path: Path, d: float, s: float, a: float, k: float, yaw: float,
+                                                 V_f: tuple[float, float, float], dt: float, mode: str) -> None:
+    """After a localisation jump outside the lane, the platform may only move so that its distance does not grow."""
+    px, py = path.point_at(s * path.length_m)
+    x, y = px + k * d * math.cos(a), py + k * d * math.sin(a)
+    dev = path.distance_to(x, y)
+    lane = Lane(path, d, mode=mode)  # type: ignore[arg-type]
+    out = lane.step((x, y, yaw), V_f, dt)
+    nx, ny, _ = advance((x, y, yaw), out.twist, dt)
+    assert path.distance_to(nx, ny) <= max(d, dev) + 1e-9
+    assert math.hypot(out.twist[0], out.twist[1]) <= math.hypot(V_f[0], V_f[1]) + 1e-12
+
+
+def test_slides_along_the_wall() -> None:
+    """Projection mode: a diagonal push at the wall keeps its component along the wall."""
+    lane = Lane(Path.from_poses([(0, 0, 0), (10, 0, 0)]), 0.25)
+    out = lane.step((2.0, 0.25, 0.0), (0.5, 0.5, 0.1), 0.005)
+    assert out.limited
+    assert out.twist == pytest.approx((0.5, 0.0, 0.1), abs=1e-9)
+    # the same push in a base rotated by 90 deg: base x is map y
+    out = lane.step((2.0, 0.25, math.pi / 2), (0.5, -0.5, 0.0), 0.005)
+    assert out.twist == pytest.approx((0.0, -0.5, 0.0), abs=1e-9)
+    free = lane.step((2.0, 0.0, 0.0), (0.5, 0.5, 0.0), 0.005)
+    assert not free.limited and free.twist == (0.5, 0.5, 0.0)
+
+
+def test_bad_inputs_do_not_move() -> None:
+    lane = Lane(Path.from_poses([(0, 0, 0), (10, 0, 0)]), 0.25)
+    assert lane.step((1.0, 0.0, 0.0), (math.nan, 0.0, 0.0), 0.005).twist == (0.0, 0.0, 0.0)
+    assert lane.step((math.inf, 0.0, 0.0), (0.2, 0.0, 0.0), 0.005).twist == (0.0, 0.0, 0.0)
+
+
+# ----------------------------------------------------------------------------------- tracking
+
+
+def push_along(lane: Lane, pose: tuple[float, float, float], speed: float, dt: float, max_steps: int):
+    """The operator pushes along the active segment's tangent; on the last segment toward the last pose."""
+    path = lane.path
+    history = []
+    for _ in range(max_steps):
+        k = lane.observe(pose).segment      # the segment for this pose (tracking is idempotent)
+        if k < path.num_segments - 1:
+            ux, uy = path.segment_direction(k)
+        else:
+            ex, ey = path.poses[-1][0] - pose[0], path.poses[-1][1] - pose[1]
+            n = math.hypot(ex, ey)
+            ux, uy = (ex / n, ey / n) if n > 0 else (0.0, 0.0)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        V = (speed * (c * ux + s * uy), speed * (-s * ux + c * uy), 0.3)
+        out = lane.step(pose, V, dt)
+        history.append(out)
+        if out.arrived:
+            break
+        pose = advance(pose, out.twist, dt)
+        assert path.distance_to(pose[0], pose[1]) <= lane.half_width_m + 1e-9
+    return history
+
+
+@settings(max_examples=30, deadline=None)
+@given(polylines(), st.floats(0.1, 0.6), unit, angle, angle)
+def test_pushing_along_the_path_makes_monotonic_progress_and_arrives(path: Path, d: float, r: float, a: float,
+                                                                     yaw: float) -> None:
+    lane = Lane(path, d, arrival_radius_m=0.15)
+    x, y = point_in_lane(path, d, 0.0, r, a)
+    lane.reset((x, y, yaw))
+    dt, speed = 0.02, 0.6
+    steps = int(3 * (path.length_m + 2 * d) / (speed * dt)) + 200
+    hist = push_along(lane, (x, y, yaw), speed, dt, steps)
+    assert hist[-1].arrived, f"stalled at segment {hist[-1].segment}, progress {hist[-1].progress:.3f}"
+    for prev, cur in zip(hist, hist[1:]):
+        assert cur.progress_m >= prev.progress_m - 1e-9, path.poses
+        assert cur.segment >= prev.segment, path.poses
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.02, 0.55), st.floats(0.0, 1.0), st.sampled_from(["projection", "paper"]))
+def test_tracking_never_skips_across_a_hairpin(w: float, frac: float, mode: str) -> None:
+    """Strands w apart (lanes overlap); pushed along strand 1 closer to strand 2 than to strand 1,
+    the tracked segment stays on strand 1 until the platform is near the bottom of the U."""
+    d = 0.3
+    L = 4.0
+    path = Path.from_poses([(0, 0, 0), (L, 0, 0), (L, w, math.pi / 2), (0, w, math.pi)])
+    lane = Lane(path, d, mode=mode)  # type: ignore[arg-type]
+    y0 = min(d, w) * (0.5 + 0.49 * frac)          # at or past mid-way toward strand 2 (w - y0 <= y0)
+    pose = (0.2, y0, 0.0)
+    assert lane.reset(pose) == 0
+    for _ in range(600):
+        out = lane.step(pose, (0.8, 0.0, 0.0), 0.01)
+        if pose[0] < L - d:
+            assert out.segment == 0, f"jumped to segment {out.segment} at x = {pose[0]:.3f}"
+        pose = advance(pose, out.twist, 0.01)
+    if mode == "projection":
+        assert pose[0] > L - d    # reached the bottom of the U
+
+
+def test_inner_corner_advances_and_progress_jumps_forward() -> None:
+    path = Path.from_poses([(0, 0, 0), (5, 0, 0), (5, 5, 0)])
+    lane = Lane(path, 0.5)
+    lane.reset((1.0, 0.4, 0.0))
+    out = lane.observe((4.5, 0.3))
+    assert out.segment == 0 and out.progress_m == pytest.approx(4.5)
+    out = lane.observe((4.7, 0.4))     # inside the bend, closer to segment 1: progress jumps forward
+    assert out.segment == 1 and out.progress_m == pytest.approx(5.4)
+    out = lane.observe((4.5, -0.2))    # pulled back: the segment never goes back, progress >= its start
+    assert out.segment == 1 and out.progress_m == pytest.approx(5.0)
+    lane.reset((4.5, -0.2, 0.0))
+    assert lane.segment == 0
+    out = lane.observe((5.3, -0.3))    # the outer wedge: past the end of 0, before the start of 1
+    assert out.segment == 1 and out.progress_m == pytest.approx(5.0)
+
+
+def test_arrival_only_on_the_last_segment() -> None:
+    loop = Path.from_poses([(0, 0, 0), (3, 0, 0), (3, 3, 0), (0.0, 0.3, 0)])
+    lane = Lane(loop, 0.4, arrival_radius_m=0.2)
+    lane.reset((0.0, 0.1, 0.0))
+    out = lane.observe((0.0, 0.1))
+    assert not out.arrived and out.segment == 0     # near the end pose, but at the start of the route
+    lane.reset((1.5, 1.65, 0.0), segment=2)
+    assert lane.observe((0.05, 0.35)).arrived
+
+
+# --------------------------------------------------------------------------------- paper mode
+
+
+def test_paper_mode_literal_defect_stops_progress_on_long_segments() -> None:
+    """Eq. 23 read literally bounds the L-frame x by d: pushed along a 5 m segment, the platform
+    stops d from the segment's first pose. The projection mode goes all the way."""
+    path = Path.from_poses([(0, 0, 0), (5, 0, 0)])
+    for mode, expected in (("paper", 0.25), ("projection", 5.0)):
+        lane = Lane(path, 0.25, mode=mode)  # type: ignore[arg-type]
+        pose = (0.0, 0.0, 0.0)
+        lane.reset(pose)
+        for _ in range(2000):
+            out = lane.step(pose, (1.0, 0.0, 0.0), 0.005)
+            if out.arrived:
+                break
+            pose = advance(pose, out.twist, 0.005)
+        assert pose[0] == pytest.approx(expected, abs=0.16 if mode == "projection" else 0.006)
+
+
+def test_paper_mode_holds_the_offending_axis_only() -> None:
+    lane = Lane(Path.from_poses([(0, 0, 0), (0, 5, 0)]), 0.25, mode="paper")   # segment along map +y
+    # L frame: x along map +y, y along map -x. Near the right wall (map x = 0.24 -> L y = -0.24).
+    out = lane.step((0.24, 0.1, 0.0), (0.4, 0.4, 0.0), 0.05)   # map displacement (0.02, 0.02)
+    assert out.limited
+    assert out.twist == pytest.approx((0.0, 0.4, 0.0))          # L-y held, L-x passes
+
+
+# ------------------------------------------------------------------------------------ braking
+
+
+def test_stopping_distance_and_inverse() -> None:
+    assert stopping_distance_m(1.0, 2.0, math.inf, 0.0) == pytest.approx(0.25)
+    assert stopping_distance_m(1.0, 2.0, 4.0, 0.1) == pytest.approx(0.1 + 0.25 + 0.25)
+    for D in (0.01, 0.3, 2.0):
+        v = max_speed_for_distance(D, 1.5, 10.0, 0.03)
+        assert stopping_distance_m(v, 1.5, 10.0, 0.03) == pytest.approx(D)
+    assert max_speed_for_distance(0.0, 1.0, 1.0, 0.0) == 0.0
+    assert max_speed_for_distance(-1.0, 1.0, 1.0, 0.0) == 0.0
+
+
+def test_braking_limits_only_the_component_toward_the_wall() -> None:
+    b = Braking(1.0, math.inf, 0.0)
+    lane = Lane(Path.from_poses([(0, 0, 0), (10, 0, 0)]), 0.5, braking=b)
+    out = lane.step((2.0, 0.42, 0.0), (0.8, 1.0, 0.0), 0.005)     # margin 0.08 m -> v_toward <= 0.4
+    assert out.limited
+    assert out.twist[0] == pytest.approx(0.8)
+    assert out.twist[1] == pytest.approx(math.sqrt(2 * 1.0 * 0.08))
+    away = lane.step((2.0, 0.42, 0.0), (0.8, -1.0, 0.0), 0.005)   # away from the wall: untouched
+    assert not away.limited and away.twist == (0.8, -1.0, 0.0)
+    centre = lane.step((2.0, 0.0, 0.0), (0.0, -2.0, 0.0), 0.005)  # on the centre line: both walls 0.5 m away
+    assert centre.twist[1] == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("with_braking", [True, False])
+def test_braking_margin_keeps_a_decelerating_platform_inside(with_braking: bool) -> None:
+    """A platform whose velocity can change by at most a*dt per cycle, shoved at the wall at 1 m/s:
+    with the margin it stops inside the lane; without it it overshoots by about v^2/(2a)."""
+    a, dt, d = 1.0, 0.005, 0.5
+    lane = Lane(Path.from_poses([(0, 0, 0), (20, 0, 0)]), d,
+                braking=Braking(a, math.inf, 0.0) if with_braking else None)
+    x, y, vy = 1.0, 0.0, 1.0          # moving toward the left wall at 1 m/s already
+    worst = 0.0
+    for _ in range(600):
+        cmd = lane.step((x, y, 0.0), (0.0, 1.0, 0.0), dt).twist[1]
+        vy += max(-a * dt, min(a * dt, cmd - vy))
+        y += vy * dt
+        worst = max(worst, y)
+    if with_braking:
+        assert worst <= d + 0.01
+    else:
+        assert worst > d + 0.3
