@@ -242,3 +242,16 @@ def test_config_from_mapping_rejects_unknown_keys() -> None:
         DriveConfig.from_mapping({"gear": 3}, "robot.toml")
     assert info.value.file == "robot.toml" and info.value.key == "drives.gear"
     assert DriveConfig.from_mapping({"node_ids": [5, 6, 7, 8]}).node_ids == (5, 6, 7, 8)
+
+
+def test_config_from_the_can_section_of_runtime_config() -> None:
+    from types import SimpleNamespace
+
+    section = SimpleNamespace(node_ids=(1, 2, 3, 4), directions=(1, -1, -1, 1), gear_ratio=20.0,
+                              encoder_counts_per_rev=4096, velocity_unit="rpm", bitrate=1_000_000,
+                              heartbeat_period_ms=100, consumer_timeout_ms=300, rpdo_timeout_ms=50,
+                              profile_accel_rad_s2=20.0, profile_decel_rad_s2=20.0,
+                              quick_stop_decel_rad_s2=40.0, bus_load_limit=0.5)
+    cfg = DriveConfig.from_can_section(section, 200.0)
+    assert cfg.master_heartbeat_period_s == 0.1 and cfg.master_heartbeat_timeout_s == 0.3
+    assert cfg.rpdo_timeout_s == 0.05 and cfg.max_bus_load == 0.5 and cfg.velocity_unit == "rpm"

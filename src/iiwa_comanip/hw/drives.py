@@ -214,6 +214,29 @@ class DriveConfig:
         except (TypeError, ValueError) as exc:
             raise ConfigError(source, "drives", dict(data), "valid drive settings", str(exc)) from exc
 
+    @classmethod
+    def from_can_section(cls, can_section: Any, cycle_hz: float, source: str = "config") -> DriveConfig:
+        """From ``runtime.config``'s ``[can]`` section (duck-typed) and the loop rate [Hz].
+
+        One heartbeat period for master and drives; ``consumer_timeout_ms`` is both the drives'
+        timeout on the master's heartbeat and the master's timeout on theirs.
+        """
+        c = can_section
+        return cls(
+            node_ids=tuple(c.node_ids), direction=tuple(c.directions), gear_ratio=float(c.gear_ratio),
+            encoder_counts_per_rev=int(c.encoder_counts_per_rev), velocity_unit=str(c.velocity_unit),
+            bitrate=int(c.bitrate), cycle_hz=float(cycle_hz),
+            master_heartbeat_period_s=c.heartbeat_period_ms / 1000.0,
+            drive_heartbeat_period_s=c.heartbeat_period_ms / 1000.0,
+            master_heartbeat_timeout_s=c.consumer_timeout_ms / 1000.0,
+            drive_heartbeat_timeout_s=c.consumer_timeout_ms / 1000.0,
+            rpdo_timeout_s=c.rpdo_timeout_ms / 1000.0,
+            tpdo_timeout_s=max(c.rpdo_timeout_ms / 1000.0, 2.0 / cycle_hz),
+            profile_accel_rad_s2=float(c.profile_accel_rad_s2), profile_decel_rad_s2=float(c.profile_decel_rad_s2),
+            quick_stop_decel_rad_s2=float(c.quick_stop_decel_rad_s2), max_bus_load=float(c.bus_load_limit),
+            source=source,
+        )
+
     @property
     def units_per_rad_s(self) -> float:
         """Drive velocity units per wheel [rad/s] (without the direction sign)."""
