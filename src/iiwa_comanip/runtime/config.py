@@ -298,6 +298,20 @@ class PoseSection:
     initial_yaw_deg: float = opt(0.0, doc="initial yaw in the map frame", unit="deg", lo=-360.0, hi=360.0)
     external_max_age_s: float = opt(0.2, doc="oldest usable external pose", unit="s", lo=0.0, hi=10.0,
                                     lo_open=True)
+    external_required: bool = opt(True, doc="with source = \"fused\": a stale external pose is a fault "
+                                            "(false: run on odometry until it returns)")
+    external_latency_s: float = opt(0.0, doc="latency added to the stream's own stamp (a sender that stamps "
+                                             "at send time)", unit="s", lo=0.0, hi=2.0)
+    stream_bind_host: str = opt("0.0.0.0", doc="address the external pose receiver binds (hw/pose_stream.md)")
+    stream_port: int = opt(30310, doc="UDP port of the external pose receiver", lo=1, hi=65535)
+    max_jump_m: float = opt(0.3, doc="an external pose farther than this from the estimate is refused "
+                                     "(fault)", unit="m", lo=0.0, hi=10.0, lo_open=True)
+    max_jump_deg: float = opt(10.0, doc="an external yaw farther than this from the estimate is refused "
+                                        "(fault)", unit="deg", lo=0.0, hi=180.0, lo_open=True)
+    max_correction_m_s: float = opt(0.1, doc="fused: fastest the estimate may be corrected (no jumps)",
+                                    unit="m/s", lo=0.0, hi=1.0, lo_open=True)
+    max_correction_deg_s: float = opt(5.0, doc="fused: fastest the yaw may be corrected", unit="deg/s",
+                                      lo=0.0, hi=90.0, lo_open=True)
 
 
 @dataclass(frozen=True, kw_only=True)
