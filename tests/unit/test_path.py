@@ -233,7 +233,10 @@ def test_slides_along_the_wall() -> None:
 def test_bad_inputs_do_not_move() -> None:
     lane = Lane(Path.from_poses([(0, 0, 0), (10, 0, 0)]), 0.25)
     assert lane.step((1.0, 0.0, 0.0), (math.nan, 0.0, 0.0), 0.005).twist == (0.0, 0.0, 0.0)
-    assert lane.step((math.inf, 0.0, 0.0), (0.2, 0.0, 0.0), 0.005).twist == (0.0, 0.0, 0.0)
+    good = lane.step((3.0, 0.1, 0.0), (0.2, 0.0, 0.0), 0.005)
+    bad = lane.step((math.inf, 0.0, 0.0), (0.2, 0.0, 0.0), 0.005)
+    assert bad.twist == (0.0, 0.0, 0.0) and bad.limited
+    assert (bad.progress, bad.deviation_m, bad.segment) == (good.progress, good.deviation_m, good.segment)
 
 
 # ----------------------------------------------------------------------------------- tracking

@@ -329,7 +329,7 @@ class Lane:
     State: the active segment and progress; :meth:`reset` initialises them from a start pose.
     """
 
-    __slots__ = ("path", "half_width_m", "mode", "arrival_radius_m", "braking", "_seg", "_paper")
+    __slots__ = ("path", "half_width_m", "mode", "arrival_radius_m", "braking", "_seg", "_paper", "_last")
 
     def __init__(self, path: Path, half_width_m: float, mode: LaneMode = "projection",
                  arrival_radius_m: float = 0.15, braking: Braking | None = None) -> None:
@@ -354,6 +354,7 @@ class Lane:
         self.braking = braking
         self._paper = mode == "paper"
         self._seg = 0
+        self._last = PathStep((0.0, 0.0, 0.0), 0, 1, 0.0, 0.0, 0.0, False, False)
 
     # -- queries --------------------------------------------------------------------------------
 
@@ -437,7 +438,9 @@ class Lane:
         last = p._poses[-1]
         arrived = (i == p.num_segments - 1
                    and math.hypot(x - last[0], y - last[1]) <= self.arrival_radius_m)
-        return PathStep(twist, i, i + 1, s / p._length, s, dev, arrived, limited)
+        out = PathStep(twist, i, i + 1, s / p._length, s, dev, arrived, limited)
+        self._last = out
+        return out
 
     def observe(self, pose: Sequence[float]) -> PathStep:
         """Track the segment and report progress/deviation without commanding (twist = 0)."""
@@ -451,14 +454,17 @@ class Lane:
         """One cycle: ``V_p`` (eq. 27) from the pose ``(x, y, yaw)`` in the map frame, ``V_f = (vx, vy, wz)``
         in the base frame and the period ``dt_s`` [s].
 
-        Non-finite pose or twist: zero twist (bad input never moves the robot), ``limited = True``.
+        Non-finite pose or twist: zero twist (bad input never moves the robot), ``limited = True``;
+        with a non-finite pose, progress and deviation are those of the last valid cycle.
         """
         x, y, yaw = float(map_pose[0]), float(map_pose[1]), float(map_pose[2])
         vx, vy, wz = float(V_f[0]), float(V_f[1]), float(V_f[2])
         if not dt_s > 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s = {dt_s!r}: must be a finite number > 0 [s]")
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
-            return PathStep((0.0, 0.0, 0.0), self._seg, self._seg + 1, math.nan, math.nan, math.nan, False, True)
+            last = self._last
+            return PathStep((0.0, 0.0, 0.0), last.segment, last.next_index, last.progress, last.progress_m,
+                            last.deviation_m, False, True)
         t_i = self._track(x, y)
         path = self.path
         k0, cx, cy, dev = path.closest(x, y)
@@ -495,7 +501,7 @@ class Lane:
             qx, qy, held = self._paper_rule(x, y, px, py, r)
             limited = limited or held
         else:
-            k1, c1x, c1y, dist1 = path.closest(px, py)
+            _, c1x, c1y, dist1 = path.closest(px, py)
             if dist1 <= r:
                 qx, qy = px, py
             else:
