@@ -10,14 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from iiwa_comanip.errors import PathError, StartRefused
-from iiwa_comanip.layers.path import (
-    Braking,
-    Lane,
-    OutsideLaneError,
-    Path,
-    max_speed_for_distance,
-    stopping_distance_m,
-)
+from iiwa_comanip.layers.path import Braking, Lane, OutsideLaneError, Path
+from iiwa_comanip.limiter import stopping_distance_m
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -358,14 +352,12 @@ def test_paper_mode_holds_the_offending_axis_only() -> None:
 # ------------------------------------------------------------------------------------ braking
 
 
-def test_stopping_distance_and_inverse() -> None:
-    assert stopping_distance_m(1.0, 2.0, math.inf, 0.0) == pytest.approx(0.25)
-    assert stopping_distance_m(1.0, 2.0, 4.0, 0.1) == pytest.approx(0.1 + 0.25 + 0.25)
+def test_braking_speed_is_the_limiter_model() -> None:
+    b = Braking(1.5, 10.0, 0.03)
     for D in (0.01, 0.3, 2.0):
-        v = max_speed_for_distance(D, 1.5, 10.0, 0.03)
-        assert stopping_distance_m(v, 1.5, 10.0, 0.03) == pytest.approx(D)
-    assert max_speed_for_distance(0.0, 1.0, 1.0, 0.0) == 0.0
-    assert max_speed_for_distance(-1.0, 1.0, 1.0, 0.0) == 0.0
+        assert stopping_distance_m(b.max_speed_m_s(D), 1.5, 10.0, 0.03) == pytest.approx(D)
+    assert Braking(2.0).max_speed_m_s(0.25) == pytest.approx(1.0)    # v^2/(2a) = 0.25
+    assert b.max_speed_m_s(0.0) == 0.0 and b.max_speed_m_s(-1.0) == 0.0
 
 
 def test_braking_limits_only_the_component_toward_the_wall() -> None:

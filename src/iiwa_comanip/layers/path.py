@@ -60,6 +60,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from iiwa_comanip.errors import PathError, StartRefused
+from iiwa_comanip.limiter import max_speed_for_distance
 
 __all__ = [
     "MIN_SEGMENT_M",
@@ -69,8 +70,6 @@ __all__ = [
     "OutsideLaneError",
     "Path",
     "PathStep",
-    "max_speed_for_distance",
-    "stopping_distance_m",
 ]
 
 #: Two consecutive path positions closer than this are a duplicate [m].
@@ -254,35 +253,13 @@ class Path:
 # ------------------------------------------------------------------------------------------ braking
 
 
-def stopping_distance_m(speed_m_s: float, decel_m_s2: float, jerk_m_s3: float, latency_s: float) -> float:
-    """Distance [m] to stop from ``speed_m_s``: ``v*latency + v*a/(2j) + v^2/(2a)``.
-
-    ``latency_s`` at constant speed, then a jerk-limited ramp to the deceleration ``a`` (about
-    ``a/(2j)`` of extra time at speed ``v``), then constant deceleration. ``jerk_m_s3 = inf`` drops
-    the ramp term. (Private copy: ``iiwa_comanip.limiter`` may export the same model.)
-    """
-    v = abs(speed_m_s)
-    return v * latency_s + v * decel_m_s2 / (2.0 * jerk_m_s3) + v * v / (2.0 * decel_m_s2)
-
-
-def max_speed_for_distance(distance_m: float, decel_m_s2: float, jerk_m_s3: float, latency_s: float) -> float:
-    """Largest speed [m/s] whose :func:`stopping_distance_m` is at most ``distance_m`` (0 if <= 0).
-
-    Positive root of ``v^2/(2a) + b v - D = 0`` with ``b = latency + a/(2j)``:
-    ``v = a (sqrt(b^2 + 2 D / a) - b)``.
-    """
-    if distance_m <= 0.0:
-        return 0.0
-    b = latency_s + decel_m_s2 / (2.0 * jerk_m_s3)
-    return decel_m_s2 * (math.sqrt(b * b + 2.0 * distance_m / decel_m_s2) - b)
-
-
 @dataclass(frozen=True, slots=True)
 class Braking:
     """Finite braking of the drives, used for the lane's wall margin (DESIGN.md, last ambiguity).
 
     ``decel_m_s2`` [m/s^2] > 0, ``jerk_m_s3`` [m/s^3] > 0 (``inf`` = no ramp), ``latency_s`` [s] >= 0
-    between a command and the wheels following it.
+    between a command and the wheels following it. The stopping-distance model is the motion
+    limiter's (:func:`iiwa_comanip.limiter.stopping_distance_m`): ``v*latency + v*a/(2j) + v^2/(2a)``.
     """
 
     decel_m_s2: float
@@ -298,7 +275,7 @@ class Braking:
             raise ValueError(f"Braking.latency_s = {self.latency_s!r}: must be a finite number >= 0")
 
     def max_speed_m_s(self, distance_m: float) -> float:
-        """Largest speed [m/s] that can still stop within ``distance_m``."""
+        """Largest speed [m/s] that can still stop within ``distance_m`` (limiter's inverse model)."""
         return max_speed_for_distance(distance_m, self.decel_m_s2, self.jerk_m_s3, self.latency_s)
 
 
