@@ -288,6 +288,7 @@ def test_silent_drive_while_running_is_heartbeat_loss_and_its_wheel_stops(starte
     assert rig.run((2.0,) * 4, lambda: all(rig.mock.velocity_units(n) == 0 for n in NODES))
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_can_send_error_becomes_fault_record(started: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
     rig = started
 
@@ -430,3 +431,17 @@ def test_mock_drives_subcommand_rejects_bad_nodes() -> None:
     from iiwa_comanip.cli import main
 
     assert main(["mock-drives", "--interface", "virtual", "--channel", "x", "--nodes", "1,2,2,3"]) == 1
+
+
+# the master heartbeat's python-can thread (virtual bus) ends on the send error: expected here
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_can_send_error_during_start_is_a_can_bus_error(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    from iiwa_comanip.errors import CanBusError
+
+    def broken_send(msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("Network is down")
+
+    monkeypatch.setattr(rig.master_bus, "send", broken_send)
+    with pytest.raises(CanBusError) as info:
+        rig.drives.start()
+    assert "Network is down" in info.value.reason

@@ -51,7 +51,7 @@ import can
 import canopen
 from canopen.sdo.exceptions import SdoError
 
-from iiwa_comanip.errors import ConfigError, DriveError
+from iiwa_comanip.errors import CanBusError, ConfigError, DriveError
 from iiwa_comanip.hw import cia402
 from iiwa_comanip.hw.busload import check_bus_load
 from iiwa_comanip.hw.cia402 import Goal, State, Timeouts
@@ -504,6 +504,8 @@ class WheelDrives:
                 if tpdo_t[i] < tpdo_deadline and armed < tpdo_deadline:
                     self._record_node(i, FaultCode.TPDO_TIMEOUT,
                                       f"no TPDO (statusword) for more than {cfg.tpdo_timeout_s:g} s")
+            if self._heartbeat_dead():
+                self._record(0, FaultCode.CAN_SEND, "master heartbeat producer stopped after a send error")
         if states and self._running:
             in_reset = now < self._reset_grace_until
             want_enabled = self._goal is Goal.OPERATION_ENABLED
@@ -598,7 +600,8 @@ class WheelDrives:
         """Boot and enable all drives (blocking; NOT in the loop).
 
         Raises :class:`~iiwa_comanip.errors.BusLoadError` if the cycle would load the bus
-        above ``max_bus_load``, :class:`~iiwa_comanip.errors.DriveError` (node id, code,
+        above ``max_bus_load``, :class:`~iiwa_comanip.errors.CanBusError` if sending fails,
+        :class:`~iiwa_comanip.errors.DriveError` (node id, code,
         reason) if a drive does not boot, rejects its configuration or does not reach
         OPERATION ENABLED. ``timeout_s`` bounds the enable phase (default: 4 transitions).
         """
@@ -636,6 +639,9 @@ class WheelDrives:
                 self._nmt(node, NMT_START)
             self._pdo_live = True
             self.enable(timeout_s)
+        except can.CanError as exc:
+            self._safe_stop_after_failure()
+            raise CanBusError(str(getattr(self._bus, "channel_info", "?")), f"during start: {exc}") from exc
         except BaseException:
             self._safe_stop_after_failure()
             raise
@@ -763,7 +769,15 @@ class WheelDrives:
     def _nmt(self, node: canopen.RemoteNode, command: int) -> None:
         node.nmt.send_command(command)
 
+    def _heartbeat_dead(self) -> bool:
+        """python-can's thread-based cyclic task (interfaces without a kernel broadcast manager,
+        e.g. ``virtual``) ends on the first send error; SocketCAN's BCM task does not."""
+        task = self._heartbeat_task
+        return task is not None and bool(getattr(task._task, "stopped", False))
+
     def _start_master_heartbeat(self) -> None:
+        if self._heartbeat_dead():
+            self._heartbeat_task = None
         if self._heartbeat_task is None:
             cfg = self.config
             self._heartbeat_task = self._network.send_periodic(
