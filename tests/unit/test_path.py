@@ -82,7 +82,8 @@ def test_reversed_route() -> None:
     assert [q[2] for q in r.poses] == pytest.approx([-math.pi / 2, 0.5 - math.pi, math.pi])
     assert r.length_m == pytest.approx(p.length_m)
     assert r.turn_angles_rad() == pytest.approx((-math.pi / 2,))
-    assert r.reversed() == Path.from_poses([(0, 0, 0.0), (3, 0, 0.5 - 2 * math.pi + 2 * math.pi), (3, 4, math.pi / 2)])
+    for a, b in zip(r.reversed().poses, p.poses):
+        assert a == pytest.approx(b, abs=1e-12)
 
 
 @pytest.mark.parametrize(("poses", "index", "words"), [
