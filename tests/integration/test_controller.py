@@ -89,7 +89,7 @@ def test_start_refused_outside_the_lane_with_reason(rig) -> None:
     with pytest.raises(StartRefused, match="outside the lane"):
         ctl.start("paper_route", "forward", "transit", 0.25)
     assert ctl.state is ControllerState.IDLE
-    assert ctl.last_command_result["ok"] is False
+    assert ctl.last_command_result["accepted"] is False
 
 
 @pytest.mark.parametrize("kw", [dict(path_name="nowhere"), dict(route="sideways"), dict(profile="fast"),
@@ -131,7 +131,7 @@ def test_stale_arm_latches_a_fault_until_reset(rig) -> None:
     with pytest.raises(StartRefused, match="fault"):
         ctl.start("paper_route", "forward", "transit", 0.5)
     ctl.reset()                                      # condition still present: refused
-    assert ctl.state is ControllerState.FAULT and ctl.last_command_result["ok"] is False
+    assert ctl.state is ControllerState.FAULT and ctl.last_command_result["accepted"] is False
     run(ctl, plant, arms, 0.05)
     ctl.reset()
     assert ctl.state is ControllerState.IDLE and ctl.fault is None

@@ -152,7 +152,7 @@ class Controller:
         self.fault: Fault | None = None
         self.mission: _Mission | None = None
         self.last_reason = "started"
-        self.last_command_result: dict[str, Any] = {"command": None, "ok": True, "message": ""}
+        self.last_command_result: dict[str, Any] | None = None
         self._pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._events: list[FeedbackEvent] = []
         self.last_output: CycleOutputs | None = None
@@ -165,10 +165,10 @@ class Controller:
         try:
             self._start(path_name, route, profile, lane_half_width_m, vacuum_ok)
         except StartRefused as exc:
-            self.last_command_result = {"command": "start", "ok": False, "message": exc.reason}
+            self.last_command_result = {"kind": "start", "accepted": False, "reason": exc.reason}
             log.warning("start refused: %s", exc.reason)
             raise
-        self.last_command_result = {"command": "start", "ok": True, "message": self.last_reason}
+        self.last_command_result = {"kind": "start", "accepted": True, "reason": self.last_reason}
 
     def _start(self, path_name: str, route: str, profile: str | None, d: float, vacuum_ok: bool | None) -> None:
         if self.state is ControllerState.FAULT:
@@ -210,16 +210,16 @@ class Controller:
         if self.state is ControllerState.COMANIPULATING:
             self._transition(ControllerState.CANCELLED, reason)
             self._events.append(FeedbackEvent.CANCELLED)
-        self.last_command_result = {"command": "cancel", "ok": True, "message": reason}
+        self.last_command_result = {"kind": "cancel", "accepted": True, "reason": reason}
 
     def reset(self) -> None:
         """Clear a latched fault; refused while its condition persists."""
         if self.state is not ControllerState.FAULT:
-            self.last_command_result = {"command": "reset", "ok": True, "message": "no fault to reset"}
+            self.last_command_result = {"kind": "reset", "accepted": True, "reason": "no fault to reset"}
             return
         if not self._conditions_clear:
             msg = f"fault condition still present: {self.fault.message if self.fault else ''}"
-            self.last_command_result = {"command": "reset", "ok": False, "message": msg}
+            self.last_command_result = {"kind": "reset", "accepted": False, "reason": msg}
             log.warning("reset refused: %s", msg)
             return
         log.info("fault %s reset by the operator", self.fault.code.value if self.fault else "?")
@@ -228,14 +228,14 @@ class Controller:
         self.limiter.reset()
         self.filter.reset()
         self._transition(ControllerState.IDLE, "reset by the operator")
-        self.last_command_result = {"command": "reset", "ok": True, "message": "fault reset"}
+        self.last_command_result = {"kind": "reset", "accepted": True, "reason": "fault reset"}
 
     def set_profile(self, name: str) -> None:
         if name not in self.profiles:
-            self.last_command_result = {"command": "profile", "ok": False, "message": f"unknown profile {name!r}"}
+            self.last_command_result = {"kind": "profile", "accepted": False, "reason": f"unknown profile {name!r}"}
             return
         self._apply_profile(name)
-        self.last_command_result = {"command": "profile", "ok": True, "message": f"profile {name}"}
+        self.last_command_result = {"kind": "profile", "accepted": True, "reason": f"profile {name}"}
 
     def latch(self, code: FaultCode, message: str, t_s: float = 0.0) -> None:
         """Latch a fault from outside the cycle (e.g. an exception caught by the daemon)."""

@@ -1,0 +1,36 @@
+"""``iiwa-comanip run``: the controller service (systemd ``Type=notify``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "run the co-manipulation controller (the systemd service; --hw mock runs it without a robot)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None,
+                   help="robot config TOML (default: the shipped config/robot.toml)")
+    p.add_argument("--hw", choices=("mock", "real"), default="real",
+                   help="real: SocketCAN drives, UDP arm link, gpiod LEDs, speaker; mock: emulated drives on a "
+                        "virtual CAN bus, simulated arms and platform (default: real)")
+    p.add_argument("--ui-bind", metavar="HOST:PORT", default=None,
+                   help="serve the operator interface here instead of the config's ui.bind_host:ui.port "
+                        "(the token comes from the config or $IIWA_COMANIP_UI_TOKEN)")
+    p.add_argument("--no-ui", action="store_true", help="do not start the operator interface")
+    p.add_argument("--no-realtime", action="store_true", help="skip the real-time setup (SCHED_FIFO, mlockall)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="write the trace and summary here (default: a new directory under recorder.directory)")
+    p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
+                   help="stop by itself after this long (controlled stop, exit 0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from iiwa_comanip.runtime.config import load_config
+    from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+
+    config = load_config(args.config)
+    options = DaemonOptions(hw=args.hw, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
+                            realtime=False if args.no_realtime else None, max_time_s=args.max_time,
+                            run_dir=args.run_dir)
+    return Daemon(config, options).run()

@@ -1,0 +1,420 @@
+"""The daemon: config + devices + controller + fixed-rate loop + UI + recorder + systemd.
+
+:class:`Runtime` is one cycle's I/O around :meth:`Controller.step` (gather inputs from the
+devices, step, send outputs); the daemon calls it from a :class:`~iiwa_comanip.runtime.loop.RateLoop`,
+the simulator calls it in lock-step with simulated time. :class:`Daemon` is ``iiwa-comanip run``:
+
+1. load and validate the config; build the model and the controller;
+2. open the devices (``--hw real`` or ``--hw mock``), boot and enable the drives (blocking);
+3. wait for arm samples, start the UI server process and the recorder, ``READY=1``;
+4. the loop, until SIGTERM/SIGINT: then a controlled stop (cancel, ramp to zero, disable the
+   drives), ``STOPPING=1``, exit 0.
+
+Every exit path stops the platform: a fault latches a quick stop; an exception in a cycle is
+caught, logged and latched as an ``INTERNAL`` fault; leaving the loop disables the drives; and
+if this process dies, the drives stop by themselves (heartbeat consumer and RPDO timeouts).
+"""
+
+from __future__ import annotations
+
+import logging
+import logging.handlers
+import math
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from iiwa_comanip.errors import ComanipError, DriveError, HardwareError, StartRefused
+from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
+from iiwa_comanip.kinematics import mecanum
+from iiwa_comanip.layers.feedback import FeedbackEvent
+from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
+from iiwa_comanip.runtime.supervisor import FaultCode
+
+log = logging.getLogger(__name__)
+
+#: how the browser names the cue events
+CUE_KIND = {FeedbackEvent.START: "start", FeedbackEvent.DESTINATION_REACHED: "arrived",
+            FeedbackEvent.CANCELLED: "cancelled", FeedbackEvent.FAULT: "fault"}
+_CAN_CODES = {DriveFaultCode.CAN_SEND, DriveFaultCode.BUS_ERROR}
+_INPUT_FAULTS = {FaultCode.ARM_STALE, FaultCode.ARM_MALFORMED, FaultCode.DRIVE_FAULT, FaultCode.CAN_ERROR,
+                 FaultCode.LOOP_OVERRUN, FaultCode.INTERNAL}
+
+
+class Odometry:
+    """Pose from the drives' wheel velocities: Mecanum FK, exact SE(2) integration."""
+
+    def __init__(self, geometry: mecanum.MecanumGeometry, pose: tuple[float, float, float]) -> None:
+        self.geometry = geometry
+        self.pose = tuple(float(v) for v in pose)
+
+    def update(self, dt_s: float, wheel_rad_s: Any) -> tuple[float, float, float]:
+        twist = mecanum.fk(self.geometry, wheel_rad_s)
+        self.pose = mecanum.integrate_odometry(self.pose, twist, dt_s)
+        return self.pose
+
+
+@dataclass
+class LoopInfo:
+    """What the runtime reports about the loop into the status (filled by the daemon)."""
+
+    rate_hz: float = 0.0
+    p50_us: float = 0.0
+    p99_us: float = 0.0
+    max_us: float = 0.0
+    overruns: int = 0
+    skipped: int = 0
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"rate_hz": self.rate_hz, "p50_us": self.p50_us, "p99_us": self.p99_us, "max_us": self.max_us,
+                "overruns": self.overruns, "skipped": self.skipped}
+
+
+class Runtime:
+    """One cycle of I/O around the controller; the same for the daemon and the simulator."""
+
+    def __init__(self, config: Any, controller: Controller, hw: Any, pose_source: Any, *,
+                 recorder: Any = None, ui: Any = None, watchdog: Any = None, notifier: Any = None) -> None:
+        self.config = config
+        self.controller = controller
+        self.hw = hw
+        self.pose_source = pose_source
+        self.recorder = recorder
+        self.ui = ui
+        self.watchdog = watchdog
+        self.notifier = notifier
+        self.arms = controller.arms
+        self.loop_info = LoopInfo(rate_hz=config.loop.rate_hz)
+        self.overrun_streak = 0
+        self.events: deque[dict[str, Any]] = deque(maxlen=8)
+        self._event_seq = 0
+        self._malformed_seen = 0
+        self._quick_stopped = False
+        self._last_t: float | None = None
+        self._t0: float | None = None
+        self._last_result: dict[str, Any] | None = None
+        self._status_period_s = 1.0
+        self._next_status_t = 0.0
+        self.healthy = False
+        self.cycles = 0
+        self.exceptions = 0
+        self.last: CycleOutputs | None = None
+
+    # ------------------------------------------------------------------ commands
+    def apply_command(self, kind: str, args: dict[str, Any], cmd_id: int = 0) -> None:
+        ctl = self.controller
+        was_fault = ctl.state is ControllerState.FAULT
+        if kind == "start":
+            try:
+                ctl.start(str(args.get("path")), str(args.get("route", "forward")), args.get("profile"),
+                          float(args.get("lane_half_width_m", self.config.paths.lane_half_width_m)))
+            except StartRefused:
+                pass                                     # the reason is in last_command_result
+        elif kind == "cancel":
+            ctl.cancel()
+        elif kind == "reset":
+            ctl.reset()
+            if was_fault and ctl.state is ControllerState.IDLE:
+                self._reenable_drives()
+        elif kind == "profile":
+            ctl.set_profile(str(args.get("profile")))
+        else:
+            log.warning("unknown command %r ignored", kind)
+            return
+        res = dict(ctl.last_command_result or {"kind": kind, "accepted": True, "reason": ""})
+        res["id"] = cmd_id
+        self._last_result = res
+
+    def _reenable_drives(self) -> None:
+        drives = self.hw.drives
+        try:
+            drives.fault_reset()
+            drives.enable()
+            self._quick_stopped = False
+        except DriveError as exc:
+            log.error("re-enabling the drives after reset failed: %s", exc)
+            self.controller.latch(FaultCode.DRIVE_FAULT, str(exc))
+
+    # ------------------------------------------------------------------ the cycle
+    def cycle(self, t_s: float) -> CycleOutputs:
+        """Gather inputs, step the controller, send outputs. Never raises."""
+        try:
+            return self._cycle(t_s)
+        except Exception as exc:  # noqa: BLE001 - the loop must survive and stop the platform
+            self.exceptions += 1
+            log.exception("exception in the control cycle; latching a fault and stopping")
+            self.controller.latch(FaultCode.INTERNAL, f"{type(exc).__name__}: {exc}", t_s)
+            self._stop_drives()
+            raise_out = self.last
+            return raise_out if raise_out is not None else self.controller.step(
+                CycleInputs(t_s=t_s, arm_samples={}, arm_ages_s={}, pose=(math.nan,) * 3))
+
+    def _stop_drives(self) -> None:
+        try:
+            self.hw.drives.quick_stop()
+            self._quick_stopped = True
+        except Exception as exc:  # noqa: BLE001
+            log.error("quick stop failed: %s", exc)
+
+    def _cycle(self, t_s: float) -> CycleOutputs:
+        hw = self.hw
+        ctl = self.controller
+        dt = ctl.params.dt_s if self._last_t is None else max(t_s - self._last_t, 0.0)
+        self._last_t = t_s
+        if self.ui is not None:
+            for cmd in self.ui.poll_commands():
+                self.apply_command(cmd.kind, cmd.args, cmd.id)
+
+        link = hw.arm_link
+        link.poll(t_s)
+        st = link.stats
+        malformed = st.bad_size + st.bad_magic + st.bad_version + st.bad_crc + st.non_finite + st.unknown_arm
+        new_malformed = malformed - self._malformed_seen
+        self._malformed_seen = malformed
+        samples = {a: link.latest(a) for a in self.arms}
+        ages = {a: (link.age_s(a, t_s) if samples[a] is not None else None) for a in self.arms}
+
+        fb = hw.drives.read()
+        drive_faults: list[str] = []
+        can_errors: list[str] = []
+        for f in fb.faults:
+            text = f"{f.wheel or 'bus'} (node {f.node_id}): {f.reason}"
+            (can_errors if f.node_id == 0 or f.code in _CAN_CODES else drive_faults).append(text)
+        pose = self.pose_source.update(dt, fb.wheel_rad_s) if dt > 0 else self.pose_source.pose
+
+        out = ctl.step(CycleInputs(t_s=t_s, arm_samples=samples, arm_ages_s=ages, pose=pose,
+                                   malformed_packets=new_malformed, drive_faults=drive_faults,
+                                   can_errors=can_errors, overrun_streak=self.overrun_streak))
+        if out.quick_stop and not self._quick_stopped:
+            self._stop_drives()
+        hw.drives.send(out.wheel_rad_s)
+        hw.leds.set(out.leds)
+        for ev in out.events:
+            hw.audio.play(ev)
+            self._event_seq += 1
+            self.events.append({"seq": self._event_seq, "kind": CUE_KIND[ev], "stamp": t_s})
+
+        fault = ctl.fault
+        self.healthy = (all(a is not None and a <= link.max_age_s for a in ages.values())
+                        and not drive_faults and not can_errors
+                        and not (fault is not None and fault.code in _INPUT_FAULTS))
+        if self.watchdog is not None:
+            self.watchdog.update(t_s, self.healthy)
+        if self._t0 is None:
+            self._t0 = t_s
+        if self.recorder is not None and self.recorder.due(t_s - self._t0):
+            self.recorder.offer(t_s - self._t0, self.trace_row(t_s - self._t0, pose, out))
+        if self.ui is not None and self.ui.wants_status():
+            self.ui.publish(self.status(t_s))
+        if self.notifier is not None and t_s >= self._next_status_t:
+            self._next_status_t = t_s + self._status_period_s
+            self.notifier.status(self.status_line())
+        self.cycles += 1
+        self.last = out
+        return out
+
+    # ------------------------------------------------------------------ reporting
+    def trace_row(self, t_s: float, pose: Any, out: CycleOutputs) -> Any:
+        from iiwa_comanip.runtime.recorder import TraceRow
+
+        forces = tuple(out.forces_n.get(a, (math.nan,) * 3) for a in self.arms)
+        return TraceRow(t_s, tuple(pose), 100.0 * out.progress, out.deviation_m, tuple(out.V), tuple(out.V_f),
+                        tuple(out.V_p), forces, out.state.value)
+
+    def status(self, t_s: float) -> dict[str, Any]:
+        st = self.controller.status()
+        st["loop"] = self.loop_info.as_dict()
+        st["events"] = list(self.events)
+        st["last_command_result"] = self._last_result
+        st["stamp"] = t_s
+        st["healthy"] = self.healthy
+        return st
+
+    def status_line(self) -> str:
+        ctl = self.controller
+        out = self.last
+        text = f"{ctl.state.value}"
+        if ctl.mission is not None and out is not None:
+            text += (f" {ctl.mission.path_name} {ctl.mission.route} {100 * out.progress:5.1f}% "
+                     f"dev {out.deviation_m:.3f} m")
+        if ctl.fault is not None:
+            text += f" fault {ctl.fault.code.value}: {ctl.fault.message}"
+        return text
+
+
+class _StopRequest:
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: int | None = None
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.signal = signum
+        self.event.set()
+
+
+def _nonblocking_logging() -> logging.handlers.QueueListener | None:
+    """Route log records through a queue so the loop never waits on stderr or the journal."""
+    root = logging.getLogger()
+    handlers = [h for h in root.handlers if not isinstance(h, logging.handlers.QueueHandler)]
+    if not handlers:
+        return None
+    q: queue.SimpleQueue[logging.LogRecord] = queue.SimpleQueue()
+    listener = logging.handlers.QueueListener(q, *handlers, respect_handler_level=True)
+    for h in handlers:
+        root.removeHandler(h)
+    root.addHandler(logging.handlers.QueueHandler(q))
+    listener.start()
+    return listener
+
+
+@dataclass
+class DaemonOptions:
+    hw: str = "mock"
+    ui_bind: str | None = None
+    ui: bool | None = None                 #: None: as configured
+    realtime: bool | None = None           #: None: as configured
+    max_time_s: float | None = None        #: stop by itself after this long (tests, demo)
+    arm_wait_s: float = 5.0
+    run_dir: Path | None = None
+    operator: Any = None                   #: a simulated operator for --hw mock (demo)
+    on_cycle: Callable[[Runtime, float], None] | None = None   #: called after each cycle (demo status line)
+    auto_start: dict[str, Any] | None = None   #: a Start command issued once READY (demo)
+
+
+class Daemon:
+    """``iiwa-comanip run``: see the module docstring."""
+
+    def __init__(self, config: Any, options: DaemonOptions) -> None:
+        self.config = config
+        self.options = options
+        self.runtime: Runtime | None = None
+        self.summary: Any = None
+        self.exit_reason = ""
+
+    def run(self) -> int:
+        from iiwa_comanip.runtime.controller import build_controller
+        from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
+        from iiwa_comanip.runtime.loop import RateLoop
+        from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
+        from iiwa_comanip.runtime.recorder import Recorder, make_run_dir
+        from iiwa_comanip.runtime.rt import setup_realtime
+
+        cfg = self.config
+        opt = self.options
+        stop = _StopRequest()
+        in_main = threading.current_thread() is threading.main_thread()
+        old_handlers = {}
+        if in_main:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                old_handlers[sig] = signal.signal(sig, stop)
+        notifier = Notifier()
+        listener = _nonblocking_logging()
+        hw = ui = recorder = None
+        try:
+            notifier.status("starting")
+            controller = build_controller(cfg)
+            pose0 = (cfg.pose.initial_x_m, cfg.pose.initial_y_m, math.radians(cfg.pose.initial_yaw_deg))
+            if opt.hw == "mock" and controller.paths:
+                # the simulated platform starts at the first pose of the first shipped path
+                pose0 = tuple(controller.paths[sorted(controller.paths)[0]].poses[0])
+            hw = open_hardware(cfg, opt.hw, model=controller.model, tools=controller.tools,
+                               geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
+                               operator=opt.operator)
+            notifier.status("enabling the wheel drives")
+            hw.drives.start()
+            if hw.world is not None:
+                hw.world.start()
+            notifier.status("waiting for arm samples")
+            if not wait_for_arm_samples(hw.arm_link, controller.arms, opt.arm_wait_s):
+                raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on UDP "
+                                    f"{cfg.arm_link.bind_host}:{hw.arm_link.port} within {opt.arm_wait_s:g} s")
+            ui_enabled = cfg.ui.enabled if opt.ui is None else opt.ui
+            if ui_enabled:
+                from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
+
+                ui_cfg = apply_overrides(UiConfig(token=cfg.ui.token, bind_host=cfg.ui.bind_host, port=cfg.ui.port,
+                                                  projector_rotation_deg=cfg.ui.projector_rotation_deg,
+                                                  projector_flip=cfg.ui.projector_flip), opt.ui_bind)
+                ui = UiBridge()
+                ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
+                log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
+            if cfg.recorder.enabled:
+                run_dir = opt.run_dir or make_run_dir(cfg.recorder.directory, "run")
+                recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
+                log.info("recording to %s", run_dir)
+            pinger = WatchdogPinger(notifier)
+            runtime = Runtime(cfg, controller, hw, Odometry(controller.params.geometry, pose0), recorder=recorder,
+                              ui=ui, watchdog=pinger, notifier=notifier)
+            self.runtime = runtime
+            rt = cfg.loop.realtime
+            if (rt.enabled if opt.realtime is None else opt.realtime):
+                report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None,
+                                        lock_memory=rt.lock_memory, timer_slack_ns=rt.timer_slack_ns,
+                                        freeze_gc=rt.freeze_gc)
+                log.info("real-time setup: %s", report.as_dict())
+            loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+            notifier.ready(f"ready: {runtime.status_line()}")
+            log.info("ready: drives enabled, arm samples arriving, loop at %g Hz", cfg.loop.rate_hz)
+            if opt.auto_start:
+                runtime.apply_command("start", opt.auto_start)
+            self._loop(runtime, loop, stop)
+            return 0
+        finally:
+            if in_main:
+                for sig, handler in old_handlers.items():
+                    signal.signal(sig, handler)
+            notifier.stopping(f"stopping: {self.exit_reason}")
+            if recorder is not None:
+                extra = {}
+                if self.runtime is not None:
+                    ctl = self.runtime.controller
+                    extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
+                             "faults": [ctl.fault.as_dict()] if ctl.fault else []}
+                self.summary = recorder.close(**extra)
+            if ui is not None:
+                ui.stop()
+            if hw is not None:
+                hw.close()
+            log.info("stopped: %s", self.exit_reason or "error")
+            if listener is not None:
+                listener.stop()
+
+    def _loop(self, runtime: Runtime, loop: Any, stop: _StopRequest) -> None:
+        opt = self.options
+        ctl = runtime.controller
+        t_end = math.inf if opt.max_time_s is None else opt.max_time_s
+        stop_t: float | None = None
+        t0 = None
+        for tick in loop:
+            if t0 is None:
+                t0 = tick.t_s
+            t = tick.t_s - t0
+            runtime.overrun_streak = loop.overrun_streak
+            if tick.index % 50 == 0:
+                s = loop.stats()
+                li = runtime.loop_info
+                li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
+                li.overruns, li.skipped = s.overruns, s.skipped
+            world = runtime.hw.world
+            if world is not None:
+                world.tick(tick.dt_s)
+            out = runtime.cycle(tick.now_s)
+            if opt.on_cycle is not None:
+                opt.on_cycle(runtime, t)
+            if stop_t is None and (stop.event.is_set() or t >= t_end):
+                self.exit_reason = (f"signal {signal.Signals(stop.signal).name}" if stop.signal
+                                    else f"time limit {t_end:g} s")
+                log.info("controlled stop (%s)", self.exit_reason)
+                ctl.cancel(f"service stopping ({self.exit_reason})")
+                stop_t = t
+            if stop_t is not None:
+                still = all(abs(v) < 1e-6 for v in out.twist_cmd)
+                if still or t - stop_t > 3.0:
+                    break
+        if runtime.last is not None:
+            log.info("final: %s; loop %s", runtime.status_line(), loop.stats().summary_line())

@@ -1,0 +1,224 @@
+"""The robot's devices for the daemon: real (``--hw real``) or mock (``--hw mock``) behind one record.
+
+Real: SocketCAN (``can.interface``/``can.channel``) with the CiA 402 master, the UDP arm link,
+gpiod LEDs and the speaker. Mock: the same master on a python-can ``virtual`` bus with four
+emulated drives on it, a simulated platform that integrates the mock drives' wheel velocities,
+simulated arms that send the same UDP stream on loopback, recording LEDs and audio.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import can
+
+from iiwa_comanip.errors import HardwareError
+from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
+from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
+from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
+from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
+
+log = logging.getLogger(__name__)
+
+_virtual_ids = itertools.count(1)
+
+
+#: ``--hw mock`` runs on development and CI machines without real-time guarantees: the
+#: communication timeouts are relaxed there so that a loaded machine does not stop the demo.
+#: (The HIL and integration tests exercise the real timeouts with configs of their own.)
+MOCK_TIMING: dict[str, float] = {"rpdo_timeout_s": 0.5, "tpdo_timeout_s": 0.5,
+                                 "master_heartbeat_timeout_s": 1.0, "drive_heartbeat_timeout_s": 1.0}
+
+
+def drive_config(config: Any, **overrides: Any) -> DriveConfig:
+    """The master's :class:`DriveConfig` from the ``[can]`` and ``[loop]`` sections."""
+    c = config.can
+    hb = c.heartbeat_period_ms / 1000.0
+    kwargs: dict[str, Any] = dict(
+        node_ids=tuple(c.node_ids), direction=tuple(c.directions), gear_ratio=c.gear_ratio,
+        encoder_counts_per_rev=c.encoder_counts_per_rev, velocity_unit=c.velocity_unit, bitrate=c.bitrate,
+        cycle_hz=config.loop.rate_hz, master_heartbeat_period_s=hb,
+        master_heartbeat_timeout_s=c.consumer_timeout_ms / 1000.0, drive_heartbeat_period_s=hb,
+        drive_heartbeat_timeout_s=c.consumer_timeout_ms / 1000.0, rpdo_timeout_s=c.rpdo_timeout_ms / 1000.0,
+        tpdo_timeout_s=max(c.rpdo_timeout_ms / 1000.0, 4.0 / config.loop.rate_hz),
+        profile_accel_rad_s2=c.profile_accel_rad_s2, profile_decel_rad_s2=c.profile_decel_rad_s2,
+        quick_stop_decel_rad_s2=c.quick_stop_decel_rad_s2,
+        max_wheel_rad_s=config.platform.max_wheel_speed_rad_s * 1.05,
+        max_bus_load=c.bus_load_limit, source=str(config.file))
+    kwargs.update(overrides)
+    return DriveConfig(**kwargs)
+
+
+@dataclass
+class MockWorldParams:
+    """Simulated world of ``--hw mock``."""
+
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_noise_nm: float = 0.2
+    torque_bias_nm: float = 0.0
+    seed: int = 0
+
+
+class MockWorld:
+    """Simulated platform + arms (+ optional operator), ticked by the loop before each cycle.
+
+    Ticking from the loop thread (not a thread of its own) keeps the simulated arms' stream as
+    regular as the loop itself on a loaded machine. Each tick: the platform integrates the mock drives' actual wheel velocities (their CiA 402
+    ramps are the drive dynamics), the operator (if any) pushes the part, the arms' joint torques
+    are computed by Pinocchio and sent on the UDP arm link exactly as the robot's arms would.
+    """
+
+    def __init__(self, model: Any, tools: Any, mock_drives: Any, drive_cfg: DriveConfig, geometry: Any,
+                 arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None) -> None:
+        import numpy as np
+
+        from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+        from iiwa_comanip.sim.plant import PlatformParams, PlatformPlant
+
+        self.mock_drives = mock_drives
+        self.node_ids = tuple(drive_cfg.node_ids)
+        self.plant = PlatformPlant(PlatformParams.from_geometry(geometry), params.start_pose)
+        self.arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=params.torque_noise_nm,
+                                  torque_bias_nm=params.torque_bias_nm, rng=np.random.default_rng(params.seed))
+        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
+        self.operator = operator
+        self.period_s = 1.0 / rate_hz
+        self.arm_link_enabled = True          #: tests cut the arm link by clearing this
+        self._lock = threading.Lock()
+        self._seq = 0
+        self.t_s = 0.0
+
+    def start(self) -> None:
+        """Send the first arm samples (the daemon waits for them before READY)."""
+        self.tick(0.0)
+
+    def stop(self) -> None:
+        self.sender.close()
+
+    def tick(self, dt_s: float) -> None:
+        """Advance the world by ``dt_s`` and send one arm sample per arm."""
+        with self._lock:
+            md = self.mock_drives
+            wheels = tuple(md.velocity_rad_s(n) for n in self.node_ids)
+            if dt_s > 0.0:
+                self.plant.step(dt_s, wheels)
+                self.t_s += dt_s
+            wrench = (0.0, 0.0, 0.0)
+            if self.operator is not None:
+                wrench = self.operator.wrench(self.t_s, self.plant.true_pose, self.plant.true_twist)
+            samples = self.arms.sample(wrench)
+            if self.arm_link_enabled:
+                self._seq += 1
+                stamp = time.monotonic()
+                for arm, (q, tau) in samples.items():
+                    self.sender.send(arm, self._seq, stamp, q, tau)
+
+
+@dataclass
+class Hardware:
+    """The devices the daemon drives; :meth:`close` releases them in a safe order."""
+
+    bus: can.BusABC
+    drives: WheelDrives
+    arm_link: ArmLinkReceiver
+    leds: LedBackend
+    audio: AudioBackend
+    mode: str
+    mock_bus: can.BusABC | None = None
+    mock_drives: Any = None
+    world: MockWorld | None = None
+    _closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        """Disable the drives, then close everything; never raises."""
+        steps: list[tuple[str, Callable[[], Any]]] = [
+            ("drives shutdown", self.drives.shutdown), ("drives close", self.drives.close)]
+        if self.world is not None:
+            steps.append(("mock world", self.world.stop))
+        if self.mock_drives is not None:
+            steps.append(("mock drives", self.mock_drives.stop))
+        steps += [("arm link", self.arm_link.close), ("LEDs", self.leds.close), ("audio", self.audio.close),
+                  ("CAN bus", self.bus.shutdown)]
+        if self.mock_bus is not None:
+            steps.append(("mock CAN bus", self.mock_bus.shutdown))
+        for name, fn in steps:
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001 - closing must go on whatever one device does
+                log.warning("closing %s: %s", name, exc)
+
+
+def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = None, geometry: Any = None,
+                  world: MockWorldParams | None = None, operator: Any = None,
+                  drive_overrides: dict[str, Any] | None = None) -> Hardware:
+    """Open the devices of ``mode`` (``"real"`` or ``"mock"``); the drives are not started yet."""
+    if mode not in ("real", "mock"):
+        raise HardwareError(f"--hw {mode!r}: allowed 'real' or 'mock'")
+    arms = tuple(config.robot.arms)
+    overrides = dict(MOCK_TIMING if mode == "mock" else {})
+    overrides.update(drive_overrides or {})
+    dcfg = drive_config(config, **overrides)
+    if mode == "real":
+        try:
+            bus = can.Bus(interface=config.can.interface, channel=config.can.channel, bitrate=config.can.bitrate)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise HardwareError(f"cannot open CAN {config.can.interface}:{config.can.channel}: {exc}") from exc
+        mock_bus = mock = None
+        arm_host, arm_port = config.arm_link.bind_host, config.arm_link.port
+    else:
+        channel = f"iiwa-comanip-mock-{next(_virtual_ids)}-{time.monotonic_ns()}"
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        mock_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        from iiwa_comanip.hw.mock_drives import MockDrives
+
+        mock = MockDrives(mock_bus, dcfg).start()
+        arm_host, arm_port = "127.0.0.1", 0
+    try:
+        drives = WheelDrives(bus, dcfg)
+        arm_link = ArmLinkReceiver(arm_host, arm_port, arms=arms,
+                                   max_age_s=config.safety.arm_sample_max_age_s)
+        leds: LedBackend
+        if mode == "real" and config.leds.backend == "gpiod":
+            leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
+        else:
+            leds = RecordingLedBackend()
+        audio: AudioBackend
+        if mode == "real" and config.audio.backend == "speaker":
+            audio = SpeakerAudioBackend(config.audio.cue_dir, config.audio.player)
+        else:
+            audio = RecordingAudioBackend()
+    except BaseException:
+        if mock is not None:
+            mock.stop()
+        bus.shutdown()
+        if mock_bus is not None:
+            mock_bus.shutdown()
+        raise
+    hw = Hardware(bus, drives, arm_link, leds, audio, mode, mock_bus=mock_bus, mock_drives=mock)
+    if mode == "mock":
+        hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
+                             world or MockWorldParams(), operator)
+    return hw
+
+
+def wait_for_arm_samples(arm_link: ArmLinkReceiver, arms: tuple[str, ...], timeout_s: float,
+                         clock: Callable[[], float] = time.monotonic) -> bool:
+    """Poll the arm link until every arm has a fresh sample (before the loop starts)."""
+    deadline = clock() + timeout_s
+    while clock() < deadline:
+        now = clock()
+        arm_link.poll(now)
+        if all(arm_link.age_s(a, now) <= arm_link.max_age_s for a in arms):
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def no_nan(values: Any) -> bool:
+    return all(math.isfinite(v) for v in values)
