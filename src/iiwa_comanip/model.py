@@ -454,9 +454,16 @@ def _set_mount(model: pin.Model, ids: list[int], base_M_mount: pin.SE3, where: s
         f = model.frames[fid]
         if f.parentJoint != 0 or fid == 0:
             continue
+        # walk up the frame tree; bounded, since buildReducedModel leaves the frames of locked
+        # joints pointing at themselves (Pinocchio 4.1)
         k = fid
-        while k != 0 and k != base_fid:
-            k = model.frames[k].parentFrame
+        for _ in range(model.nframes):
+            if k in (0, base_fid):
+                break
+            parent = model.frames[k].parentFrame
+            if parent == k:
+                break
+            k = parent
         if k == base_fid:
             f.placement = delta * f.placement
             model.frames[fid] = f
