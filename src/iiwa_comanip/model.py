@@ -117,16 +117,17 @@ class Damping:
 
     @property
     def max_gain(self) -> float:
-        """Upper bound of ``|W| / |g - tau|`` over all configurations [N/Nm, 1/m mixed]."""
-        eps2 = self.sigma_damping_start ** 2
+        """Upper bound of ``|W| / |g - tau|`` over all configurations (mixed units, ~[N/Nm]).
+
+        Below ``eps`` the gain ``s / (a s^2 + b)`` (``a = 1 - lambda_max^2/eps^2``,
+        ``b = lambda_max^2``) peaks at ``s* = sqrt(b/a)`` with ``1/(2 sqrt(a b))`` if ``s* < eps``;
+        above ``eps`` it is ``1/s <= 1/eps``.
+        """
+        eps = self.sigma_damping_start
         b = self.lambda_max ** 2
-        a = 1.0 - b / eps2
-        if a <= 0.0:
-            return 1.0 / (2.0 * self.lambda_max) if 2.0 * self.lambda_max >= self.sigma_damping_start \
-                else 1.0 / self.sigma_damping_start
-        s_star = math.sqrt(b / a)  # where s / (a s^2 + b) peaks
-        if s_star >= self.sigma_damping_start:
-            return 1.0 / self.sigma_damping_start
+        a = 1.0 - b / (eps * eps)
+        if a <= 0.0 or math.sqrt(b / a) >= eps:
+            return 1.0 / eps
         return 1.0 / (2.0 * math.sqrt(a * b))
 
 
@@ -164,7 +165,8 @@ class ArmModel:
 
     Built by :meth:`RobotModel.from_urdf`; get it with :meth:`RobotModel.arm` to skip the arm
     name look-up in a hot loop. ``q`` and ``tau`` are the arm's n values in ``spec.joint_names``
-    order.
+    order. Not thread-safe: each arm owns one Pinocchio ``Data`` workspace, so two threads that
+    both need the model (e.g. a simulator and the controller) each build their own RobotModel.
     """
 
     __slots__ = ("name", "spec", "nq", "damping", "_model", "_data", "_tcp_fid", "_perm", "_inv",

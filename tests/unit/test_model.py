@@ -130,6 +130,8 @@ def test_damping_gain_bound_is_tight() -> None:
     assert gain[i] == pytest.approx(1.0 / d.sigma_damping_start, rel=1e-3)
     with pytest.raises(ModelError):
         Damping(sigma_damping_start=0.05, lambda_max=0.1)
+    # lambda_max = eps: the gain rises monotonically to 1/eps
+    assert Damping(sigma_damping_start=0.05, lambda_max=0.05).max_gain == pytest.approx(20.0)
 
 
 def test_round_trip_baxter() -> None:
