@@ -23,14 +23,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the trace and summary here (default: a new directory under recorder.directory)")
     p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
                    help="stop by itself after this long (controlled stop, exit 0)")
+    p.add_argument("--inject", action="append", default=[], metavar="KIND@SECONDS",
+                   help="--hw mock only: inject a fault SECONDS after READY, for tests and demos; KIND is one of "
+                        "arm-link-cut, arm-link-garbage, drive-fault (EMCY on the second drive), drive-silent, "
+                        "push (a constant 60 N push on the part); may be repeated")
 
 
 def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
 
+    from iiwa_comanip.errors import ConfigError
+    from iiwa_comanip.runtime.hardware import INJECTIONS
+
+    injections = []
+    for item in args.inject:
+        kind, sep, when = item.partition("@")
+        try:
+            t = float(when) if sep else 0.0
+        except ValueError:
+            t = -1.0
+        if kind not in INJECTIONS or not t >= 0.0:
+            raise ConfigError("--inject", "inject", item, f"KIND@SECONDS with KIND in {', '.join(INJECTIONS)}")
+        injections.append((kind, t))
     config = load_config(args.config)
     options = DaemonOptions(hw=args.hw, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
                             realtime=False if args.no_realtime else None, max_time_s=args.max_time,
-                            run_dir=args.run_dir)
+                            run_dir=args.run_dir, injections=tuple(injections))
     return Daemon(config, options).run()

@@ -284,6 +284,7 @@ class DaemonOptions:
     operator: Any = None                   #: a simulated operator for --hw mock (demo)
     on_cycle: Callable[[Runtime, float], None] | None = None   #: called after each cycle (demo status line)
     auto_start: dict[str, Any] | None = None   #: a Start command issued once READY (demo)
+    injections: tuple[tuple[str, float], ...] = ()  #: (kind, seconds after READY), --hw mock only
 
 
 class Daemon:
@@ -306,6 +307,8 @@ class Daemon:
 
         cfg = self.config
         opt = self.options
+        if opt.injections and opt.hw != "mock":
+            raise HardwareError("--inject works only with --hw mock")
         stop = _StopRequest()
         in_main = threading.current_thread() is threading.main_thread()
         old_handlers = {}
@@ -390,6 +393,7 @@ class Daemon:
         t_end = math.inf if opt.max_time_s is None else opt.max_time_s
         stop_t: float | None = None
         t0 = None
+        pending = sorted(opt.injections, key=lambda kv: kv[1])
         for tick in loop:
             if t0 is None:
                 t0 = tick.t_s
@@ -404,6 +408,10 @@ class Daemon:
             if world is not None:
                 world.tick(tick.dt_s)
             out = runtime.cycle(tick.now_s)
+            while pending and t >= pending[0][1]:
+                from iiwa_comanip.runtime.hardware import inject
+
+                inject(runtime.hw, pending.pop(0)[0])
             if opt.on_cycle is not None:
                 opt.on_cycle(runtime, t)
             if stop_t is None and (stop.event.is_set() or t >= t_end):

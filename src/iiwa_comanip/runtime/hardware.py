@@ -90,6 +90,7 @@ class MockWorld:
         self.operator = operator
         self.period_s = 1.0 / rate_hz
         self.arm_link_enabled = True          #: tests cut the arm link by clearing this
+        self.constant_wrench: tuple[float, float, float] = (0.0, 0.0, 0.0)   #: operator wrench without an operator
         self._lock = threading.Lock()
         self._seq = 0
         self.t_s = 0.0
@@ -109,7 +110,7 @@ class MockWorld:
             if dt_s > 0.0:
                 self.plant.step(dt_s, wheels)
                 self.t_s += dt_s
-            wrench = (0.0, 0.0, 0.0)
+            wrench = self.constant_wrench
             if self.operator is not None:
                 wrench = self.operator.wrench(self.t_s, self.plant.true_pose, self.plant.true_twist)
             samples = self.arms.sample(wrench)
@@ -137,8 +138,12 @@ class Hardware:
 
     def close(self) -> None:
         """Disable the drives, then close everything; never raises."""
+        def shutdown() -> None:
+            fb = self.drives.shutdown()
+            log.info("wheel drives disabled: %s", ", ".join(s.label for s in fb.states))
+
         steps: list[tuple[str, Callable[[], Any]]] = [
-            ("drives shutdown", self.drives.shutdown), ("drives close", self.drives.close)]
+            ("drives shutdown", shutdown), ("drives close", self.drives.close)]
         if self.world is not None:
             steps.append(("mock world", self.world.stop))
         if self.mock_drives is not None:
@@ -205,6 +210,30 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
         hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
                              world or MockWorldParams(), operator)
     return hw
+
+
+#: fault injections of ``--hw mock`` (``iiwa-comanip run --inject KIND@SECONDS``), for tests and demos
+INJECTIONS = ("arm-link-cut", "arm-link-garbage", "drive-fault", "drive-silent", "push")
+
+
+def inject(hw: Hardware, kind: str) -> None:
+    """Apply one mock fault injection now (see :data:`INJECTIONS`)."""
+    if hw.world is None or hw.mock_drives is None:
+        raise HardwareError(f"--inject {kind}: only with --hw mock")
+    node = hw.drives.config.node_ids[1]
+    if kind == "arm-link-cut":
+        hw.world.arm_link_enabled = False
+    elif kind == "arm-link-garbage":
+        hw.world.sender.send_raw(b"\x00" * 17)
+    elif kind == "drive-fault":
+        hw.mock_drives.inject_fault(node, 0x2310)
+    elif kind == "drive-silent":
+        hw.mock_drives.silence(node)
+    elif kind == "push":
+        hw.world.constant_wrench = (60.0, 0.0, 0.0)
+    else:
+        raise HardwareError(f"--inject {kind!r}: allowed {', '.join(INJECTIONS)}")
+    log.warning("mock fault injection: %s", kind)
 
 
 def wait_for_arm_samples(arm_link: ArmLinkReceiver, arms: tuple[str, ...], timeout_s: float,
