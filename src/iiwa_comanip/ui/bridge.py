@@ -336,13 +336,12 @@ class UiBridge:
 
         buf = self._ctx.RawArray("B", cfg.slot_bytes)
         lock = self._ctx.Lock()
-        self._slot = StatusSlot(buf, lock)
-        self._commands = self._ctx.Queue(maxsize=64)
+        commands = self._ctx.Queue(maxsize=64)
+        self.attach(StatusSlot(buf, lock), commands, cfg.status_rate_hz)
         ready_rx, ready_tx = self._ctx.Pipe(duplex=False)
-        self._period_s = 1.0 / min(float(cfg.status_rate_hz), MAX_PUBLISH_RATE_HZ)
         self._proc = self._ctx.Process(
             target=server.child_main, name="iiwa-comanip-ui", daemon=True,
-            args=(cfg, list(paths), list(profiles), buf, lock, self._commands, ready_tx))
+            args=(cfg, list(paths), list(profiles), buf, lock, commands, ready_tx))
         self._proc.start()
         ready_tx.close()
         try:
@@ -364,6 +363,14 @@ class UiBridge:
         self._url = f"http://{shown}:{msg['port']}"
         log.info("UI server at %s (pid %d)", self._url, self._proc.pid)
 
+    def attach(self, slot: StatusSlot, commands: Any, status_rate_hz: float) -> None:
+        """Use ``slot`` and ``commands`` (anything with ``get_nowait``) without a server process;
+        :meth:`start` calls it, tests and in-process tools may too."""
+        self._slot = slot
+        self._commands = commands
+        self._period_s = 1.0 / min(float(status_rate_hz), MAX_PUBLISH_RATE_HZ)
+        self._next_publish_s = -math.inf
+
     def stop(self, timeout_s: float = 3.0) -> None:
         """Stop the server process (terminate, then kill); safe to call twice."""
         proc, self._proc = self._proc, None
@@ -375,9 +382,10 @@ class UiBridge:
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout_s)
-        if self._commands is not None:
-            self._commands.close()
-            self._commands.cancel_join_thread()
+        q, self._commands, self._slot = self._commands, None, None
+        if q is not None and hasattr(q, "cancel_join_thread"):
+            q.close()
+            q.cancel_join_thread()
 
     @property
     def url(self) -> str:
@@ -404,8 +412,9 @@ class UiBridge:
         now = self._clock()
         if now < self._next_publish_s:
             return False
-        # absolute schedule without catch-up bursts
-        self._next_publish_s = max(self._next_publish_s + self._period_s, now)
+        # absolute schedule; after a gap (or the first call) restart from now, no catch-up burst
+        nxt = self._next_publish_s + self._period_s
+        self._next_publish_s = nxt if nxt > now else now + self._period_s
         try:
             payload = encode_status(status)
         except (TypeError, ValueError, OverflowError, RecursionError):

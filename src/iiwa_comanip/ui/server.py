@@ -351,14 +351,16 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
         try:
             await ws.accept()
             min_period_s = 1.0 / cfg.status_rate_hz
-            seq = -2
+            seq = -1  # the cache's seq while it is empty: wait_newer returns once there is a status
             next_s = 0.0
             while True:
-                await core.cache.wait_newer(seq, 1.0)
+                if not await core.cache.wait_newer(seq, 1.0):
+                    continue
                 now = time.monotonic()
                 if now < next_s:
                     await asyncio.sleep(next_s - now)
                 if core.cache.text is None or core.cache.seq == seq:
+                    await asyncio.sleep(min_period_s)  # never spin
                     continue
                 seq = core.cache.seq
                 next_s = time.monotonic() + 0.8 * min_period_s  # tolerate publish jitter
