@@ -155,3 +155,19 @@ def test_arrival_on_the_short_path(rig, config) -> None:
             break
     assert ctl.state is ControllerState.ARRIVED, (ctl.state, ctl.fault)
     assert FeedbackEvent.DESTINATION_REACHED in events
+
+
+def test_vacuum_inputs_gate_start(config) -> None:
+    import dataclasses
+
+    ctl = build_controller(config)
+    ctl.params = dataclasses.replace(ctl.params, require_vacuum=True)
+    path = config.paths.paths["paper_route"]
+    plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+    arms = SimulatedArms(ctl.model, config.tools, PartParams())
+    run(ctl, plant, arms, 0.05, vacuum_ok=False)
+    with pytest.raises(StartRefused, match="vacuum"):
+        ctl.start("paper_route", "forward", "transit", 0.25)
+    run(ctl, plant, arms, 0.05, vacuum_ok=True)
+    ctl.start("paper_route", "forward", "transit", 0.25)
+    assert ctl.state is ControllerState.COMANIPULATING

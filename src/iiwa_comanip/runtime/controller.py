@@ -154,6 +154,7 @@ class Controller:
         self.last_reason = "started"
         self.last_command_result: dict[str, Any] | None = None
         self._pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._vacuum_ok: bool | None = None
         self._events: list[FeedbackEvent] = []
         self.last_output: CycleOutputs | None = None
         self._conditions_clear = True
@@ -161,7 +162,13 @@ class Controller:
     # ------------------------------------------------------------------ commands
     def start(self, path_name: str, route: str = "forward", profile: str | None = None,
               lane_half_width_m: float = 0.25, vacuum_ok: bool | None = None) -> None:
-        """Start co-manipulation along ``path_name``; raises :class:`StartRefused` with the reason."""
+        """Start co-manipulation along ``path_name``; raises :class:`StartRefused` with the reason.
+
+        ``vacuum_ok``: the grippers' vacuum inputs; ``None`` uses the latest :class:`CycleInputs`
+        value. With ``ControllerParams.require_vacuum`` a Start needs it ``True``.
+        """
+        if vacuum_ok is None:
+            vacuum_ok = self._vacuum_ok
         try:
             self._start(path_name, route, profile, lane_half_width_m, vacuum_ok)
         except StartRefused as exc:
@@ -247,6 +254,7 @@ class Controller:
         """One control cycle; never raises for bad data (it latches a fault instead)."""
         p = self.params
         self._pose = inp.pose
+        self._vacuum_ok = inp.vacuum_ok
         arm_checks: dict[str, ArmCheck] = {}
         rotations: dict[str, np.ndarray] = {}
         wrenches: dict[str, np.ndarray] = {}
