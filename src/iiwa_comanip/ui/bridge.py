@@ -18,7 +18,8 @@ statuses written, so the server sends a status to clients only when it is new.
 
 The token: :meth:`UiBridge.start` applies ``IIWA_COMANIP_UI_TOKEN`` (if set) over the configured
 token and hands the result to the child inside the pickled process object, which *spawn* sends
-through a pipe: the token never appears in any process's argv or environment.
+through a pipe; the variable is taken out of the environment while the child is spawned, so the
+token is in neither the server's argv nor its environment.
 """
 
 from __future__ import annotations
@@ -342,7 +343,12 @@ class UiBridge:
         self._proc = self._ctx.Process(
             target=server.child_main, name="iiwa-comanip-ui", daemon=True,
             args=(cfg, list(paths), list(profiles), buf, lock, commands, ready_tx))
-        self._proc.start()
+        hidden = os.environ.pop(TOKEN_ENV, None)  # the child gets the token by pipe, not environment
+        try:
+            self._proc.start()
+        finally:
+            if hidden is not None:
+                os.environ[TOKEN_ENV] = hidden
         ready_tx.close()
         try:
             if not ready_rx.poll(ready_timeout_s):
