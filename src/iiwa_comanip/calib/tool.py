@@ -45,8 +45,11 @@ Pose plan (:func:`plan_poses`)
 From a seeded set of random candidate poses that pass :class:`PlanLimits` (joint limits with a
 margin, conditioning above a bound, clearance rules below), pick greedily the pose that most
 increases ``log det`` of the load information above (D-optimality; with offsets, the centred
-scatter), then order them by nearest neighbour from the holding pose (short moves for the
-operator). D-optimality spreads the gravity direction in the TCP frame over the sphere.
+scatter), then improve the set by single exchanges that lower ``trace C_(mc) + (0.3 m)² C_m``
+(the variance of ``m·c`` plus that of ``c·Δm`` for a CoM 0.3 m away: A-optimality for what the
+force layer uses), and order the poses by nearest neighbour from the holding pose (short moves
+for the operator). Both steps keep the gravity directions in the TCP frame at least
+``min_separation_rad`` apart, so they spread over the sphere.
 
 Clearance rules (simple and conservative, for an arm mounted upright on the deck):
 the TCP and the wrist point (``wrist_offset_m`` back from the TCP along the tool z axis) lie at
@@ -140,9 +143,13 @@ class PlanLimits:
     wrist_offset_m: float = 0.226                  # [m] A6 axis to TCP along the tool z (shipped URDF)
     min_side_y_m: float = 0.05                     # [m] TCP and wrist y·side (own side of the platform)
     max_abs_a2_rad: float = math.radians(80.0)     # [rad] elbow above the shoulder
+    min_separation_rad: float = math.radians(20.0)  # [rad] between planned gravity directions (TCP frame)
 
     def check(self, model: Any, arm: str, q: np.ndarray, side: float) -> str | None:
-        """None if ``q`` is acceptable, else the first rule it breaks (text)."""
+        """None if ``q`` is acceptable, else the first rule it breaks (text).
+
+        ``side``: +1 / -1 for an arm on the +y / -y side of the platform, 0: no side rule.
+        """
         lo, hi = model.q_limits(arm)
         if np.any(q < lo + self.joint_margin_rad) or np.any(q > hi - self.joint_margin_rad):
             return "joint limit margin"
@@ -155,7 +162,7 @@ class PlanLimits:
             return f"TCP z {p[2]:.3f} m < {self.min_tcp_z_m} m"
         if w[2] < self.min_wrist_z_m:
             return f"wrist z {w[2]:.3f} m < {self.min_wrist_z_m} m"
-        if side * p[1] < self.min_side_y_m or side * w[1] < self.min_side_y_m:
+        if side != 0.0 and (side * p[1] < self.min_side_y_m or side * w[1] < self.min_side_y_m):
             return "other arm's side"
         if model.conditioning(arm, q) < self.min_conditioning:
             return "near a singularity"
@@ -214,8 +221,20 @@ def _candidates(model: Any, arm: str, n_candidates: int, rng: np.random.Generato
     return np.array(qs), np.array(As)
 
 
-def _greedy(As: np.ndarray, n: int, offsets: bool, chosen: Sequence[np.ndarray] = ()) -> list[int]:
-    """Indices of ``n`` candidates chosen greedily for the largest ``log det`` (ridge for the first ones)."""
+def _separated(g: np.ndarray, chosen: Sequence[int], min_cos: float) -> np.ndarray:
+    """Mask of candidates whose gravity direction is more than the separation angle from every chosen one."""
+    if not len(chosen):
+        return np.ones(g.shape[0], dtype=bool)
+    return np.max(g @ g[list(chosen)].T, axis=1) < min_cos
+
+
+def _greedy(As: np.ndarray, n: int, offsets: bool, chosen: Sequence[np.ndarray] = (),
+            g: np.ndarray | None = None, min_cos: float = 1.0) -> list[int]:
+    """Indices of ``n`` candidates chosen greedily for the largest ``log det`` (ridge for the first ones).
+
+    With ``g`` (unit gravity directions of the candidates), a candidate closer than ``acos(min_cos)``
+    to an already picked one is skipped while others remain.
+    """
     scale = np.sqrt(np.einsum("kji,kji->i", As, As) / As.shape[0])   # typical column norm per parameter
     Ac = As / scale
     ridge = 1e-6 * np.eye(4)
@@ -239,6 +258,10 @@ def _greedy(As: np.ndarray, n: int, offsets: bool, chosen: Sequence[np.ndarray] 
             M = Pn
         sign, logdet = np.linalg.slogdet(M + ridge[None])
         logdet = np.where((sign > 0) & available, logdet, -np.inf)
+        if g is not None and picked:
+            sep = _separated(g, picked, min_cos)
+            if np.any(np.isfinite(logdet[sep])):
+                logdet = np.where(sep, logdet, -np.inf)
         i = int(np.argmax(logdet))
         picked.append(i)
         available[i] = False
@@ -261,7 +284,7 @@ def _a_criterion(M: np.ndarray, lever_m: float) -> np.ndarray:
 
 
 def _exchange(As: np.ndarray, picked: list[int], offsets: bool, lever_m: float = 0.3,
-              passes: int = 4) -> list[int]:
+              passes: int = 4, g: np.ndarray | None = None, min_cos: float = 1.0) -> list[int]:
     """Fedorov-style exchange: swap single planned poses for candidates while :func:`_a_criterion` drops."""
     cur = list(picked)
     AtA = np.einsum("cji,cjl->cil", As, As)
@@ -278,6 +301,8 @@ def _exchange(As: np.ndarray, picked: list[int], offsets: bool, lever_m: float =
             s = As[rest].sum(axis=0)
             vals = _a_criterion(info(P[None] + AtA, s[None] + As, len(cur)), lever_m)
             vals[cur] = np.inf
+            if g is not None:
+                vals = np.where(_separated(g, rest, min_cos), vals, np.inf)
             i = int(np.argmin(vals))
             if vals[i] < best * (1.0 - 1e-9):
                 best = float(vals[i])
@@ -297,8 +322,10 @@ def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offset
     limits = limits or PlanLimits()
     rng = np.random.default_rng(seed)
     qs, As = _candidates(model, arm, n_candidates, rng, limits, gravity_m_s2)
-    picked = _greedy(As, min(n_poses, len(qs)), offsets)
-    picked = _exchange(As, picked, offsets)
+    g_c = np.array([gravity_in_tcp(model, arm, q, gravity_m_s2) for q in qs]) / gravity_m_s2
+    min_cos = math.cos(limits.min_separation_rad)
+    picked = _greedy(As, min(n_poses, len(qs)), offsets, g=g_c, min_cos=min_cos)
+    picked = _exchange(As, picked, offsets, g=g_c, min_cos=min_cos)
     q_sel, A_sel = qs[picked], As[picked]
     # visiting order: nearest neighbour in joint space from the holding pose
     try:
@@ -415,6 +442,7 @@ def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: floa
     taus: list[np.ndarray] = []
     t0 = math.nan
     prev_t, prev_q = math.nan, None
+    last_dt_t = math.nan
     still_since = math.nan
     n_moving = 0
     for t, q, tau in samples:
@@ -431,6 +459,7 @@ def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: floa
         moving = prev_q is not None and float(np.max(np.abs(q - prev_q))) > max_joint_speed_rad_s * (t - prev_t)
         if target is not None and float(np.max(np.abs(q - target))) > pose_tolerance_rad:
             moving = True
+        last_dt_t = prev_t if prev_q is not None else t
         prev_t, prev_q = t, q
         if moving or math.isnan(still_since):
             if moving:
@@ -446,7 +475,7 @@ def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: floa
         ts.append(t)
         qs.append(q)
         taus.append(np.asarray(tau, dtype=float))
-        if ts[-1] - ts[0] >= window_s - 1e-9:
+        if ts[-1] - ts[0] + (t - last_dt_t) >= window_s - 1e-9:
             return measure_window(np.array(ts), np.array(qs), np.array(taus),
                                   max_joint_speed_rad_s=max_joint_speed_rad_s, outlier_sigma=outlier_sigma,
                                   n_moving=n_moving)
@@ -506,20 +535,23 @@ class ToolEstimate:
 
 
 def _describe_direction(v: np.ndarray, names: Sequence[str]) -> str:
-    v = v / (np.max(np.abs(v)) or 1.0)
+    """``v`` as "+1.00·name ..." (largest component +1, components below 0.2 left out)."""
+    v = v / (v[int(np.argmax(np.abs(v)))] or 1.0)
     parts = [f"{c:+.2f}·{n}" for c, n in zip(v, names) if abs(c) > 0.2]
     return " ".join(parts)
 
 
 def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement], *, estimate_offsets: bool = True,
                   gravity_m_s2: float = GRAVITY_M_S2, rank_tol: float = 1e-8, max_condition: float = 200.0,
-                  max_com_std_m: float = 0.005, sigma_floor_nm: float = 1e-4,
+                  max_com_std_m: float = 0.005, max_anisotropy: float = 3.0, sigma_floor_nm: float = 1e-4,
                   suggest: bool = True) -> ToolEstimate:
     """Weighted least squares for ``(m, m c)`` (+ joint offsets) from the poses (module docstring).
 
-    Warnings: condition number above ``max_condition``, a CoM standard deviation above
-    ``max_com_std_m``, or unobservable directions; each names the weak parameter and (with
-    ``suggest``) a gravity direction in the TCP frame and a pose to add.
+    Warnings: unobservable load directions; condition number above ``max_condition`` (correlated
+    parameters); a CoM standard deviation above ``max_com_std_m``; a CoM direction whose standard
+    deviation (of ``m·c``) is more than ``max_anisotropy`` times the best one (poses whose gravity
+    directions do not vary enough). With ``suggest`` the warning names the weakest load direction,
+    a gravity direction in the TCP frame and a pose (:func:`suggest_pose`) to add.
     """
     k = len(measurements)
     if k == 0:
@@ -557,10 +589,15 @@ def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement],
 
     unobservable: list[str] = []
     warnings: list[str] = []
-    for i in np.nonzero(~ok)[0]:
-        v = Vt[i] / col
-        if np.max(np.abs(v[:4])) > 1e-6 * np.max(np.abs(v)):
-            unobservable.append(_describe_direction(v, names))
+    # load directions the poses do not determine: null space of the load columns after projecting
+    # out the offset columns (which alone always have full rank)
+    AL = As[:, :4]
+    if estimate_offsets:
+        AO = As[:, 4:]
+        AL = AL - AO @ np.linalg.lstsq(AO, AL, rcond=None)[0]
+    _, SL, VLt = np.linalg.svd(AL, full_matrices=False)
+    for i in np.nonzero(SL <= max(rank_tol, 1e-6) * S[0])[0]:
+        unobservable.append(_describe_direction(VLt[i] / col[:4], PARAM_NAMES))
     theta = x[:4]
     m_kg = float(theta[0])
     com = theta[1:] / m_kg if m_kg != 0 else np.full(3, math.nan)
@@ -573,20 +610,22 @@ def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement],
     if cond > max_condition:
         warnings.append(f"condition number {cond:.0f} > {max_condition:.0f}: the poses are nearly degenerate")
     weak = [(_COM_NAMES[i], float(com_std[i])) for i in range(3) if not (com_std[i] <= max_com_std_m)]
-    if weak:
+    if weak and not unobservable:
         warnings.append("CoM weakly observable: " + ", ".join(f"{nm} std {v * 1e3:.1f} mm" for nm, v in weak))
+    # geometry: is one CoM direction much less determined than the others? (noise-independent)
+    weakest = "; ".join(unobservable)
+    C_mc = C_t[1:, 1:]
+    if not unobservable and np.all(np.isfinite(C_mc)):
+        lam, V = np.linalg.eigh(C_mc)
+        ratio = math.sqrt(lam[-1] / lam[0]) if lam[0] > 0 else math.inf
+        weakest = "CoM along " + _describe_direction(V[:, -1], _COM_NAMES)
+        if ratio > max_anisotropy:
+            warnings.append(f"{weakest} (TCP frame) is {ratio:.1f} x less determined than across it: "
+                            "the gravity directions in the TCP frame do not vary enough")
     if warnings and suggest:
-        # the weakest load direction (largest variance in the scaled load coordinates)
-        sc = col[:4]
         try:
-            qs = [m.q for m in measurements]
-            q_add, g_add = suggest_pose(model, arm, qs, offsets=estimate_offsets, gravity_m_s2=gravity_m_s2)
-            Cs = C_t * np.outer(sc, sc) if not unobservable else None
-            if Cs is not None and np.all(np.isfinite(Cs)):
-                w, V = np.linalg.eigh(Cs)
-                weakest = _describe_direction(V[:, -1], PARAM_NAMES)
-            else:
-                weakest = "; ".join(unobservable)
+            q_add, g_add = suggest_pose(model, arm, [m.q for m in measurements], offsets=estimate_offsets,
+                                        gravity_m_s2=gravity_m_s2)
             warnings.append(f"weakest: {weakest}; add a pose with gravity along [{g_add[0]:+.2f}, {g_add[1]:+.2f}, "
                             f"{g_add[2]:+.2f}] in the TCP frame, e.g. q = ["
                             + ", ".join(f"{math.degrees(v):.1f}" for v in q_add) + "] deg")
