@@ -41,6 +41,14 @@ N per Nm, instead of ``1/s_min`` -> infinity. The estimate there is biased (the 
 direction is attenuated), which is why :meth:`RobotModel.conditioning` reports ``s_min`` for the
 supervisor. Note that ``J`` mixes units ([m] rows and [1] rows), so ``s_min`` is in mixed units
 too, as usual for this measure.
+
+Per cycle the SVD is Eigen's two-sided Jacobi SVD (column-pivoting QR preconditioner, through
+eigenpy, which ships with Pinocchio) of ``J^T``, an object preallocated per arm: about half the
+cost of ``numpy.linalg.svd`` for a 6 x 7 matrix, where numpy's Python wrapper dominates. With
+``J^T = V S U^T`` the undamped estimate is the least-squares solution of ``J^T W = r``
+(``svd.solve``); the damped one uses ``U``, ``S``, ``V`` as above. Jacobi SVD computes small
+singular values to high relative accuracy, so ``s_min`` near a singularity is meaningful.
+An :class:`ArmModel` is not thread-safe (its Pinocchio data and SVD are reused).
 """
 
 from __future__ import annotations
@@ -50,6 +58,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import eigenpy
 import numpy as np
 import pinocchio as pin
 
@@ -170,7 +179,7 @@ class ArmModel:
     """
 
     __slots__ = ("name", "spec", "nq", "damping", "_model", "_data", "_tcp_fid", "_perm", "_inv",
-                 "_q_lower", "_q_upper", "_tau_max", "_hold_q", "_eps2", "_lmax2", "_q_buf")
+                 "_q_lower", "_q_upper", "_tau_max", "_hold_q", "_eps2", "_lmax2", "_q_buf", "_svd")
 
     def __init__(self, name: str, spec: ArmSpec, model: pin.Model, tcp_fid: int, perm: np.ndarray | None,
                  damping: Damping) -> None:
@@ -185,6 +194,9 @@ class ArmModel:
         self._perm = perm
         self._inv = None if perm is None else np.argsort(perm)
         self._q_buf = np.zeros(self.nq)
+        # SVD of J^T (n x 6), thin U and V, allocated once (see the module docstring)
+        self._svd = eigenpy.ColPivHhJacobiSVD(
+            self.nq, 6, int(eigenpy.DecompositionOptions.ComputeThinU) | int(eigenpy.DecompositionOptions.ComputeThinV))
         self._q_lower = self._to_spec(np.array(model.lowerPositionLimit, dtype=float))
         self._q_upper = self._to_spec(np.array(model.upperPositionLimit, dtype=float))
         self._tau_max = self._to_spec(np.array(model.effortLimit, dtype=float))
@@ -246,7 +258,9 @@ class ArmModel:
 
     def conditioning(self, q: object) -> float:
         """Smallest singular value of the 6 x n TCP Jacobian (0 at a singularity)."""
-        return float(np.linalg.svd(self.tcp_jacobian(q), compute_uv=False)[-1])
+        qm = self._vec(q, "q")
+        J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
+        return self._sigma(J)[-1]
 
     # --- statics ------------------------------------------------------------------------------
     def joint_torques(self, q: object, tcp_wrench: object) -> np.ndarray:
@@ -284,14 +298,22 @@ class ArmModel:
         J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
         return self._solve(J, r)[0]
 
+    def _sigma(self, J: np.ndarray) -> list[float]:
+        """Singular values of ``J`` (descending), from the same SVD as :meth:`_solve`."""
+        svd = self._svd
+        svd.compute(J.T)
+        return svd.singularValues().tolist()
+
     def _solve(self, J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, float]:
-        """Damped least squares ``(J J^T + lambda^2 I)^-1 J r`` via the SVD of ``J``; returns (W, s_min)."""
-        U, s, Vt = np.linalg.svd(J, full_matrices=False)
+        """Damped least squares ``(J J^T + lambda^2 I)^-1 J r`` via the SVD of ``J^T``; returns (W, s_min)."""
+        svd = self._svd
+        svd.compute(J.T)                         # J^T = V S U^T (Eigen: matrixU = V, matrixV = U)
+        s = svd.singularValues()
         s_min = float(s[-1])
-        s2 = s * s
-        lam2 = 0.0 if s_min * s_min >= self._eps2 else self._lmax2 * (1.0 - s_min * s_min / self._eps2)
-        gain = s / (s2 + lam2) if lam2 > 0.0 else 1.0 / s
-        return U @ (gain * (Vt @ r)), s_min
+        if s_min * s_min >= self._eps2:          # no damping: least squares of J^T W = r
+            return svd.solve(r), s_min
+        lam2 = self._lmax2 * (1.0 - s_min * s_min / self._eps2)
+        return svd.matrixV() @ (s / (s * s + lam2) * (svd.matrixU().T @ r)), s_min
 
     # --- limits and poses ---------------------------------------------------------------------
     def q_limits(self) -> tuple[np.ndarray, np.ndarray]:
