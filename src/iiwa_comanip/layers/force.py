@@ -198,11 +198,15 @@ def map_magnitude(f: float, min_f: float, max_f: float, max_v: float, continuous
 
 def twist_from_wrench(F_e: Any, T_e: Any, profile: ForceProfile) -> tuple[float, float, float]:
     """Eq. 7-10: ``(v_x [m/s], v_y [m/s], ω_z [rad/s])`` from the fused force [N] and torque [N·m] (base frame)."""
-    c = profile.mapping == "continuous"
-    return (map_magnitude(float(F_e[0]), profile.min_force_n, profile.max_force_n, profile.max_speed_m_s, c),
-            map_magnitude(float(F_e[1]), profile.min_force_n, profile.max_force_n, profile.max_speed_m_s, c),
-            map_magnitude(float(T_e[2]), profile.min_torque_nm, profile.max_torque_nm,
-                          profile.max_angular_speed_rad_s, c))
+    return _twist(float(F_e[0]), float(F_e[1]), float(T_e[2]), profile)
+
+
+def _twist(fx: float, fy: float, tz: float, p: ForceProfile) -> tuple[float, float, float]:
+    """Eq. 7-10 on plain floats ``f_e,x``, ``f_e,y`` [N] and ``t_e,z`` [N·m]."""
+    c = p.mapping == "continuous"
+    return (map_magnitude(fx, p.min_force_n, p.max_force_n, p.max_speed_m_s, c),
+            map_magnitude(fy, p.min_force_n, p.max_force_n, p.max_speed_m_s, c),
+            map_magnitude(tz, p.min_torque_nm, p.max_torque_nm, p.max_angular_speed_rad_s, c))
 
 
 # --------------------------------------------------------------------------- the layer
@@ -217,16 +221,18 @@ class ForceOutput:
     twist: tuple[float, float, float]    #: V = (v_x [m/s], v_y [m/s], ω_z [rad/s]) (eq. 7-10)
 
 
-def _skew(r: tuple[float, float, float]) -> np.ndarray:
-    x, y, z = r
-    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
-
-
 class ForceLayer:
     """Eq. 1-10 for any number of arms (the robot has two) with precomputed tool terms.
 
-    Per arm, with ``S = [m r]×``: ``F_e = R f + [0, 0, m g]`` and, since ``Rᵀ G = −g R[2, :]``,
-    ``T_e = R (t + g S R[2, :])``: five small matrix-vector products, no cross-product calls.
+    Per arm, with ``a = g m r`` (tool weight moment arm, TCP frame) and ``Rᵀ G = −g R[2, :]``
+    (``R[2, :]`` the third row of ``R``), eq. 1-4 become::
+
+        F_e = R f + [0, 0, m g]
+        T_e = R (t + a × R[2, :])
+
+    two 3×3 matrix-vector products and one cross product. They are written out on Python floats
+    (a cycle's 3-vectors are too small for numpy calls to pay off: this halves the layer's time);
+    the outputs are numpy arrays as documented in :class:`ForceOutput`.
     """
 
     def __init__(self, tools: Mapping[str, ToolParams], profile: ForceProfile,
@@ -236,8 +242,10 @@ class ForceLayer:
         self.arms: tuple[str, ...] = tuple(tools)
         self.tools = dict(tools)
         self.gravity_m_s2 = float(gravity_m_s2)
-        self._mg = {a: np.array((0.0, 0.0, t.mass_kg * self.gravity_m_s2)) for a, t in tools.items()}
-        self._gS = {a: self.gravity_m_s2 * _skew(tuple(t.mass_kg * c for c in t.com_m)) for a, t in tools.items()}
+        g = self.gravity_m_s2
+        # per arm: (m g [N], a = g m r [N·m], three components)
+        self._terms = {a: (t.mass_kg * g, g * t.mass_kg * t.com_m[0], g * t.mass_kg * t.com_m[1],
+                           g * t.mass_kg * t.com_m[2]) for a, t in tools.items()}
         self._inv_n = 1.0 / len(self.arms)
         self.profile = profile
 
@@ -255,29 +263,45 @@ class ForceLayer:
         """
         arm_F: dict[str, np.ndarray] = {}
         arm_T: dict[str, np.ndarray] = {}
-        F_sum = np.zeros(3)
-        T_sum = np.zeros(3)
+        sfx = sfy = sfz = stx = sty = stz = 0.0
+        terms = self._terms
         for arm in self.arms:
             try:
                 R = base_R_tcp_by_arm[arm]
                 w = tcp_wrench_by_arm[arm]
             except KeyError:
                 raise ValueError(f"force layer: no base_R_tcp or TCP wrench for arm {arm!r}") from None
-            F = R @ w[:3] + self._mg[arm]
-            T = R @ (w[3:] + self._gS[arm] @ R[2])
-            arm_F[arm] = F
-            arm_T[arm] = T
-            F_sum += F
-            T_sum += T
-        F_e = F_sum * self._inv_n
-        T_e = T_sum * self._inv_n
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+            fx, fy, fz, tx, ty, tz = np.asarray(w, dtype=float).tolist()
+            mg, ax, ay, az = terms[arm]
+            # u = t + a × R[2, :]                                               (eq. 3-4)
+            ux = tx + ay * r22 - az * r21
+            uy = ty + az * r20 - ax * r22
+            uz = tz + ax * r21 - ay * r20
+            # F_e = R f + [0, 0, m g] (eq. 1-2);  T_e = R u (eq. 3-4)
+            Fx = r00 * fx + r01 * fy + r02 * fz
+            Fy = r10 * fx + r11 * fy + r12 * fz
+            Fz = r20 * fx + r21 * fy + r22 * fz + mg
+            Tx = r00 * ux + r01 * uy + r02 * uz
+            Ty = r10 * ux + r11 * uy + r12 * uz
+            Tz = r20 * ux + r21 * uy + r22 * uz
+            arm_F[arm] = np.array((Fx, Fy, Fz))
+            arm_T[arm] = np.array((Tx, Ty, Tz))
+            sfx += Fx
+            sfy += Fy
+            sfz += Fz
+            stx += Tx
+            sty += Ty
+            stz += Tz
+        k = self._inv_n                                                         # eq. 5-6: mean
+        fx_e, fy_e, tz_e = sfx * k, sfy * k, stz * k
         profile = self.profile
         if profile.torque_about_midpoint:
             if base_p_tcp_by_arm is None:
                 raise ValueError("force layer: profile torque_about_midpoint needs base_p_tcp_by_arm")
-            T_e[2] += self._midpoint_moment_z(arm_F, base_p_tcp_by_arm)
-        return ForceOutput(F_e=F_e, T_e=T_e, arm_F_e=arm_F, arm_T_e=arm_T,
-                           twist=twist_from_wrench(F_e, T_e, profile))
+            tz_e += self._midpoint_moment_z(arm_F, base_p_tcp_by_arm)
+        return ForceOutput(F_e=np.array((fx_e, fy_e, sfz * k)), T_e=np.array((stx * k, sty * k, tz_e)),
+                           arm_F_e=arm_F, arm_T_e=arm_T, twist=_twist(fx_e, fy_e, tz_e, profile))
 
     def _midpoint_moment_z(self, arm_F: Mapping[str, np.ndarray], base_p: Mapping[str, Any]) -> float:
         """``mean_i ((p_i − c) × F_i)_z`` with ``c`` the centroid of the TCP positions [N·m]."""
