@@ -5,7 +5,8 @@ ones received so far (DESIGN.md), so the first output equals the first input.
 
 The mean is recomputed from the ring buffer on every update (``K × dim`` additions, one numpy
 call): unlike a running sum it cannot drift, and a large old sample leaves no residue after it
-has dropped out of the window.
+has dropped out of the window. The call is the ufunc's ``np.add.reduce`` into a preallocated
+sum (``np.sum``'s Python wrapper costs twice the reduction itself for K = 20).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
+_add_reduce = np.add.reduce   # (array, axis, dtype, out)
 
 
 class MovingAverage:
@@ -50,7 +53,7 @@ class MovingAverage:
             self._count += 1
             if self._count < self.size:
                 # only the first `count` slots hold samples (they were filled from slot 0)
-                np.sum(self._ring[:self._count], axis=0, out=self._sum)
+                _add_reduce(self._ring[:self._count], 0, None, self._sum)
                 return self._sum / self._count
-        np.sum(self._ring, axis=0, out=self._sum)
+        _add_reduce(self._ring, 0, None, self._sum)
         return self._sum / self.size
