@@ -1,0 +1,564 @@
+"""``iiwa-comanip simulate``: the daemon's controller in lock-step with a simulated world.
+
+The controller, the CANopen master and the four mock CiA 402 drives are the daemon's own
+(:class:`~iiwa_comanip.runtime.daemon.Runtime` around :class:`~iiwa_comanip.runtime.controller.Controller`,
+:class:`~iiwa_comanip.hw.drives.WheelDrives` on a python-can ``virtual`` bus,
+:class:`~iiwa_comanip.hw.mock_drives.MockDrives` on a second instance of the same channel, the UDP
+:class:`~iiwa_comanip.hw.armlink.ArmLinkReceiver` on loopback). Only time is different: a
+:class:`SimClock` is the clock of the master and of the mock drives, and one thread steps everything
+in lock-step on simulated time, so a run is faster than real time and deterministic for a seed.
+
+One cycle ``k`` (``t_k = T0 + k·dt``, ``dt = 1 / loop.rate_hz``)::
+
+    1. world:    plant.step(dt, the mock drives' actual wheel velocities)          (true pose)
+                 wrench = operator.wrench(t since Start, true pose, true twist)
+                 (q, tau) per arm = SimulatedArms.sample(wrench) -> UDP datagrams, stamped t_k
+                 barrier A: poll the arm link until both datagrams are in
+    2. control:  Runtime.cycle(t_k)  (arm link, drives.read, pose, Controller.step, drives.send = 4 RPDO + SYNC)
+    3. drives:   barrier B: wait until the master has received one TPDO per drive per SYNC sent
+                 (so the mock drives applied this cycle's RPDOs, ramped and answered)
+                 mock.step(t_k) (ramps, RPDO / heartbeat timeouts on the simulated clock)
+                 barrier C: every EMCY the mock drives sent has been processed by the master
+    4. score:    true deviation = distance of the TRUE position to the path polyline;
+                 trace row at 15 Hz of simulated time (``runtime.recorder``)
+
+Design choices (determinism):
+
+* **Arm samples** go over the real UDP loopback path (``ArmLinkSender`` -> ``ArmLinkReceiver``),
+  stamped with simulated time; barrier A polls the receiver (with ``now = t_k``) until the cycle's
+  datagrams are counted, so ``Runtime.cycle``'s own poll finds the same latest samples.
+* **CAN**: python-can ``virtual`` delivers into the other bus's queue synchronously, but canopen
+  dispatches on notifier threads; barriers B and C count frames (:class:`CountingVirtualBus` on the
+  sending side, subscriptions on the master's network after its own handlers) and wait for them.
+  A barrier that times out (a stuck thread on a loaded machine) is counted in the summary
+  (``barrier_timeouts``): the run goes on, but is then no longer guaranteed to be reproducible.
+* **Heartbeats** are produced by canopen on wall-clock threads. Faster than real time, their spacing
+  in simulated time grows, so the simulator relaxes the heartbeat timeouts (:data:`SIM_TIMING`). The
+  RPDO timeout stays as configured: "master silent -> drives stop" still holds in simulated time.
+* **Start-up** (NMT, SDO configuration, enable) is blocking code with timeouts: it runs on a clock
+  that follows the wall clock from 0; lock-step then begins at the fixed ``T0 =`` :data:`LOCKSTEP_T0_S`
+  (so every run does the same floating-point arithmetic), after one priming exchange that gives the
+  master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
+* **Pose**: the controller gets the plant's ``measured_pose()`` (no noise by default; optional
+  localization noise and latency, seeded). This keeps the TPDO-fed odometry (notifier thread) out of
+  the deterministic path; the daemon itself uses :class:`~iiwa_comanip.runtime.daemon.Odometry`.
+* Seeds: the subject (``draw_subjects(seed, 1)``) or the adversarial operator, the torque noise of
+  the simulated arms and the localization noise all derive from ``seed``.
+
+Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
+the 15 Hz samples from Start to ARRIVED (``mean``, population ``std``); ``max_deviation_m`` is the
+maximum over EVERY cycle of the run (including the stop after ARRIVED), so the lane check
+``max_deviation_m <= d + 0.01`` is not blind between samples.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any, Callable
+
+import can
+from can.interfaces.virtual import VirtualBus
+
+from iiwa_comanip.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SimClock", "CountingVirtualBus", "SimOptions", "SimResult", "Simulation", "simulate",
+           "SIM_TIMING", "LOCKSTEP_T0_S", "OPERATORS", "LANE_TOLERANCE_M"]
+
+OPERATORS = ("nominal", "adversarial")
+#: the must-hold: the true position never leaves the lane by more than this [m]
+LANE_TOLERANCE_M = 0.01
+#: simulated time at which lock-step begins [s] (start-up must take less wall time than this)
+LOCKSTEP_T0_S = 30.0
+#: drive timing overrides for lock-step runs (see the module docstring): heartbeats relaxed, the
+#: RPDO timeout as configured. 65 s is the largest 16-bit-millisecond consumer time (0x1016).
+SIM_TIMING: dict[str, float] = {"master_heartbeat_timeout_s": 65.0, "drive_heartbeat_timeout_s": 1.0e6}
+_BARRIER_TIMEOUT_S = 2.0
+_EMCY_BASE = 0x80
+_TPDO1_BASE = 0x180
+_SYNC_ID = 0x80
+
+
+class SimClock:
+    """The master's and the mock drives' clock [s].
+
+    Free mode follows the wall clock (``base + elapsed``) for the blocking start-up and shutdown;
+    locked mode returns exactly the value last :meth:`set` (lock-step). Reading is thread-safe (a
+    float attribute); only the simulator thread changes it.
+    """
+
+    def __init__(self, wall: Callable[[], float] = time.monotonic) -> None:
+        self._wall = wall
+        self._base = 0.0
+        self._wall0 = wall()
+        self._locked: float | None = None
+
+    def __call__(self) -> float:
+        t = self._locked
+        return t if t is not None else self._base + (self._wall() - self._wall0)
+
+    def set(self, t_s: float) -> None:
+        """Lock the clock at ``t_s`` (must not go back)."""
+        self._locked = float(t_s)
+
+    def release(self) -> None:
+        """Follow the wall clock again, from the current value."""
+        self._base = self()
+        self._wall0 = self._wall()
+        self._locked = None
+
+
+class CountingVirtualBus(VirtualBus):
+    """A python-can ``virtual`` bus that counts the SYNC, TPDO1 and EMCY frames it sends.
+
+    Sends happen on the simulator thread and on canopen's threads, so counts are taken under a lock.
+    """
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        super().__init__(channel=channel, receive_own_messages=False, **kwargs)
+        self._count_lock = threading.Lock()
+        self.sent_by_id: dict[int, int] = {}
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        super().send(msg, timeout)
+        cob = msg.arbitration_id
+        if cob == _SYNC_ID or _EMCY_BASE < cob < 0x100 or _TPDO1_BASE < cob < 0x200:
+            with self._count_lock:
+                self.sent_by_id[cob] = self.sent_by_id.get(cob, 0) + 1
+
+    def sent(self, cob_id: int) -> int:
+        with self._count_lock:
+            return self.sent_by_id.get(cob_id, 0)
+
+
+class _FrameCounter:
+    """Counts frames the master's canopen network has dispatched (subscribed after its handlers)."""
+
+    def __init__(self, network: Any, cob_ids: list[int]) -> None:
+        self.cond = threading.Condition()
+        self.counts = {c: 0 for c in cob_ids}
+        for c in cob_ids:
+            network.subscribe(c, self._on_frame)
+
+    def _on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self.cond:
+            self.counts[can_id] += 1
+            self.cond.notify_all()
+
+    def wait_at_least(self, targets: dict[int, int], timeout_s: float) -> bool:
+        counts = self.counts
+        with self.cond:
+            return self.cond.wait_for(lambda: all(counts[c] >= n for c, n in targets.items()), timeout_s)
+
+
+class _PlantPose:
+    """``pose_source`` for :class:`Runtime`: the plant's localization (``measured_pose``)."""
+
+    def __init__(self, plant: Any) -> None:
+        self.plant = plant
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return self.plant.measured_pose()
+
+    def update(self, dt_s: float, wheel_rad_s: Any) -> tuple[float, float, float]:
+        return self.plant.measured_pose()
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """One simulated run.
+
+    ``path``: a path file (``config/paths/*.toml``) or the name of a configured path;
+    ``lane_half_width_m`` d [m]; ``operator`` ``"nominal"`` | ``"adversarial"``; ``route``
+    ``"forward"`` | ``"reverse"``; ``max_time_s`` bound on simulated time after Start [s];
+    ``subject`` overrides the nominal subject drawn from ``seed`` (the experiment passes its own);
+    ``settle_s`` simulated time kept after ARRIVED (the platform stops; still lane-checked);
+    ``localization_sigma_m`` / ``localization_latency_s`` optional pose noise / latency.
+    """
+
+    path: str | FsPath = "paper_route"
+    lane_half_width_m: float = 0.25
+    operator: str = "nominal"
+    seed: int = 0
+    route: str = "forward"
+    max_time_s: float = 180.0
+    realtime: bool = False
+    profile: str | None = None
+    subject: Any = None
+    settle_s: float = 1.0
+    torque_noise_nm: float = 0.2
+    torque_bias_nm: float = 0.05
+    localization_sigma_m: float = 0.0
+    localization_latency_s: float = 0.0
+
+    def validate(self) -> None:
+        d = self.lane_half_width_m
+        if not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0):
+            raise ConfigError("--lane-half-width", "lane_half_width_m", d, "a finite number > 0 [m]")
+        if self.operator not in OPERATORS:
+            raise ConfigError("--operator", "operator", self.operator, f"one of {', '.join(OPERATORS)}")
+        if self.route not in ("forward", "reverse"):
+            raise ConfigError("--route", "route", self.route, "forward or reverse")
+        if not (math.isfinite(self.max_time_s) and self.max_time_s > 0):
+            raise ConfigError("--max-time", "max_time_s", self.max_time_s, "a finite number > 0 [s]")
+        for key in ("settle_s", "torque_noise_nm", "torque_bias_nm", "localization_sigma_m",
+                    "localization_latency_s"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError("<SimOptions>", key, v, "a finite number >= 0")
+
+
+@dataclass
+class SimResult:
+    """What a run gives (``summary.json`` holds the scalar fields).
+
+    ``samples``: the 15 Hz samples from Start to the end ``(t [s], progress [%], true deviation [m],
+    x [m], y [m], state)``; ``time_s`` is ``None`` unless the run completed.
+    """
+
+    completed: bool
+    time_s: float | None
+    max_deviation_m: float
+    mean_deviation_m: float
+    std_deviation_m: float
+    faults: list[dict[str, Any]]
+    lane_half_width_m: float
+    lane_excess_m: float
+    path_name: str
+    route: str
+    operator: str
+    seed: int
+    subject: str
+    end_state: str
+    sim_time_s: float
+    cycles: int
+    wall_time_s: float
+    barrier_timeouts: int
+    deviation_samples_m: list[float] = field(default_factory=list)
+    samples: list[tuple[float, float, float, float, float, str]] = field(default_factory=list)
+    path_xy: list[tuple[float, float]] = field(default_factory=list)
+    run_dir: str | None = None
+
+    def summary_fields(self) -> dict[str, Any]:
+        return {
+            "completed": self.completed, "time_s": self.time_s, "max_deviation_m": self.max_deviation_m,
+            "mean_deviation_m": self.mean_deviation_m, "std_deviation_m": self.std_deviation_m,
+            "faults": self.faults, "lane_half_width_m": self.lane_half_width_m,
+            "lane_excess_m": self.lane_excess_m, "lane_ok": self.lane_excess_m <= LANE_TOLERANCE_M,
+            "path": self.path_name, "route": self.route, "operator": self.operator, "seed": self.seed,
+            "subject": self.subject, "end_state": self.end_state, "sim_time_s": self.sim_time_s,
+            "cycles": self.cycles, "wall_time_s": round(self.wall_time_s, 3),
+            "barrier_timeouts": self.barrier_timeouts,
+        }
+
+
+def _resolve_path(config: Any, spec: str | FsPath) -> tuple[str, Any]:
+    """``(name, layers.path.Path)`` from a path file or a configured path name."""
+    from iiwa_comanip.pathfile import load_path
+
+    text = str(spec)
+    known = config.paths.paths
+    if text in known and not FsPath(text).suffix:
+        return text, known[text]
+    pf = load_path(text)                 # PathError naming the file, pose and key
+    return pf.name, pf.path
+
+
+class Simulation:
+    """One lock-step run (see the module docstring); use :func:`simulate`."""
+
+    def __init__(self, config: Any, options: SimOptions, *, controller: Any = None) -> None:
+        options.validate()
+        self.config = config
+        self.options = options
+        self.path_name, base_path = _resolve_path(config, options.path)
+        self.path = base_path.reversed() if options.route == "reverse" else base_path
+        self._base_path = base_path
+        self._controller = controller
+
+    # ------------------------------------------------------------------ hardware
+    def _open(self, clock: SimClock, model: Any, arms: tuple[str, ...]) -> Any:
+        from iiwa_comanip.hw.armlink import ArmLinkReceiver
+        from iiwa_comanip.hw.audio import RecordingAudioBackend
+        from iiwa_comanip.hw.drives import WheelDrives
+        from iiwa_comanip.hw.leds import RecordingLedBackend
+        from iiwa_comanip.hw.mock_drives import MockDrives
+        from iiwa_comanip.runtime.hardware import Hardware, drive_config
+
+        cfg = self.config
+        dcfg = drive_config(cfg, **SIM_TIMING)
+        channel = f"iiwa-comanip-sim-{id(self):x}-{time.monotonic_ns()}"
+        bus = CountingVirtualBus(channel)
+        mock_bus = CountingVirtualBus(channel)
+        mock = drives = link = None
+        try:
+            mock = MockDrives(mock_bus, dcfg, clock=clock, tick_s=None).start()
+            drives = WheelDrives(bus, dcfg, clock=clock)
+            link = ArmLinkReceiver("127.0.0.1", 0, arms=arms, max_age_s=cfg.safety.arm_sample_max_age_s)
+        except BaseException:
+            for closer in (getattr(drives, "close", None), getattr(mock, "stop", None),
+                           getattr(link, "close", None), bus.shutdown, mock_bus.shutdown):
+                if closer is not None:
+                    try:
+                        closer()
+                    except Exception:  # noqa: BLE001 - best effort while failing
+                        pass
+            raise
+        return Hardware(bus, drives, link, RecordingLedBackend(clock=clock), RecordingAudioBackend(clock=clock),
+                        "sim", mock_bus=mock_bus, mock_drives=mock), dcfg
+
+    @staticmethod
+    def _start_drives(hw: Any) -> None:
+        """The blocking bring-up, with a helper thread stepping the mock drives on the free clock."""
+        stop = threading.Event()
+
+        def tick() -> None:
+            while not stop.wait(0.002):
+                try:
+                    hw.mock_drives.step()
+                except Exception:  # noqa: BLE001 - logged, bring-up reports the consequence
+                    log.exception("mock drives: step during start-up failed")
+
+        th = threading.Thread(target=tick, name="sim-mock-startup", daemon=True)
+        th.start()
+        try:
+            hw.drives.start()
+        finally:
+            stop.set()
+            th.join(2.0)
+
+    # ------------------------------------------------------------------ the run
+    def run(self, out_dir: str | FsPath | None = None, *,
+            progress: Callable[[float, float, str], None] | None = None) -> SimResult:
+        import numpy as np
+
+        from iiwa_comanip.hw.armlink import ArmLinkSender
+        from iiwa_comanip.runtime.controller import ControllerState, build_controller
+        from iiwa_comanip.runtime.daemon import Runtime
+        from iiwa_comanip.runtime.recorder import Recorder, TraceRow
+        from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+        from iiwa_comanip.sim.operator import AdversarialOperator, NominalOperator, draw_subjects
+        from iiwa_comanip.sim.plant import LocalizationParams, PlatformParams, PlatformPlant
+
+        opt = self.options
+        cfg = self.config
+        wall0 = time.monotonic()
+        controller = self._controller if self._controller is not None else build_controller(cfg)
+        controller.paths[self.path_name] = self._base_path
+        arms = controller.arms
+        d = float(opt.lane_half_width_m)
+        profile_name = opt.profile or controller.profile_name
+        if profile_name not in controller.profiles:
+            raise ConfigError("--profile", "profile", opt.profile, f"one of {', '.join(sorted(controller.profiles))}")
+        profile = controller.profiles[profile_name]
+
+        # the world, all seeded from opt.seed
+        ss = np.random.SeedSequence(int(opt.seed))
+        rng_arms, rng_loc = (np.random.default_rng(s) for s in ss.spawn(2))
+        loc = LocalizationParams(latency_s=opt.localization_latency_s, sigma_xy_m=opt.localization_sigma_m,
+                                 sigma_yaw_rad=opt.localization_sigma_m / 2.0)
+        start_pose = tuple(float(v) for v in self.path.poses[0])
+        plant = PlatformPlant(PlatformParams.from_geometry(controller.params.geometry), start_pose,
+                              localization=loc, rng=rng_loc)
+        sim_arms = SimulatedArms(controller.model, controller.tools, PartParams(),
+                                 torque_noise_nm=opt.torque_noise_nm, torque_bias_nm=opt.torque_bias_nm,
+                                 rng=rng_arms)
+        subject_name = ""
+        if opt.operator == "nominal":
+            subject = opt.subject if opt.subject is not None else draw_subjects(int(opt.seed), 1)[0]
+            subject_name = subject.name
+            # the robot's admittance as the person feels it: eq. 8-9 on the mean of the two arms
+            admittance = profile.max_speed_m_s / (2.0 * profile.max_force_n)
+            operator: Any = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
+                                            grip_offset_m=tuple(float(v) for v in sim_arms.grip_offset_m[:2]))
+        else:
+            s = cfg.safety
+            # up to the saturation of the force mapping on both arms, below the supervisor's limit
+            operator = AdversarialOperator(int(opt.seed), max_force_n=min(2.4 * profile.max_force_n,
+                                                                          1.6 * s.max_force_n),
+                                           max_torque_nm=2.0 * profile.max_torque_nm)
+
+        clock = SimClock()
+        hw, dcfg = self._open(clock, controller.model, arms)
+        sender = ArmLinkSender("127.0.0.1", hw.arm_link.port, arms=arms)
+        recorder = None
+        result: SimResult | None = None
+        try:
+            self._start_drives(hw)
+            if clock() >= LOCKSTEP_T0_S - 1.0:
+                log.warning("start-up took %.1f s: lock-step begins late, the run may not be reproducible", clock())
+                t0 = math.ceil(clock()) + 1.0
+            else:
+                t0 = LOCKSTEP_T0_S
+            master_net = hw.drives.network
+            node_ids = tuple(dcfg.node_ids)
+            tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
+            emcy_ids = [_EMCY_BASE + n for n in node_ids]
+            counter = _FrameCounter(master_net, tpdo_ids + emcy_ids)
+            runtime = Runtime(cfg, controller, hw, _PlantPose(plant))
+            if out_dir is not None:
+                recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
+            dt = controller.params.dt_s
+            mock = hw.mock_drives
+            link = hw.arm_link
+            barrier_timeouts = 0
+
+            def wait_drives() -> None:
+                nonlocal barrier_timeouts
+                targets = {c: hw.mock_bus.sent(c) for c in emcy_ids}
+                sync_now = hw.bus.sent(_SYNC_ID)
+                n_sync = sync_now - sync_seen[0]
+                sync_seen[0] = sync_now
+                for c in tpdo_ids:
+                    tpdo_target[c] += n_sync
+                targets.update(tpdo_target)
+                if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
+                    barrier_timeouts += 1
+                    log.warning("simulation: CAN barrier timed out at t = %.3f s", clock() - t0)
+                    for c in tpdo_ids:            # resynchronize on what arrived
+                        tpdo_target[c] = counter.counts[c]
+
+            def wait_emcy() -> None:
+                nonlocal barrier_timeouts
+                targets = {c: hw.mock_bus.sent(c) for c in emcy_ids}
+                if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
+                    barrier_timeouts += 1
+
+            # priming exchange at T0: fresh TPDOs on the simulated clock before the first cycle
+            clock.set(t0)
+            sync_seen = [hw.bus.sent(_SYNC_ID)]
+            tpdo_target = {c: counter.counts[c] for c in tpdo_ids}
+            hw.drives.send((0.0,) * len(node_ids))
+            wait_drives()
+            mock.step(t0)
+            wait_emcy()
+
+            n_arms = len(arms)
+            seq = 0
+            loop = None
+            if opt.realtime:
+                from iiwa_comanip.runtime.loop import RateLoop
+                loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+            geom_path = self.path
+            max_dev = 0.0
+            devs: list[float] = []
+            samples: list[tuple[float, float, float, float, float, str]] = []
+            faults: list[dict[str, Any]] = []
+            fault_keys: set[tuple[str, str]] = set()
+            start_k: int | None = None
+            arrived_tau: float | None = None
+            end_tau: float | None = None
+            next_sample = 0
+            k = 0
+            rate = cfg.recorder.rate_hz
+            state = ControllerState.IDLE
+            while True:
+                if loop is not None:
+                    loop.wait_next()
+                k += 1
+                t = t0 + k * dt
+                clock.set(t)
+                # 1. the world
+                plant.step(dt, tuple(mock.velocity_rad_s(n) for n in node_ids))
+                tau = (k - start_k) * dt if start_k is not None else 0.0
+                wrench = (0.0, 0.0, 0.0)
+                if start_k is not None:
+                    wrench = operator.wrench(tau, plant.true_pose, plant.true_twist)
+                seq += 1
+                received0 = link.stats.received
+                for arm, (q, torques) in sim_arms.sample(wrench).items():
+                    sender.send(arm, seq, t, q, torques)
+                deadline = time.monotonic() + _BARRIER_TIMEOUT_S
+                while link.stats.received - received0 < n_arms:
+                    link.poll(t)
+                    if link.stats.received - received0 >= n_arms:
+                        break
+                    if time.monotonic() > deadline:
+                        barrier_timeouts += 1
+                        break
+                    time.sleep(0)
+                # 2. the controller cycle
+                out = runtime.cycle(t)
+                if start_k is None:                 # Start once the controller has seen the pose
+                    controller.start(self.path_name, opt.route, opt.profile, d)
+                    start_k = k
+                # 3. the drives
+                wait_drives()
+                mock.step(t)
+                wait_emcy()
+                # 4. scores
+                state = controller.state
+                if controller.fault is not None:
+                    key = (controller.fault.code.value, controller.fault.message)
+                    if key not in fault_keys:
+                        fault_keys.add(key)
+                        fd = dict(controller.fault.as_dict())
+                        fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - start_k * dt, 3)   # since Start
+                        faults.append(fd)
+                x, y, yaw = plant.true_pose
+                dev = geom_path.distance_to(x, y)
+                if dev > max_dev:
+                    max_dev = dev
+                tau = (k - start_k) * dt
+                if arrived_tau is None and tau * rate >= next_sample - 1e-9:
+                    next_sample = int(tau * rate + 1e-9) + 1
+                    pct = 100.0 * out.progress
+                    devs.append(dev)
+                    samples.append((tau, pct, dev, x, y, state.value))
+                    if recorder is not None:
+                        forces = tuple(out.forces_n.get(a, (math.nan,) * 3) for a in arms)
+                        recorder.offer(tau, TraceRow(tau, (x, y, yaw), pct, dev, tuple(out.V), tuple(out.V_f),
+                                                     tuple(out.V_p), forces, state.value))
+                    if progress is not None:
+                        progress(tau, pct, state.value)
+                if state is ControllerState.ARRIVED and arrived_tau is None:
+                    arrived_tau = tau
+                if end_tau is None and state in (ControllerState.ARRIVED, ControllerState.FAULT,
+                                                 ControllerState.CANCELLED):
+                    end_tau = tau
+                if tau >= opt.max_time_s:
+                    if state is ControllerState.COMANIPULATING:
+                        controller.cancel(f"simulated time limit {opt.max_time_s:g} s")
+                        state = controller.state
+                    break
+                if end_tau is not None and tau - end_tau >= opt.settle_s:
+                    break
+            completed = arrived_tau is not None
+            arr = np.asarray(devs, dtype=float)
+            result = SimResult(
+                completed=completed, time_s=arrived_tau, max_deviation_m=float(max_dev),
+                mean_deviation_m=float(arr.mean()) if arr.size else 0.0,
+                std_deviation_m=float(arr.std()) if arr.size else 0.0, faults=faults, lane_half_width_m=d,
+                lane_excess_m=max(0.0, float(max_dev) - d), path_name=self.path_name, route=opt.route,
+                operator=opt.operator, seed=int(opt.seed), subject=subject_name, end_state=state.value,
+                sim_time_s=(k - (start_k or 0)) * dt, cycles=k, wall_time_s=0.0,
+                barrier_timeouts=barrier_timeouts, deviation_samples_m=list(devs), samples=samples,
+                path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
+                run_dir=str(out_dir) if out_dir is not None else None)
+        finally:
+            clock.release()
+            try:
+                sender.close()
+            finally:
+                hw.close()
+                if recorder is not None and result is None:
+                    recorder.close(completed=False, end_state="error")
+        result.wall_time_s = time.monotonic() - wall0
+        if recorder is not None:
+            recorder.close(**result.summary_fields())
+        return result
+
+
+def simulate(config: Any, options: SimOptions, out_dir: str | FsPath | None = None, *,
+             progress: Callable[[float, float, str], None] | None = None, controller: Any = None) -> SimResult:
+    """Run one simulated co-manipulation (module docstring); writes ``summary.json`` and ``trace.csv``
+    to ``out_dir`` if given. Raises :class:`ConfigError` / :class:`PathError` / :class:`StartRefused`
+    for bad input, :class:`HardwareError` if the simulated drives do not come up."""
+    return Simulation(config, options, controller=controller).run(out_dir, progress=progress)
