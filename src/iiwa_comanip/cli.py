@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "experiment": "experiment",
     "mock-drives": "mock_drives",
+    "sim-arms": "sim_arms",
     "calibrate-tool": "calibrate_tool",
     "teach-path": "teach_path",
     "bench": "bench",
