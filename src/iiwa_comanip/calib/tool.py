@@ -557,8 +557,6 @@ def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement],
     if k == 0:
         raise CalibrationError("no poses measured")
     n = measurements[0].q.shape[0]
-    n_par = 4 + (n if estimate_offsets else 0)
-    names = list(PARAM_NAMES) + ([f"offset_A{j + 1}" for j in range(n)] if estimate_offsets else [])
     rows_A, rows_y, rows_s = [], [], []
     for m in measurements:
         A = gravity_regressor(model, arm, m.q, gravity_m_s2)
