@@ -1,0 +1,79 @@
+"""``iiwa-comanip simulate``: one run of the daemon's controller against a simulated world."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = ("simulate one co-manipulation run (the daemon's controller, mock CAN drives, simulated arms, "
+        "platform and operator), faster than real time; writes summary.json, trace.csv, figure.png")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--path", required=True, metavar="FILE",
+                   help="path file (config/paths/*.toml), or the name of a configured path (e.g. paper_route)")
+    p.add_argument("--lane-half-width", type=float, required=True, metavar="D", help="lane half-width d [m], > 0")
+    p.add_argument("--operator", default="nominal", metavar="KIND",
+                   help="nominal (a simulated subject walking the path) or adversarial (random pushes at the "
+                        "limits in any direction); default nominal")
+    p.add_argument("--seed", type=int, default=0, help="seed of the subject / adversary and the sensor noise (default 0)")
+    p.add_argument("--route", choices=("forward", "reverse"), default="forward", help="direction along the path")
+    p.add_argument("--max-time", type=float, default=180.0, metavar="SECONDS",
+                   help="bound on the simulated time after Start [s]; reaching it ends with completed: false "
+                        "(default 180)")
+    p.add_argument("--realtime", action="store_true", help="pace the simulation at the loop rate (wall clock)")
+    p.add_argument("--profile", default=None, help="force profile (default: the config's default)")
+    p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-figure", action="store_true", help="do not draw figure.png")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
+
+
+def progress_bar(total_label: str, quiet: bool) -> tuple[object, object]:
+    """A tqdm bar on stderr (disabled when not a TTY or quiet) and its update callback."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=100.0, unit="%", desc=total_label, file=sys.stderr, leave=False,
+               disable=quiet or not sys.stderr.isatty(),
+               bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}")
+    state = {"pct": 0.0}
+
+    def update(t_s: float, pct: float, ctl_state: str) -> None:
+        if pct > state["pct"]:
+            bar.update(pct - state["pct"])
+            state["pct"] = pct
+        bar.set_postfix_str(f"t = {t_s:5.1f} s {ctl_state}", refresh=False)
+
+    return bar, update
+
+
+def run(args: argparse.Namespace) -> int:
+    from iiwa_comanip.runtime.config import load_config
+    from iiwa_comanip.sim.simulate import SimOptions, simulate
+
+    options = SimOptions(path=args.path, lane_half_width_m=args.lane_half_width, operator=args.operator,
+                         seed=args.seed, route=args.route, max_time_s=args.max_time, realtime=args.realtime,
+                         profile=args.profile)
+    options.validate()                     # bad d / operator / time before anything starts
+    config = load_config(args.config)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    bar, update = progress_bar(f"{Path(str(args.path)).stem} {args.route} d={args.lane_half_width:g}", args.quiet)
+    try:
+        result = simulate(config, options, out, progress=update)
+    finally:
+        bar.close()  # type: ignore[attr-defined]
+    if not args.no_figure:
+        from iiwa_comanip.sim.figures import run_figure
+
+        run_figure(result, out / "figure.png")
+    status = f"completed in {result.time_s:.2f} s" if result.completed else f"NOT completed ({result.end_state})"
+    print(f"{result.path_name} {result.route}, {result.operator}{' ' + result.subject if result.subject else ''}, "
+          f"d = {result.lane_half_width_m:g} m, seed {result.seed}: {status}; deviation max "
+          f"{result.max_deviation_m:.3f} m, mean {result.mean_deviation_m:.3f} m, std {result.std_deviation_m:.3f} m"
+          f"{'' if result.lane_excess_m <= 0.01 else f'; LANE EXCEEDED by {result.lane_excess_m:.3f} m'}"
+          f"; faults: {', '.join(f['code'] for f in result.faults) or 'none'}; "
+          f"{result.sim_time_s:.1f} s simulated in {result.wall_time_s:.1f} s")
+    print(f"results in {out}/ (summary.json, trace.csv{'' if args.no_figure else ', figure.png'})")
+    return 0
