@@ -12,7 +12,7 @@ Endpoints (every error is JSON ``{"error": "..."}``):
 ``/api/cancel``         POST    empty body or ``{}``
 ``/api/reset``          POST    empty body or ``{}``
 ``/api/profile``        POST    ``{"profile"}``
-``/``, ``/tablet``,     GET     the pages (``static/``), served from the package: no CDN, no build step
+``/``, ``/tablet``,     GET     the pages (``static/``, also as ``/tablet.html``, ``/projector.html``): no CDN
 ``/projector``
 ======================  ======  ===================================================================
 
@@ -421,10 +421,12 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
         return RedirectResponse("/tablet")
 
     @app.get("/tablet")
+    @app.get("/tablet.html")
     async def tablet() -> FileResponse:
         return FileResponse(STATIC_DIR / "tablet.html", media_type="text/html")
 
     @app.get("/projector")
+    @app.get("/projector.html")
     async def projector() -> FileResponse:
         return FileResponse(STATIC_DIR / "projector.html", media_type="text/html")
 
@@ -483,7 +485,7 @@ def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, l
     app = create_app(core)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
                             ws="websockets-sansio", ws_max_size=4096, limit_concurrency=128,
-                            timeout_keep_alive=5)
+                            timeout_keep_alive=5, timeout_graceful_shutdown=1)
     server = uvicorn.Server(config)
 
     parent = mp.parent_process()

@@ -1,0 +1,227 @@
+"""Tablet and projector pages in headless Chromium, through the real bridge and server process,
+over the fake controller (iiwa_comanip.ui.fake)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import httpx
+import pytest
+
+from iiwa_comanip.ui.bridge import UiBridge, UiConfig
+from iiwa_comanip.ui.fake import FakeController, FakeLoop
+
+from .conftest import shot
+
+TOKEN = "e2e-token-0123456789"
+PATHS = {"hall-a": [(0.0, 0.0), (3.0, 4.0), (6.0, 4.0)], "hall-b": [(0.0, 0.0), (-2.0, 1.0), (-4.0, 0.0)]}
+PROFILES = ["normal", "slow"]
+POSE = (1.0, 2.0, 0.5)     # known platform pose (x, y, yaw) in the map frame
+
+
+class Rig:
+    def __init__(self, **cfg) -> None:
+        self.bridge = UiBridge()
+        self.bridge.start(UiConfig(token=TOKEN, port=0, **cfg), list(PATHS), PROFILES)
+        self.loop = FakeLoop(self.bridge, FakeController(PATHS, PROFILES, pose=POSE)).start()
+        self.url = self.bridge.url
+
+    def reset(self, **kw) -> FakeController:
+        with self.loop.lock:
+            self.loop.ctrl = FakeController(PATHS, PROFILES, pose=POSE, **kw)
+            return self.loop.ctrl
+
+    def status(self) -> dict:
+        return httpx.get(self.url + "/api/status").json()
+
+    def close(self) -> None:
+        self.loop.stop()
+        self.bridge.stop()
+
+
+@pytest.fixture(scope="module")
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def wait_state(page, state: str, timeout_ms: float = 10000) -> None:
+    page.wait_for_function("s => document.body.dataset.state === s", arg=state, timeout=timeout_ms)
+
+
+def open_tablet(page, url: str, token: str = TOKEN, state: str = "IDLE") -> None:
+    page.goto(f"{url}/tablet#token={token}")
+    page.wait_for_function("() => document.body.dataset.ready === 'true'", timeout=10000)
+    wait_state(page, state)
+
+
+# ------------------------------------------------------------------ tablet
+def test_start_then_cancel_from_the_tablet(rig: Rig, page) -> None:
+    ctrl = rig.reset()
+    open_tablet(page, rig.url)
+    assert page.evaluate("location.hash") == ""  # token taken out of the address bar
+    assert page.evaluate("localStorage.getItem('iiwa-comanip-token')") == TOKEN
+    assert page.locator("#reset").is_disabled()
+    page.select_option("#path", "hall-b")
+    page.select_option("#route", "reverse")
+    page.select_option("#profile", "slow")
+    page.fill("#lane", "0.65")
+    page.click("#start")
+    wait_state(page, "COMANIPULATING")
+    with rig.loop.lock:
+        assert (ctrl.path, ctrl.route, ctrl.profile, ctrl.lane_half_width_m) == ("hall-b", "reverse", "slow", 0.65)
+    page.wait_for_function("() => document.body.dataset.cues === 'start'")
+    page.wait_for_function("() => document.getElementById('message').textContent === 'start accepted'")
+    assert page.locator("#v-path").inner_text() == "hall-b (reverse, slow)"
+    shot(page, "tablet-comanipulating")
+
+    # Cancel: fixed on screen, visible without scrolling, one tap
+    box = page.locator("#cancel").bounding_box()
+    assert box is not None and box["height"] >= 80 and box["y"] + box["height"] <= 768
+    page.click("#cancel")
+    wait_state(page, "CANCELLED")
+    assert rig.status()["state"] == "CANCELLED"
+    assert page.evaluate("document.body.dataset.cues") == "start"  # cancel is not a "start" cue
+
+
+def test_arrival_plays_the_destination_cue_once(rig: Rig, page) -> None:
+    rig.reset(progress_pct_s=400.0)
+    open_tablet(page, rig.url)
+    page.click("#start")
+    wait_state(page, "ARRIVED")
+    page.wait_for_function("() => document.body.dataset.cues === 'start,arrived'")
+    time.sleep(0.3)  # more statuses with the same events arrive: no replay
+    assert page.evaluate("document.body.dataset.cues") == "start,arrived"
+    assert page.locator("#v-progress").inner_text() == "100 %"
+
+
+def test_reset_after_a_fault(rig: Rig, page) -> None:
+    ctrl = rig.reset()
+    with rig.loop.lock:
+        ctrl.inject_fault("ARM_LINK_LOST", "no sample from the left arm for 0.12 s")
+    open_tablet(page, rig.url, state="FAULT")
+    assert page.locator("#faults").inner_text() == "ARM_LINK_LOST: no sample from the left arm for 0.12 s"
+    assert page.locator("#start").is_disabled() and page.locator("#reset").is_enabled()
+    shot(page, "tablet-fault")
+    page.click("#reset")
+    wait_state(page, "IDLE")
+    assert page.locator("#faults").inner_text() == ""
+
+
+def test_refused_start_is_shown(rig: Rig, page) -> None:
+    rig.reset(refuse_start="platform 0.42 m outside the lane (half width 0.30 m)")
+    open_tablet(page, rig.url)
+    page.click("#start")
+    page.wait_for_function("() => document.getElementById('message').textContent.startsWith('start refused')")
+    assert "0.42 m outside the lane" in page.locator("#message").inner_text()
+    assert rig.status()["state"] == "IDLE"
+
+
+def test_wrong_token_in_the_browser_changes_nothing(rig: Rig, page) -> None:
+    rig.reset()
+    open_tablet(page, rig.url, token="not-the-token")
+    page.click("#start")
+    page.wait_for_function("() => document.getElementById('message').textContent.startsWith('start not sent')")
+    assert page.locator("#token-panel").is_visible()
+    time.sleep(0.2)
+    st = rig.status()
+    assert st["state"] == "IDLE" and st["last_command_result"] is None
+
+
+def test_security_cases_leave_the_state_unchanged(rig: Rig) -> None:
+    rig.reset()
+    good = json.dumps({"path": "hall-a", "route": "forward"})
+    cases = [
+        ({}, good),                                            # no token
+        ({"Authorization": "Bearer wrong-token"}, good),       # wrong token
+        ({"Authorization": f"Bearer {TOKEN}"}, "{not json"),   # garbage JSON
+        ({"Authorization": f"Bearer {TOKEN}"}, json.dumps({"path": "hall-a", "route": "forward",
+                                                           "pad": "x" * 10000})),  # oversized body
+        ({"Authorization": f"Bearer {TOKEN}"}, json.dumps({"path": "nowhere", "route": "forward"})),
+    ]
+    codes = []
+    for headers, body in cases:
+        r = httpx.post(rig.url + "/api/start", content=body, headers={**headers, "Content-Type": "application/json"})
+        codes.append(r.status_code)
+        assert "error" in r.json()
+    assert codes == [401, 401, 400, 413, 422]
+    time.sleep(0.2)  # several loop cycles: a command that slipped through would show up
+    st = rig.status()
+    assert st["state"] == "IDLE" and st["last_command_result"] is None
+    with rig.loop.lock:
+        assert rig.loop.ctrl.state == "IDLE" and rig.loop.ctrl.last_command_result is None
+
+
+# ------------------------------------------------------------------ projector
+def eq28_deg(pose: tuple[float, float, float], target: tuple[float, float]) -> float:
+    """Eq. 28 written out here on its own: D = map_H_base^-1 * map_T_path[i+1]."""
+    x, y, yaw = pose
+    tx, ty = target[0] - x, target[1] - y
+    dX = math.cos(yaw) * tx + math.sin(yaw) * ty
+    dY = -math.sin(yaw) * tx + math.cos(yaw) * ty
+    return math.degrees(math.atan2(dY, dX))
+
+
+def drawn_floor_angle_deg(page, rotation_deg: int, flip: bool) -> float:
+    """Measure the arrow on the screen (tail -> tip) and undo the projector mounting:
+    screen (right, down) -> picture (right, up) -> un-rotate -> un-flip -> robot frame (x up, y left)."""
+    c = page.evaluate("""() => {
+        const r = id => { const b = document.getElementById(id).getBoundingClientRect();
+                          return [b.x + b.width / 2, b.y + b.height / 2]; };
+        return {tail: r('arrow-tail'), tip: r('arrow-tip')};
+    }""")
+    sx, sy = c["tip"][0] - c["tail"][0], c["tip"][1] - c["tail"][1]
+    ix, iy = sx, -sy
+    a = math.radians(-rotation_deg)
+    ix, iy = math.cos(a) * ix - math.sin(a) * iy, math.sin(a) * ix + math.cos(a) * iy
+    if flip:
+        ix = -ix
+    return math.degrees(math.atan2(-ix, iy))  # x forward = up, y left = -right
+
+
+def angle_diff_deg(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize("rotation_deg,flip", [(0, False), (90, True)])
+def test_projector_arrow_points_along_eq28(browser, rotation_deg: int, flip: bool) -> None:
+    rig = Rig(projector_rotation_deg=rotation_deg, projector_flip=flip)
+    ctx = browser.new_context(viewport={"width": 800, "height": 600})
+    try:
+        page = ctx.new_page()
+        page.goto(rig.url + "/projector")
+        page.wait_for_function("() => document.body.dataset.state === 'IDLE'")
+        assert page.locator("#arrow").is_hidden()
+        for path, route, target in (("hall-a", "forward", PATHS["hall-a"][1]),
+                                    ("hall-b", "reverse", PATHS["hall-b"][1])):
+            rig.reset()
+            r = httpx.post(rig.url + "/api/start", json={"path": path, "route": route},
+                           headers={"Authorization": f"Bearer {TOKEN}"})
+            assert r.status_code == 202
+            page.wait_for_function("() => document.body.dataset.state === 'COMANIPULATING'")
+            page.wait_for_function("() => !document.getElementById('arrow').classList.contains('hidden')")
+            expected = eq28_deg(POSE, target)
+            attr = float(page.locator("#arrow").get_attribute("data-angle-deg"))
+            assert angle_diff_deg(attr, expected) < 0.01
+            assert angle_diff_deg(drawn_floor_angle_deg(page, rotation_deg, flip), expected) < 1.0
+            shot(page, f"projector-{path}-rot{rotation_deg}-flip{int(flip)}")
+            httpx.post(rig.url + "/api/cancel", headers={"Authorization": f"Bearer {TOKEN}"})
+            page.wait_for_function("() => document.body.dataset.state === 'CANCELLED'")
+            assert page.locator("#arrow").is_hidden()
+    finally:
+        ctx.close()
+        rig.close()
+
+
+def test_projector_shows_the_movement_direction(rig: Rig, page) -> None:
+    rig.reset(speed_m_s=0.25)
+    page.goto(rig.url + "/projector")
+    page.wait_for_function("() => document.body.dataset.state === 'IDLE'")
+    httpx.post(rig.url + "/api/start", json={"path": "hall-a", "route": "forward"},
+               headers={"Authorization": f"Bearer {TOKEN}"})
+    page.wait_for_function("() => !document.getElementById('movement').classList.contains('hidden')")
+    assert float(page.locator("#movement").get_attribute("data-angle-deg")) == pytest.approx(0.0, abs=1e-6)
+    shot(page, "projector-moving")
