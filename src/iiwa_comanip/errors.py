@@ -163,3 +163,12 @@ class PosePacketError(PoseStreamError):
         self.reason = reason
         self.detail = detail
         super().__init__(f"pose stream datagram: {reason}" + (f" ({detail})" if detail else ""))
+
+
+class BenchError(ComanipError):
+    """A benchmark part could not run or did not report (``part``: e.g. ``loop 500 Hz``)."""
+
+    def __init__(self, part: str, reason: str) -> None:
+        self.part = part
+        self.reason = reason
+        super().__init__(f"bench {part}: {reason}")
