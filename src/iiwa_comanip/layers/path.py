@@ -60,7 +60,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from iiwa_comanip.errors import PathError, StartRefused
-from iiwa_comanip.limiter import max_speed_for_distance
+from iiwa_comanip.limiter import max_speed_for_distance, stopping_distance_m
 
 __all__ = [
     "MIN_SEGMENT_M",
@@ -265,6 +265,11 @@ class Braking:
     decel_m_s2: float
     jerk_m_s3: float = math.inf
     latency_s: float = 0.0
+    #: ``None``: the margin limits only the velocity toward the nearest wall (normal at the closest
+    #: path point). A number ``eps`` [m] >= 0 adds the look-ahead margin: the speed along the motion
+    #: is limited so that a stop fits in the exit distance of the ray along the motion out of the
+    #: lane inflated by ``eps`` (walls ahead: the outer wall of a bend, the end cap).
+    ahead_tolerance_m: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.decel_m_s2) and self.decel_m_s2 > 0.0):
@@ -273,6 +278,13 @@ class Braking:
             raise ValueError(f"Braking.jerk_m_s3 = {self.jerk_m_s3!r}: must be > 0 (inf = no jerk limit)")
         if not (math.isfinite(self.latency_s) and self.latency_s >= 0.0):
             raise ValueError(f"Braking.latency_s = {self.latency_s!r}: must be a finite number >= 0")
+        eps = self.ahead_tolerance_m
+        if eps is not None and not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0.0):
+            raise ValueError(f"Braking.ahead_tolerance_m = {eps!r}: must be None or a finite number >= 0 [m]")
+
+    def stopping_distance_m(self, speed_m_s: float) -> float:
+        """Stopping distance [m] from ``speed_m_s`` (:func:`iiwa_comanip.limiter.stopping_distance_m`)."""
+        return stopping_distance_m(speed_m_s, self.decel_m_s2, self.jerk_m_s3, self.latency_s)
 
     def max_speed_m_s(self, distance_m: float) -> float:
         """Largest speed [m/s] that can still stop within ``distance_m`` (limiter's inverse model)."""
@@ -306,7 +318,8 @@ class Lane:
     State: the active segment and progress; :meth:`reset` initialises them from a start pose.
     """
 
-    __slots__ = ("path", "half_width_m", "mode", "arrival_radius_m", "braking", "_seg", "_paper", "_last")
+    __slots__ = ("path", "half_width_m", "mode", "arrival_radius_m", "braking", "_seg", "_paper", "_last",
+                 "_tin", "_tout")
 
     def __init__(self, path: Path, half_width_m: float, mode: LaneMode = "projection",
                  arrival_radius_m: float = 0.15, braking: Braking | None = None) -> None:
@@ -332,6 +345,9 @@ class Lane:
         self._paper = mode == "paper"
         self._seg = 0
         self._last = PathStep((0.0, 0.0, 0.0), 0, 1, 0.0, 0.0, 0.0, False, False)
+        # ray-cast scratch (one interval per segment), allocated once
+        self._tin = [0.0] * path.num_segments
+        self._tout = [0.0] * path.num_segments
 
     # -- queries --------------------------------------------------------------------------------
 
@@ -447,6 +463,35 @@ class Lane:
         k0, cx, cy, dev = path.closest(x, y)
         if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
             return self._report(x, y, (0.0, 0.0, 0.0), True, t_i, dev)
+        ox, oy, limited = self._correct(x, y, yaw, vx, vy, dt_s, k0, cx, cy, dev, self.braking)
+        if not limited:
+            return self._report(x, y, (vx, vy, wz), False, t_i, dev)
+        return self._report(x, y, (ox, oy, wz), True, t_i, dev)
+
+    def guard(self, map_pose: Sequence[float], twist: Sequence[float], dt_s: float,
+              braking: Braking | None = None) -> tuple[tuple[float, float, float], bool]:
+        """The lane applied to an arbitrary twist, e.g. the motion limiter's output (post-limiter guard).
+
+        Same correction as :meth:`step` (braking margins, eq. 21-27 projection) on ``twist`` =
+        ``(vx, vy, wz)`` in the base frame, with ``braking`` instead of the lane's own margin
+        (``None``: projection only). No segment tracking: the window of the look-ahead uses the
+        active segment of the last :meth:`step` / :meth:`observe`. Returns ``(twist, limited)``;
+        ``wz`` passes unchanged, ``|v_out| <= |v_in|``. A non-finite pose or twist gives zero.
+        """
+        x, y, yaw = float(map_pose[0]), float(map_pose[1]), float(map_pose[2])
+        vx, vy, wz = float(twist[0]), float(twist[1]), float(twist[2])
+        if not dt_s > 0.0 or not math.isfinite(dt_s):
+            raise ValueError(f"dt_s = {dt_s!r}: must be a finite number > 0 [s]")
+        if not all(math.isfinite(v) for v in (x, y, yaw, vx, vy, wz)):
+            return (0.0, 0.0, 0.0), True
+        k0, cx, cy, dev = self.path.closest(x, y)
+        ox, oy, limited = self._correct(x, y, yaw, vx, vy, dt_s, k0, cx, cy, dev, braking)
+        return ((ox, oy, wz) if limited else (vx, vy, wz)), limited
+
+    def _correct(self, x: float, y: float, yaw: float, vx: float, vy: float, dt_s: float, k0: int,
+                 cx: float, cy: float, dev: float, braking: Braking | None) -> tuple[float, float, bool]:
+        """Steps 1-4 of the module docstring on the base-frame linear velocity; ``(vx', vy', limited)``."""
+        path = self.path
         r = dev if dev > self.half_width_m else self.half_width_m   # outside: distance must not grow
 
         # base -> map (eq. 13/21): v_map = map_R_base (vx, vy)
@@ -455,9 +500,9 @@ class Lane:
         my = s * vx + c * vy
         limited = False
 
-        if self.braking is not None:
+        if braking is not None:
             # outward normal at p: gradient of dist(p, P); on the centre line, the segment's normal
-            vmax = self.braking.max_speed_m_s(r - dev)
+            vmax = braking.max_speed_m_s(r - dev)
             if dev > 1e-9:
                 nx, ny = (x - cx) / dev, (y - cy) / dev
                 vn = mx * nx + my * ny
@@ -491,8 +536,11 @@ class Lane:
                 if (qx - x) * (qx - x) + (qy - y) * (qy - y) > step2:
                     # non-convex corner: project onto the convex capsule of p's segment instead
                     qx, qy = self._project_capsule(k0, px, py, r)
+        if braking is not None and braking.ahead_tolerance_m is not None:
+            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r, k0, braking)
+            limited = limited or slowed
         if not limited:
-            return self._report(x, y, (vx, vy, wz), False, t_i, dev)
+            return vx, vy, False
         # eq. 26: back to the base frame
         ex = (qx - x) / dt_s
         ey = (qy - y) / dt_s
@@ -505,7 +553,152 @@ class Lane:
             g = n_in / n_out if n_out > 0.0 else 0.0
             ox *= g
             oy *= g
-        return self._report(x, y, (ox, oy, wz), True, t_i, dev)
+        return ox, oy, True
+
+    # -- braking ahead ----------------------------------------------------------------------------
+
+    def _brake_ahead(self, x: float, y: float, qx: float, qy: float, dt_s: float, r: float, k0: int,
+                     braking: Braking) -> tuple[float, float, bool]:
+        """Slow the step ``p -> q`` so that a stop along its direction ends inside the lane (+ tolerance).
+
+        The exit distance ``L`` of the ray from ``p`` along ``u = (q - p)/|q - p|`` out of the lane
+        inflated by ``eps = braking.ahead_tolerance_m`` (:meth:`exit_distance_m`), and the speed
+        ``v = |q - p|/dt`` is limited to ``v_max(L)`` (the limiter's inverse stopping model), so the
+        stopping distance ``v·t_l + v·a/(2j) + v²/(2a)`` fits in ``L``. Returns the new ``q`` and
+        whether it moved. If the shortened step would land outside the radius ``r`` (a reflex
+        corner of the lane), the position is held.
+        """
+        ex = qx - x
+        ey = qy - y
+        step = math.hypot(ex, ey)
+        if step <= 1e-12:
+            return qx, qy, False
+        v = step / dt_s
+        need = braking.stopping_distance_m(v)
+        ux, uy = ex / step, ey / step
+        free = self._exit_distance(x, y, ux, uy, r + braking.ahead_tolerance_m, need, k0)
+        if free >= need:
+            return qx, qy, False
+        v_ok = braking.max_speed_m_s(free)
+        new_step = v_ok * dt_s
+        if new_step > free:
+            new_step = free
+        if new_step >= step:
+            return qx, qy, False
+        nx = x + ux * new_step
+        ny = y + uy * new_step
+        if new_step > 0.0 and self.path.closest(nx, ny)[3] > r:
+            return x, y, True
+        return nx, ny, True
+
+    def exit_distance_m(self, x: float, y: float, ux: float, uy: float, tolerance_m: float = 0.0,
+                        horizon_m: float = math.inf) -> float:
+        """Distance [m] from ``(x, y)`` along the unit direction ``(ux, uy)`` to the first exit from the
+        lane inflated by ``tolerance_m``, looked for up to ``horizon_m`` (returns ``horizon_m`` or more
+        if there is none before). Only the capsules of the segments within an arc-length window of
+        ``horizon_m + d + tolerance`` around the active and the nearest segment count, which can only
+        shorten the answer (conservative). 0 if the point is outside the inflated lane.
+        """
+        n = math.hypot(ux, uy)
+        if not n > 0.0:
+            raise ValueError(f"direction ({ux!r}, {uy!r}) must be non-zero")
+        k0, _, _, dev = self.path.closest(x, y)
+        r = max(dev, self.half_width_m)
+        return self._exit_distance(x, y, ux / n, uy / n, r + tolerance_m, horizon_m, k0)
+
+    def _exit_distance(self, x: float, y: float, ux: float, uy: float, R: float, horizon: float,
+                       k0: int) -> float:
+        """Ray cast against the union of the capsules (radius ``R``) of the windowed segments.
+
+        Each capsule is convex, so the ray meets it in one interval ``[t_in, t_out]``: the hull of
+        the intervals of its rectangle (slab clipping) and its two end disks. The intervals are
+        merged from ``t = 0``; the end of the merged run is the first exit. Stops as soon as the
+        run reaches ``horizon``.
+        """
+        p = self.path
+        ax, ay, sx, sy, ln, s0 = p._ax, p._ay, p._ux, p._uy, p._len, p._s0
+        i = self._seg
+        lo_k, hi_k = (i, k0) if i <= k0 else (k0, i)
+        window = horizon + R
+        s_lo = s0[lo_k] - window
+        s_hi = s0[hi_k] + ln[hi_k] + window
+        last = len(ln) - 1
+        while lo_k > 0 and s0[lo_k - 1] + ln[lo_k - 1] >= s_lo:
+            lo_k -= 1
+        while hi_k < last and s0[hi_k + 1] <= s_hi:
+            hi_k += 1
+        tin = self._tin
+        tout = self._tout
+        m = 0
+        R2 = R * R
+        inf = math.inf
+        for k in range(lo_k, hi_k + 1):
+            wx = x - ax[k]
+            wy = y - ay[k]
+            dirx, diry = sx[k], sy[k]
+            length = ln[k]
+            a_in, a_out = inf, -inf
+            # disk at the start pose
+            beta = ux * wx + uy * wy
+            disc = beta * beta - (wx * wx + wy * wy - R2)
+            if disc >= 0.0:
+                sq = math.sqrt(disc)
+                a_in, a_out = -beta - sq, -beta + sq
+            # disk at the end pose
+            bx = wx - dirx * length
+            by = wy - diry * length
+            beta = ux * bx + uy * by
+            disc = beta * beta - (bx * bx + by * by - R2)
+            if disc >= 0.0:
+                sq = math.sqrt(disc)
+                if -beta - sq < a_in:
+                    a_in = -beta - sq
+                if -beta + sq > a_out:
+                    a_out = -beta + sq
+            # rectangle 0 <= along <= length, |across| <= R (Liang-Barsky)
+            al = wx * dirx + wy * diry
+            ac = -wx * diry + wy * dirx
+            du = ux * dirx + uy * diry
+            dn = -ux * diry + uy * dirx
+            lo, hi = -inf, inf
+            if abs(du) > 1e-12:
+                t1 = -al / du
+                t2 = (length - al) / du
+                if t1 > t2:
+                    t1, t2 = t2, t1
+                lo, hi = t1, t2
+            elif not 0.0 <= al <= length:
+                lo, hi = inf, -inf
+            if lo <= hi:
+                if abs(dn) > 1e-12:
+                    t1 = (-R - ac) / dn
+                    t2 = (R - ac) / dn
+                    if t1 > t2:
+                        t1, t2 = t2, t1
+                    if t1 > lo:
+                        lo = t1
+                    if t2 < hi:
+                        hi = t2
+                elif not -R <= ac <= R:
+                    lo, hi = inf, -inf
+            if lo <= hi:
+                if lo < a_in:
+                    a_in = lo
+                if hi > a_out:
+                    a_out = hi
+            if a_in <= a_out and a_out > 0.0:
+                tin[m] = a_in
+                tout[m] = a_out
+                m += 1
+        reach = 0.0
+        grown = True
+        while grown and reach < horizon:
+            grown = False
+            for j in range(m):
+                if tin[j] <= reach < tout[j]:
+                    reach = tout[j]
+                    grown = True
+        return reach
 
     def _project_capsule(self, k: int, px: float, py: float, r: float) -> tuple[float, float]:
         """Projection of ``(px, py)`` onto the capsule of radius ``r`` around segment ``k`` (convex)."""
