@@ -53,7 +53,7 @@ def test_shipped_config_is_valid() -> None:
 def test_relative_paths_resolve_against_the_config_file(cfgdir: Path) -> None:
     c = load_config(cfgdir / "robot.toml", env={})
     assert c.robot.arms["left"].tool == cfgdir / "tools" / "left_default.toml"
-    assert c.profiles.file == cfgdir / "profiles.toml" and c.recorder.directory == cfgdir / "runs"
+    assert c.profiles.file == cfgdir / "profiles.toml" and c.recorder.directory is None
 
 
 def test_missing_key(cfgdir: Path) -> None:

@@ -319,7 +319,8 @@ class RecorderSection:
     """``[recorder]``: per-run trace and summary."""
 
     enabled: bool = opt(True, doc="record a trace and a summary per run")
-    directory: Path = opt(Path("runs"), doc="where run directories are created")
+    directory: Path | None = opt(None, doc="where run directories are created; absent: `$STATE_DIRECTORY/runs` "
+                                 "under systemd (StateDirectory=), else `runs` in the current directory")
     rate_hz: float = opt(15.0, doc="trace rate (paper: 15 Hz)", unit="Hz", lo=0.0, hi=200.0, lo_open=True)
 
 

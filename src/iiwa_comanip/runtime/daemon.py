@@ -302,7 +302,7 @@ class Daemon:
         from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
         from iiwa_comanip.runtime.loop import RateLoop
         from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
-        from iiwa_comanip.runtime.recorder import Recorder, make_run_dir
+        from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
         from iiwa_comanip.runtime.rt import setup_realtime
 
         cfg = self.config
@@ -347,7 +347,7 @@ class Daemon:
                 ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
                 log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
             if cfg.recorder.enabled:
-                run_dir = opt.run_dir or make_run_dir(cfg.recorder.directory, "run")
+                run_dir = opt.run_dir or make_run_dir(cfg.recorder.directory or default_runs_dir(), "run")
                 recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
                 log.info("recording to %s", run_dir)
             pinger = WatchdogPinger(notifier)

@@ -26,6 +26,7 @@ import csv
 import json
 import logging
 import math
+import os
 import threading
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -112,6 +113,12 @@ class Summary:
         extra = d.pop("extra")
         d.update(extra)
         return d
+
+
+def default_runs_dir() -> Path:
+    """``$STATE_DIRECTORY/runs`` under systemd (``StateDirectory=``), else ``./runs``."""
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return Path(state) / "runs" if state else Path.cwd() / "runs"
 
 
 def make_run_dir(base_dir: str | Path, label: str = "run", now: datetime | None = None) -> Path:
