@@ -116,12 +116,13 @@ def test_start_is_queued_with_validated_args(h: Harness) -> None:
     assert h.queued() == [(cid, "start", GOOD_START)]
 
 
-def test_start_optional_fields_default_to_none(h: Harness) -> None:
+def test_start_optional_fields_absent_or_null_are_left_out(h: Harness) -> None:
     r = h.client.post("/api/start", json={"path": "hall-b", "route": "reverse"}, headers=AUTH)
     assert r.status_code == 202
-    [(_, kind, args)] = h.queued()
-    assert kind == "start"
-    assert args == {"path": "hall-b", "route": "reverse", "profile": None, "lane_half_width_m": None}
+    r = h.client.post("/api/start", json={"path": "hall-b", "route": "reverse", "profile": None,
+                                          "lane_half_width_m": None}, headers=AUTH)
+    assert r.status_code == 202
+    assert [(k, a) for _, k, a in h.queued()] == [("start", {"path": "hall-b", "route": "reverse"})] * 2
 
 
 @pytest.mark.parametrize("kind", ["cancel", "reset"])
@@ -226,8 +227,9 @@ def test_any_start_body_is_either_a_valid_command_or_a_json_error(body: object) 
         [(_, kind, args)] = q
         assert kind == "start"
         assert args["path"] in PATHS and args["route"] in ("forward", "reverse")
-        assert args["profile"] in PROFILES + [None]
-        lane = args["lane_half_width_m"]
+        assert set(args) <= {"path", "route", "profile", "lane_half_width_m"}
+        assert args.get("profile") in PROFILES + [None]
+        lane = args.get("lane_half_width_m")
         assert lane is None or 0 < lane <= h.cfg.max_lane_half_width_m
     else:
         assert r.status_code in (400, 422)

@@ -141,7 +141,8 @@ def _name(obj: dict[str, Any], key: str, known: list[str], optional: bool) -> st
 
 def validate_start(obj: dict[str, Any], paths: list[str], profiles: list[str],
                    max_lane_half_width_m: float) -> dict[str, Any]:
-    """Start body -> command args, or :class:`ApiError` 400/422."""
+    """Start body -> command args (``path``, ``route``, and ``profile`` / ``lane_half_width_m``
+    only when given), or :class:`ApiError` 400/422."""
     _check_keys(obj, _START_KEYS, {"path", "route"})
     path = _name(obj, "path", paths, optional=False)
     route = _name(obj, "route", list(ROUTES), optional=False)
@@ -153,7 +154,12 @@ def validate_start(obj: dict[str, Any], paths: list[str], profiles: list[str],
         lane = float(lane)
         if not (math.isfinite(lane) and 0.0 < lane <= max_lane_half_width_m):
             raise ApiError(422, f"lane_half_width_m = {lane!r}: allowed (0, {max_lane_half_width_m:g}] m")
-    return {"path": path, "route": route, "profile": profile, "lane_half_width_m": lane}
+    args: dict[str, Any] = {"path": path, "route": route}
+    if profile is not None:          # absent or null: the controller keeps its current profile
+        args["profile"] = profile
+    if lane is not None:             # absent or null: the path's configured lane half width
+        args["lane_half_width_m"] = lane
+    return args
 
 
 def validate_profile(obj: dict[str, Any], profiles: list[str]) -> dict[str, Any]:
