@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from typing import Any, Callable
 
 import can
 
-from iiwa_comanip.errors import HardwareError
+from iiwa_comanip.errors import ConfigError, HardwareError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
@@ -34,6 +35,30 @@ _virtual_ids = itertools.count(1)
 #: (The HIL and integration tests exercise the real timeouts with configs of their own.)
 MOCK_TIMING: dict[str, float] = {"rpdo_timeout_s": 0.5, "tpdo_timeout_s": 0.5,
                                  "master_heartbeat_timeout_s": 1.0, "drive_heartbeat_timeout_s": 1.0}
+
+
+#: Environment variable: a factor >= 1 on the master's *blocking* CAN timeouts (boot-up, SDO, state
+#: transition, stop), for slow emulated test rigs (``tests/hil`` sets it to ``IIWA_HIL_TIME_SCALE``
+#: under qemu). It never touches the drives' communication timeouts, which come from ``[can]``.
+CAN_TIMEOUT_SCALE_ENV = "IIWA_COMANIP_CAN_TIMEOUT_SCALE"
+_BLOCKING_TIMEOUTS = ("bootup_timeout_s", "sdo_timeout_s", "transition_timeout_s", "stop_timeout_s")
+
+
+def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
+    """``DriveConfig`` overrides from :data:`CAN_TIMEOUT_SCALE_ENV` (empty when it is unset)."""
+    text = (os.environ if environ is None else environ).get(CAN_TIMEOUT_SCALE_ENV, "")
+    if not text:
+        return {}
+    try:
+        scale = float(text)
+    except ValueError:
+        scale = math.nan
+    if not (math.isfinite(scale) and 1.0 <= scale <= 1000.0):
+        raise ConfigError("environment", CAN_TIMEOUT_SCALE_ENV, text, "a number in [1, 1000]")
+    base = DriveConfig()
+    if scale != 1.0:
+        log.warning("%s=%g: blocking CAN timeouts stretched (test rigs only)", CAN_TIMEOUT_SCALE_ENV, scale)
+    return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
 def drive_config(config: Any, **overrides: Any) -> DriveConfig:
@@ -167,6 +192,7 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
         raise HardwareError(f"--hw {mode!r}: allowed 'real' or 'mock'")
     arms = tuple(config.robot.arms)
     overrides = dict(MOCK_TIMING if mode == "mock" else {})
+    overrides.update(blocking_timeout_overrides())
     overrides.update(drive_overrides or {})
     dcfg = drive_config(config, **overrides)
     if mode == "real":
