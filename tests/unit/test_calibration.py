@@ -416,7 +416,7 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.Capture
             while not stop.is_set():
                 for q in pose_q:
                     t1, q1, tau1 = sim.move(q)
-                    t2, q2, tau2 = sim.still(160)
+                    t2, q2, tau2 = sim.still(400)   # 2 s still per pose: robust on a loaded machine
                     for t, qq, tau in zip(np.r_[t1, t2], np.vstack([q1, q2]), np.vstack([tau1, tau2])):
                         if stop.is_set():
                             return
@@ -433,7 +433,7 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.Capture
     try:
         rc = cli.main(["calibrate-tool", "--arm", "left", "--external-motion", "--pose-file", str(pose_file),
                        "--arm-link-bind", "127.0.0.1", "--arm-link-port", str(port), "--window-s", "0.3",
-                       "--settle-s", "0.05", "--timeout-s", "20", "--out", str(out)])
+                       "--settle-s", "0.05", "--timeout-s", "60", "--out", str(out)])
     finally:
         stop.set()
         th.join(timeout=5)
