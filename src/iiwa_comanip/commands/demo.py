@@ -1,0 +1,239 @@
+"""``iiwa-comanip demo``: the main job on the embedded default configuration.
+
+The daemon (``iiwa-comanip run --hw mock``: the CANopen master with four mock CiA 402 drives on a
+virtual CAN bus, simulated arms on the UDP arm link, the simulated platform) with a nominal simulated
+operator carrying the part along the first shipped path (forward, d = the config's default), the
+operator interface on localhost, a Start issued once the daemon is READY, a live one-line status
+(rewritten in place on a terminal, a plain line about every second otherwise), and a summary at the
+end. It ends a second after ARRIVED (or after a fault / cancel), or at ``--max-time``.
+
+Unlike ``simulate``, this runs in real time on the wall clock: it is the daemon itself.
+Deviation in the status and the summary is the TRUE platform position's distance to the path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import socket
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, TextIO
+
+HELP = ("the main job: the daemon with mock drives, simulated arms and a simulated operator carrying the "
+        "part along the first shipped path, the UI on localhost, a live status line and a summary")
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-time", type=float, default=90.0, metavar="SECONDS",
+                   help="stop after this long in any case (default 90)")
+    p.add_argument("--no-ui", action="store_true", help="do not start the operator interface")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated operator (default 0)")
+    p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="trace and summary here (default: a new directory under the recorder directory)")
+
+
+#: loop-overrun streak [cycles] that latches a fault in the demo (see ``run``)
+DEMO_OVERRUN_STREAK = 40
+
+
+def _start_ui(config: Any) -> Any:
+    """The operator interface server (as the daemon starts it), on a free port if the configured
+    one is taken; ``None`` (and a message) if it cannot start.
+
+    The demo starts it BEFORE the daemon and hands it to the runtime on the first cycle, so that the
+    server's start-up (a spawned process, ~1 s) does not fall between enabling the drives and the
+    first cycle (the mock drives would stop on their RPDO timeout).
+    """
+    from iiwa_comanip.errors import ConfigError, UiError
+    from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
+
+    u = config.ui
+    bind = None
+    if not _port_free(u.bind_host, u.port):
+        print(f"port {u.port} on {u.bind_host} is in use: serving the operator interface on a free port")
+        bind = f"{u.bind_host}:0"
+    try:
+        ui_cfg = apply_overrides(UiConfig(token=u.token, bind_host=u.bind_host, port=u.port,
+                                          projector_rotation_deg=u.projector_rotation_deg,
+                                          projector_flip=u.projector_flip), bind)
+        bridge = UiBridge()
+        bridge.start(ui_cfg, sorted(config.paths.paths), sorted(config.profiles.profiles))
+    except (UiError, ConfigError) as exc:
+        print(f"the operator interface could not start ({exc}); continuing without it")
+        return None
+    return bridge
+
+
+def _port_free(host: str, port: int) -> bool:
+    if port == 0:
+        return True
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+class StatusLine:
+    """The live status: rewritten in place on a TTY (10 Hz), a plain line every second otherwise.
+
+    Also scores the run on the TRUE pose of the simulated platform (15 Hz samples), and asks the
+    daemon to stop (SIGTERM to this process, which the daemon handles with a controlled stop) one
+    second after ARRIVED, a fault or a cancel.
+    """
+
+    def __init__(self, path: Any, stream: TextIO = sys.stdout, settle_s: float = 1.0, ui: Any = None) -> None:
+        self.path = path
+        self.ui = ui
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.period_s = 0.1 if self.tty else 1.0
+        self.settle_s = settle_s
+        self._next_print = 0.0
+        self._next_sample = 0.0
+        self.devs: list[float] = []
+        self.max_dev = 0.0
+        self.t_start: float | None = None
+        self.t_arrived: float | None = None
+        self.t_end: float | None = None
+        self.end_state = ""
+        self.stop_requested = False
+        self.ui_url_shown = False
+        self.width = 0
+
+    def __call__(self, runtime: Any, t: float) -> None:
+        from iiwa_comanip.runtime.controller import ControllerState
+
+        ctl = runtime.controller
+        out = runtime.last
+        world = runtime.hw.world
+        state = ctl.state
+        if not self.ui_url_shown:
+            self.ui_url_shown = True
+            if self.ui is not None and runtime.ui is None:
+                runtime.ui = self.ui          # the demo started the UI server before the daemon
+            if runtime.ui is not None and getattr(runtime.ui, "url", ""):
+                self._line(f"operator interface: {runtime.ui.url}/  (projector: {runtime.ui.url}/projector.html)",
+                           final=True)
+        if state is ControllerState.COMANIPULATING and self.t_start is None:
+            self.t_start = t
+        dev = math.nan
+        if world is not None:
+            x, y, _ = world.plant.true_pose
+            dev = self.path.distance_to(x, y)
+            if self.t_start is not None and self.t_end is None:
+                self.max_dev = max(self.max_dev, dev)
+                if t >= self._next_sample:
+                    self._next_sample = t + 1.0 / 15.0
+                    self.devs.append(dev)
+        if self.t_end is None and self.t_start is not None and state in (
+                ControllerState.ARRIVED, ControllerState.FAULT, ControllerState.CANCELLED):
+            self.t_end = t
+            self.end_state = state.value
+            if state is ControllerState.ARRIVED:
+                self.t_arrived = t
+        if self.t_end is not None and not self.stop_requested and t - self.t_end >= self.settle_s:
+            self.stop_requested = True
+            signal.raise_signal(signal.SIGTERM)       # the daemon's handler: controlled stop, exit 0
+        if t >= self._next_print and out is not None:
+            self._next_print = t + self.period_s
+            vx, vy, _ = out.twist_cmd
+            forces = " ".join(f"{a} {math.hypot(f[0], f[1]):4.1f} N" for a, f in out.forces_n.items())
+            text = (f"{t:6.1f} s  {state.value:<14s} {100 * out.progress:5.1f} %  dev {dev:5.3f} m  "
+                    f"speed {math.hypot(vx, vy):4.2f} m/s  {forces}")
+            if ctl.fault is not None:
+                text += f"  fault {ctl.fault.code.value}: {ctl.fault.message}"
+            self._line(text)
+
+    def _line(self, text: str, final: bool = False) -> None:
+        if self.tty:
+            pad = max(0, self.width - len(text))
+            self.stream.write("\r" + text + " " * pad + ("\n" if final else ""))
+            self.width = 0 if final else len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.tty and self.width:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.width = 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from iiwa_comanip.errors import ConfigError
+    from iiwa_comanip.runtime.config import load_config
+    from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.runtime.recorder import make_run_dir
+    from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
+
+    if not (math.isfinite(args.max_time) and args.max_time > 0):
+        raise ConfigError("--max-time", "max_time", args.max_time, "a finite number > 0 [s]")
+    if not args.verbose:
+        logging.getLogger().setLevel(logging.WARNING)     # the status line is the output
+    config = load_config(args.config)
+    paths = config.paths.paths
+    if not paths:
+        raise ConfigError(str(config.file), "paths.directory", config.paths.directory, "a directory with path files")
+    name = sorted(paths)[0]              # the daemon's mock platform starts at the first pose of this one
+    path = paths[name]
+    d = float(config.paths.lane_half_width_m)
+    profile = config.default_profile
+    subject = draw_subjects(args.seed, 1)[0]
+    run_dir = args.run_dir or make_run_dir(config.recorder.directory, "demo")
+
+    def options() -> DaemonOptions:
+        operator = NominalOperator(subject, path, d,
+                                   admittance_m_s_per_n=profile.max_speed_m_s / (2.0 * profile.max_force_n))
+        return DaemonOptions(hw="mock", ui=False, realtime=False, max_time_s=args.max_time,
+                             run_dir=run_dir, operator=operator, on_cycle=status,
+                             auto_start={"path": name, "route": "forward", "lane_half_width_m": d})
+
+    # No real-time guarantees on a development machine: tolerate longer overrun streaks (the
+    # supervisor's default latches a fault after 5 late cycles in a row, meant for the robot).
+    if config.safety.overrun_streak < DEMO_OVERRUN_STREAK:
+        config = replace(config, safety=replace(config.safety, overrun_streak=DEMO_OVERRUN_STREAK))
+    print(f"demo: path {name} forward, d = {d:g} m, simulated operator {subject.name} (seed {args.seed}), "
+          f"mock drives on a virtual CAN bus; up to {args.max_time:g} s")
+    bridge = None
+    if not args.no_ui and config.ui.enabled:
+        bridge = _start_ui(config)
+    status = StatusLine(path, ui=bridge)
+    t0 = time.monotonic()
+    try:
+        daemon = Daemon(config, options())
+        rc = daemon.run()
+    finally:
+        status.finish()
+        if bridge is not None:
+            bridge.stop()
+    wall = time.monotonic() - t0
+    devs = status.devs
+    mean = sum(devs) / len(devs) if devs else math.nan
+    summary = daemon.summary
+    faults = []
+    if summary is not None:
+        faults = summary.extra.get("faults", [])
+    if status.t_arrived is not None and status.t_start is not None:
+        outcome = f"ARRIVED in {status.t_arrived - status.t_start:.1f} s"
+    elif status.end_state:
+        outcome = f"ended in {status.end_state}"
+    else:
+        outcome = f"not finished within {args.max_time:g} s"
+    fault_text = "; ".join(f"{f.get('code')}: {f.get('message')}" for f in faults) or "none"
+    print(f"summary: {outcome}; deviation of the true platform position: max {status.max_dev:.3f} m, "
+          f"mean {mean:.3f} m (d = {d:g} m); faults: {fault_text}")
+    print(f"run directory: {run_dir}  ({wall:.0f} s)")
+    if rc != 0:
+        return rc
+    return 0 if status.t_arrived is not None else 3
