@@ -537,7 +537,8 @@ class Lane:
                     # non-convex corner: project onto the convex capsule of p's segment instead
                     qx, qy = self._project_capsule(k0, px, py, r)
         if braking is not None and braking.ahead_tolerance_m is not None:
-            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r, k0, braking)
+            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r, self._ahead_radius(dev, braking.ahead_tolerance_m),
+                                               k0, braking)
             limited = limited or slowed
         if not limited:
             return vx, vy, False
@@ -557,12 +558,21 @@ class Lane:
 
     # -- braking ahead ----------------------------------------------------------------------------
 
-    def _brake_ahead(self, x: float, y: float, qx: float, qy: float, dt_s: float, r: float, k0: int,
+    def _ahead_radius(self, dev: float, eps: float) -> float:
+        """Radius of the lane the look-ahead ray is cast against: ``d + eps``, not relative to the
+        current deviation (so a platform that drifted past ``d`` cannot ratchet the margin outward);
+        for a point outside it, its own distance (it may only move inward, or along a straight wall)."""
+        R = self.half_width_m + eps
+        grown = dev * (1.0 + 1e-12) + 1e-12
+        return grown if grown > R else R
+
+    def _brake_ahead(self, x: float, y: float, qx: float, qy: float, dt_s: float, r: float, R: float, k0: int,
                      braking: Braking) -> tuple[float, float, bool]:
         """Slow the step ``p -> q`` so that a stop along its direction ends inside the lane (+ tolerance).
 
         The exit distance ``L`` of the ray from ``p`` along ``u = (q - p)/|q - p|`` out of the lane
-        inflated by ``eps = braking.ahead_tolerance_m`` (:meth:`exit_distance_m`), and the speed
+        of radius ``R`` (``d + eps``, ``eps = braking.ahead_tolerance_m``, see :meth:`_ahead_radius`;
+        :meth:`exit_distance_m`), and the speed
         ``v = |q - p|/dt`` is limited to ``v_max(L)`` (the limiter's inverse stopping model), so the
         stopping distance ``v·t_l + v·a/(2j) + v²/(2a)`` fits in ``L``. Returns the new ``q`` and
         whether it moved. If the shortened step would land outside the radius ``r`` (a reflex
@@ -576,7 +586,7 @@ class Lane:
         v = step / dt_s
         need = braking.stopping_distance_m(v)
         ux, uy = ex / step, ey / step
-        free = self._exit_distance(x, y, ux, uy, r + braking.ahead_tolerance_m, need, k0)
+        free = self._exit_distance(x, y, ux, uy, R, need, k0)
         if free >= need:
             return qx, qy, False
         v_ok = braking.max_speed_m_s(free)
@@ -598,13 +608,14 @@ class Lane:
         if there is none before). Only the capsules of the segments within an arc-length window of
         ``horizon_m + d + tolerance`` around the active and the nearest segment count, which can only
         shorten the answer (conservative). 0 if the point is outside the inflated lane.
+        (:meth:`step` casts against ``max(d + tolerance, deviation)``, so a platform outside the
+        inflated lane may still move inward.)
         """
         n = math.hypot(ux, uy)
         if not n > 0.0:
             raise ValueError(f"direction ({ux!r}, {uy!r}) must be non-zero")
         k0, _, _, dev = self.path.closest(x, y)
-        r = max(dev, self.half_width_m)
-        return self._exit_distance(x, y, ux / n, uy / n, r + tolerance_m, horizon_m, k0)
+        return self._exit_distance(x, y, ux / n, uy / n, self.half_width_m + tolerance_m, horizon_m, k0)
 
     def _exit_distance(self, x: float, y: float, ux: float, uy: float, R: float, horizon: float,
                        k0: int) -> float:
