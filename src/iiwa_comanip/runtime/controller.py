@@ -72,10 +72,21 @@ class ControllerParams:
     led_dead_band_m_s: float = 0.03
     led_blink_period_s: float = 0.5
     require_vacuum: bool = False
-    #: braking model of the lane's wall margin: fraction of the profile's acceleration limit assumed
-    #: available for braking, and the latency [s] between a command and the wheels following it.
+    #: braking model of the lane's wall margin (V_p, before the limiter): fraction of the profile's
+    #: acceleration limit assumed available for braking, and the latency [s] between a command and
+    #: the wheels following it. The margin limits the speed toward the nearest wall and, along the
+    #: motion, toward the walls ahead (bends, end cap) of the lane inflated by
+    #: ``brake_ahead_tolerance_m`` [m] (``None``: nearest wall only).
     brake_fraction: float = 0.8
     brake_latency_s: float = 0.03
+    brake_ahead_tolerance_m: float | None = 0.005
+    #: post-limiter lane guard (the limiter's output, which the drives follow): the drives' profile
+    #: deceleration at the wheel [rad/s^2] (CiA 402 0x6084, ``[can] profile_decel_rad_s2``), the
+    #: fraction of it assumed available, and the latency [s] from a command to the wheels braking
+    #: (one cycle + CAN + the drives' velocity loop). ``drive_decel_rad_s2 = None`` disables the guard.
+    drive_decel_rad_s2: float | None = 20.0
+    drive_brake_fraction: float = 0.8
+    drive_brake_latency_s: float = 0.04
 
 
 @dataclass(slots=True)
@@ -146,6 +157,7 @@ class Controller:
         self.force_layer = ForceLayer(self.tools, profile)
         self.filter = MovingAverage(profile.filter_size)
         self.limiter = MotionLimiter(params.dt_s, self._limits(profile))
+        self._guard_braking = self._drive_braking()
         self.leds = LedPattern(params.led_dead_band_m_s, params.led_blink_period_s)
         self.supervisor = Supervisor(params.safety)
         self.state = ControllerState.IDLE
@@ -324,6 +336,14 @@ class Controller:
         target = V_p if self.state is ControllerState.COMANIPULATING else ZERO3
         cmd = self.limiter.step(target, emergency=emergency)
         cmd = (float(cmd[0]), float(cmd[1]), float(cmd[2]))
+        if mission is not None and pose_finite and self._guard_braking is not None:
+            # post-limiter lane guard (see _drive_braking): the twist the drives follow must keep the
+            # next commanded position in the lane and a stop along the motion inside it
+            guarded, clipped = mission.lane.guard(inp.pose, cmd, p.dt_s, self._guard_braking)
+            if clipped:
+                cmd = guarded
+                if all(math.isfinite(c) for c in cmd):
+                    self.limiter.reset(current_twist=cmd)    # no wind-up: restart from what was sent
         if not all(math.isfinite(c) for c in cmd):
             cmd = ZERO3
         wheels = mecanum.ik(p.geometry, *cmd)
@@ -395,27 +415,39 @@ class Controller:
         return MotionLimits.from_profile(profile)
 
     def _braking(self, profile: ForceProfile) -> Braking:
+        """The lane's wall margin on V_p: what the motion limiter can brake (DESIGN.md, "Drive
+        deceleration is finite": ``v_toward_wall <= sqrt(2 a_brake distance_to_wall)``, here with the
+        limiter's jerk and a latency, toward the nearest wall and along the motion to the walls ahead)."""
         return Braking(decel_m_s2=self.params.brake_fraction * profile.max_accel_m_s2,
-                       jerk_m_s3=profile.max_jerk_m_s3, latency_s=self.params.brake_latency_s)
+                       jerk_m_s3=profile.max_jerk_m_s3, latency_s=self.params.brake_latency_s,
+                       ahead_tolerance_m=self.params.brake_ahead_tolerance_m)
+
+    def _drive_braking(self) -> Braking | None:
+        """The post-limiter guard's margin: what the wheel drives can brake.
+
+        The lane's margin on V_p assumes the limiter's deceleration, but the limiter lags behind V_p
+        (jerk-limited, and it cannot turn at once), so the twist actually sent may still head at a
+        wall ahead too fast. The guard applies the lane (projection + margins) to the limiter's
+        output with the drives' braking: a wheel ramp ``alpha`` [rad/s^2] brakes a planar twist at
+        ``alpha·r·|v|/(|vx| + |vy|) >= alpha·r/sqrt(2)`` [m/s^2] (the fastest wheel carries
+        ``(|vx| + |vy|)/r``), times ``drive_brake_fraction`` for rotation and margin, no jerk
+        limit (trapezoidal ramp), ``drive_brake_latency_s``. If it clips the command, the limiter
+        restarts from the clipped twist, so it does not wind up against the wall.
+        """
+        p = self.params
+        if p.drive_decel_rad_s2 is None:
+            return None
+        decel = p.drive_brake_fraction * p.drive_decel_rad_s2 * p.geometry.wheel_radius_m / math.sqrt(2.0)
+        return Braking(decel_m_s2=decel, jerk_m_s3=math.inf, latency_s=p.drive_brake_latency_s,
+                       ahead_tolerance_m=p.brake_ahead_tolerance_m or 0.0)
 
 
 def build_controller(config: Any, model: Any | None = None) -> Controller:
     """A :class:`Controller` from a loaded :class:`~iiwa_comanip.runtime.config.Config`."""
-    from pathlib import Path
+    from iiwa_comanip.model import RobotModel
 
-    from iiwa_comanip.model import SHIPPED_ARMS, ArmSpec, RobotModel
-    from iiwa_comanip.resources import urdf_path
-
-    robot = config.robot
     if model is None:
-        arms = {}
-        for name, a in robot.arms.items():
-            shipped = SHIPPED_ARMS.get(name)
-            same = (shipped is not None and tuple(a.joints) == shipped.joint_names and a.mount is None
-                    and (robot.urdf is None or Path(robot.urdf).resolve() == urdf_path().resolve()))
-            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
-        mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
-        model = RobotModel.from_urdf(robot.urdf, arms=arms, mounts=mounts or None)
+        model = RobotModel.from_config(config.robot)
     plat = config.platform
     geometry = mecanum.MecanumGeometry(wheel_radius_m=plat.wheel_radius_m, lx_m=plat.lx_m, ly_m=plat.ly_m,
                                        max_wheel_speed_rad_s=plat.max_wheel_speed_rad_s)
