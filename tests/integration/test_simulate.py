@@ -100,9 +100,6 @@ def test_bad_path_file_names_the_pose(tmp_path: Path, capsys: pytest.CaptureFixt
     assert str(bad) in err and "pose 1" in err
 
 
-@pytest.mark.xfail(strict=True, reason="lane/limiter composition (layers/path.py, controller lane part) is being "
-                   "fixed in another room; seed 3 left the lane by 0.062 m at d = 0.25 m. Remove this mark "
-                   "when the fix lands (strict: an XPASS fails)")
 def test_adversarial_operator_keeps_the_platform_in_the_lane(tmp_path: Path) -> None:
     """The must-hold under random pushes at the limits: the TRUE position stays within d + 0.01 m."""
     out = tmp_path / "adv"
