@@ -31,9 +31,29 @@ period ``dt``, and returns the corrected twist ``V_p`` (eq. 27):
      (zero linear velocity). Kept for comparison only.
 
 4. *Twist* (eq. 26-27): ``V_p = (map_R_base^T (p* - p) / dt, wz)``. ``wz`` passes unchanged.
+5. *Walls ahead* (``Braking.ahead_tolerance_m = eps`` set): the normal at the closest point does not
+   see the outer wall of a bend or the end cap until the platform is past the vertex. The step
+   ``p -> p*`` is therefore also limited along its own direction ``u``: the ray from ``p`` along ``u``
+   is cast against the union of the capsules of radius ``R = d + eps`` (each capsule is convex, so
+   the ray meets it in one interval; the intervals are merged from ``t = 0``; the end of the run is
+   the exit distance ``L``), and the speed is limited so that the stopping distance fits:
+   ``v*t_l + v*a/(2j) + v^2/(2a) <= L``. Only the segments within an arc-length window of
+   ``L_needed + R`` around the active and the nearest segment are cast against (fewer capsules
+   can only shorten ``L``: conservative, and the cost does not grow with the path). ``eps`` is what
+   lets the platform slide along a curved wall (a ray tangent to an arc of radius ``d`` leaves the
+   inflated arc after ``sqrt(2 d eps)``, so sliding is slow but not blocked); a stop may end up
+   to ``eps`` past the wall. ``R`` is ``d + eps``, not relative to the current deviation, so lag
+   cannot ratchet the margin outward; a platform already past ``d + eps`` may only move inward
+   (or along a straight wall).
+
+:meth:`Lane.guard` applies the same correction (1-5) to any twist with a given braking, without
+touching the segment tracking: the controller runs it on the motion limiter's output with the
+drives' deceleration (the limiter lags behind ``V_p``, so the twist actually sent, not only
+``V_p``, must satisfy the lane).
 
 Invariants (tested with hypothesis): ``dist(p + map_R_base V_p dt, P) <= max(d, dist(p, P))``, at bends
-too; ``|V_p| <= |V_f|`` (the layer never adds motion the operator did not ask for); ``wz`` unchanged.
+too; ``|V_p| <= |V_f|``; a platform that follows the guarded command with a finite deceleration
+and a lag known to the braking model stays within ``d + eps`` (tests/unit/test_path_ahead.py) (the layer never adds motion the operator did not ask for); ``wz`` unchanged.
 A platform already outside the lane (e.g. after a localisation jump) may only move so that its
 distance to the path does not grow.
 
@@ -48,8 +68,10 @@ arc length of the projection on the active segment, clamped to the segment: it i
 the platform is pushed along the path, and jumps forward when the segment advances at the inside
 of a bend (the operator took the shortcut).
 
-Cost: two passes over the segments per cycle in pure Python floats (no array allocation);
-about 10-20 us for a 10-pose path on a desktop core (see the report in docs/architecture.md).
+Cost: two passes over the segments per cycle in pure Python floats (no array allocation), plus
+the ray cast over the windowed segments (scratch lists allocated once): on the paper route
+(7 poses) about 11.5 us per :meth:`Lane.step` without the look-ahead, 15 us with it, 9 us per
+:meth:`Lane.guard` (2-core shared machine, along the route at 0.9 m/s).
 """
 
 from __future__ import annotations
