@@ -286,6 +286,8 @@ class LoopResult:
     #: run it on the virtual bus (a real 1 Mbit/s bus could not carry it)
     bus_load_fraction: float = math.nan
     bus_load_limit_lifted: bool = False
+    #: the controller's latched fault at the end (code, message, seconds after the loop started), or None
+    fault: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -390,6 +392,10 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
         st = loop.stats()
         state = controller.state.value
         exceptions = runtime.exceptions
+        fault = None
+        if controller.fault is not None:
+            fault = controller.fault.as_dict()
+            fault["t_s"] = round(controller.fault.t_s - (t0 if t0 is not None else 0.0), 3)
     finally:
         if froze_gc:
             restore_gc()
@@ -399,7 +405,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
                       overruns=st.overruns, skipped=st.skipped, max_overrun_streak=st.max_overrun_streak,
                       work_p50_us=st.work_p50_us, work_p99_us=st.work_p99_us, work_max_us=st.work_max_us,
                       realtime=rt_report, state=state, exceptions=exceptions, baseline=baseline,
-                      bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted)
+                      bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault)
 
 
 def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.PathLike[str] | None = None,
@@ -485,7 +491,8 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
     ``step_to_pinocchio_ratio``, ``step_iterations``, ``loop`` (rate in Hz as a string ->
     ``p50_us``, ``p99_us``, ``max_us``, ``overruns``, ``skipped``, ``ticks``, ``duration_s``,
     ``max_overrun_streak``, ``work_p50_us``, ``work_p99_us``, ``work_max_us``, ``realtime``,
-    ``state``, ``exceptions``, ``baseline``), ``bus_load_fraction``, ``bus_load`` (``rate_hz``, ``bitrate``,
+    ``state``, ``fault``, ``exceptions``, ``baseline``, ``bus_load_fraction``,
+    ``bus_load_limit_lifted``), ``bus_load_fraction``, ``bus_load`` (``rate_hz``, ``bitrate``,
     ``summary``), ``machine`` (:func:`machine_info` at the start, plus ``load_avg_end``, ``realtime``
     = the RT steps applied in the loop children), ``targets`` (each with ``limit``, ``value``, ``pass``).
     """
@@ -557,14 +564,25 @@ def format_report(r: dict[str, Any]) -> str:
         "work p99 [us] |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    notes: list[str] = []
     for key, v in r["loop"].items():
         lines.append(f"| {key} Hz | {v['duration_s']:g} s | {v['ticks']} | {v['p50_us']:.1f} | {v['p99_us']:.0f} | "
                      f"{v['max_us']:.0f} | {v['overruns']} | {v['skipped']} | {v['work_p99_us']:.0f} |")
+        f = v.get("fault")
+        if f:
+            notes.append(f"{key} Hz: the controller latched {f['code']} at {f['t_s']:g} s ({f['message']}); "
+                         f"end state {v['state']}")
+        if v.get("bus_load_limit_lifted"):
+            notes.append(f"{key} Hz: the drive cycle needs {100 * v['bus_load_fraction']:.0f} % of the CAN bus, "
+                         "above the configured limit; lifted for the virtual bus")
     for key, v in r["loop"].items():
         b = v.get("baseline") or {}
         if b:
             lines.append(f"| {key} Hz, no work | {b['duration_s']:g} s | {b['ticks']} | {b['p50_us']:.1f} | "
                          f"{b['p99_us']:.0f} | {b['max_us']:.0f} | {b['overruns']} | {b['skipped']} | |")
+    if notes:
+        lines.append("")
+    lines += [f"- {n}" for n in notes]
     bl = r["bus_load"]
     lines += [
         "",

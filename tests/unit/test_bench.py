@@ -17,7 +17,7 @@ from iiwa_comanip.runtime.config import load_config
 
 LOOP_KEYS = {"p50_us", "p99_us", "max_us", "overruns", "skipped", "ticks", "duration_s", "max_overrun_streak",
              "work_p50_us", "work_p99_us", "work_max_us", "realtime", "state", "exceptions", "baseline",
-             "bus_load_fraction", "bus_load_limit_lifted", "rate_hz"}
+             "bus_load_fraction", "bus_load_limit_lifted", "rate_hz", "fault"}
 
 
 @pytest.fixture(scope="module")
