@@ -57,6 +57,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import eigenpy
 import numpy as np
@@ -344,6 +345,23 @@ class RobotModel:
         self._arms = dict(arms)
         self.urdf_path = urdf_path
         self.arm_names: tuple[str, ...] = tuple(self._arms)
+
+    @classmethod
+    def from_config(cls, robot: Any) -> RobotModel:
+        """Build from the config's ``[robot]`` section (``urdf``, ``arms.<name>.joints/tcp_frame/mount``).
+
+        The shipped holding poses are kept for arms that are the shipped ones (same URDF, same
+        joints, no mount override); other arms get no ``hold_q``.
+        """
+        shipped_urdf = robot.urdf is None or Path(robot.urdf).resolve() == resources.urdf_path().resolve()
+        arms: dict[str, ArmSpec] = {}
+        for name, a in robot.arms.items():
+            shipped = SHIPPED_ARMS.get(name)
+            same = (shipped_urdf and shipped is not None and tuple(a.joints) == shipped.joint_names
+                    and a.mount is None)
+            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
+        mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
+        return cls.from_urdf(robot.urdf, arms=arms, mounts=mounts or None)
 
     @classmethod
     def from_urdf(cls, path: str | Path | None = None, arms: Mapping[str, ArmSpec] | None = None,

@@ -16,7 +16,7 @@ import pytest
 from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.runtime.controller import ControllerState, build_controller
 from iiwa_comanip.runtime.daemon import Odometry, Runtime
-from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
+from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
 from iiwa_comanip.runtime.supervisor import FaultCode
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 
@@ -27,7 +27,7 @@ pytestmark = [pytest.mark.slow,
 
 @pytest.fixture(scope="module")
 def config():
-    return load_config(None)
+    return relax_for_mock(load_config(None))     # the daemon's --hw mock timing (a loaded CI machine)
 
 
 class Rig:

@@ -86,25 +86,15 @@ def parse_simulated_tool(text: str) -> tuple[float, tuple[float, float, float]]:
 
 
 def _model_and_config(args: argparse.Namespace) -> tuple[Any, Any]:
-    from pathlib import Path
-
     from iiwa_comanip.errors import ConfigError
-    from iiwa_comanip.model import SHIPPED_ARMS, ArmSpec, RobotModel
-    from iiwa_comanip.resources import urdf_path
+    from iiwa_comanip.model import RobotModel
     from iiwa_comanip.runtime.config import load_config
 
     cfg = load_config(args.config, load_paths=False)
     robot = cfg.robot
     if args.arm not in robot.arms:
         raise ConfigError(str(args.config or "robot.toml"), "--arm", args.arm, ", ".join(sorted(robot.arms)))
-    arms = {}
-    for name, a in robot.arms.items():
-        shipped = SHIPPED_ARMS.get(name)
-        same = (shipped is not None and tuple(a.joints) == shipped.joint_names and a.mount is None
-                and (robot.urdf is None or Path(robot.urdf).resolve() == urdf_path().resolve()))
-        arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
-    mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
-    return RobotModel.from_urdf(robot.urdf, arms=arms, mounts=mounts or None), cfg
+    return RobotModel.from_config(robot), cfg
 
 
 def _read_pose_file(path: str, n_joints: int) -> Any:

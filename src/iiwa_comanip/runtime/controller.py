@@ -444,21 +444,10 @@ class Controller:
 
 def build_controller(config: Any, model: Any | None = None) -> Controller:
     """A :class:`Controller` from a loaded :class:`~iiwa_comanip.runtime.config.Config`."""
-    from pathlib import Path
+    from iiwa_comanip.model import RobotModel
 
-    from iiwa_comanip.model import SHIPPED_ARMS, ArmSpec, RobotModel
-    from iiwa_comanip.resources import urdf_path
-
-    robot = config.robot
     if model is None:
-        arms = {}
-        for name, a in robot.arms.items():
-            shipped = SHIPPED_ARMS.get(name)
-            same = (shipped is not None and tuple(a.joints) == shipped.joint_names and a.mount is None
-                    and (robot.urdf is None or Path(robot.urdf).resolve() == urdf_path().resolve()))
-            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
-        mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
-        model = RobotModel.from_urdf(robot.urdf, arms=arms, mounts=mounts or None)
+        model = RobotModel.from_config(config.robot)
     plat = config.platform
     geometry = mecanum.MecanumGeometry(wheel_radius_m=plat.wheel_radius_m, lx_m=plat.lx_m, ly_m=plat.ly_m,
                                        max_wheel_speed_rad_s=plat.max_wheel_speed_rad_s)

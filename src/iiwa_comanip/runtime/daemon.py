@@ -299,14 +299,15 @@ class Daemon:
 
     def run(self) -> int:
         from iiwa_comanip.runtime.controller import build_controller
-        from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
+        from iiwa_comanip.runtime.hardware import (MockWorldParams, open_hardware, relax_for_mock,
+                                                   wait_for_arm_samples)
         from iiwa_comanip.runtime.loop import RateLoop
         from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
         from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
         from iiwa_comanip.runtime.rt import setup_realtime
 
-        cfg = self.config
         opt = self.options
+        cfg = self.config = relax_for_mock(self.config) if opt.hw == "mock" else self.config
         if opt.injections and opt.hw != "mock":
             raise HardwareError("--inject works only with --hw mock")
         stop = _StopRequest()
@@ -328,8 +329,8 @@ class Daemon:
             hw = open_hardware(cfg, opt.hw, model=controller.model, tools=controller.tools,
                                geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
                                operator=opt.operator)
-            notifier.status("enabling the wheel drives")
-            hw.drives.start()
+            # Everything slow happens before the drives are enabled: once enabled they expect an
+            # RPDO every cycle and stop themselves (RPDO timeout) if the loop does not start at once.
             if hw.world is not None:
                 hw.world.start()
             notifier.status("waiting for arm samples")
@@ -361,6 +362,8 @@ class Daemon:
                                         freeze_gc=rt.freeze_gc)
                 log.info("real-time setup: %s", report.as_dict())
             loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+            notifier.status("enabling the wheel drives")
+            hw.drives.start()
             notifier.ready(f"ready: {runtime.status_line()}")
             log.info("ready: drives enabled, arm samples arriving, loop at %g Hz", cfg.loop.rate_hz)
             if opt.auto_start:
@@ -407,7 +410,9 @@ class Daemon:
             world = runtime.hw.world
             if world is not None:
                 world.tick(tick.dt_s)
-            out = runtime.cycle(tick.now_s)
+            # the cycle's time is read now, after the world's tick: the arm link compares receive
+            # times with the senders' stamps, so a receive time before the send would poison it
+            out = runtime.cycle(time.monotonic())
             while pending and t >= pending[0][1]:
                 from iiwa_comanip.runtime.hardware import inject
 

@@ -61,6 +61,21 @@ def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
+#: ... and the arm samples may be this old [s] (a loaded machine can deschedule the loop thread
+#: between the simulated arms' send and the receive for tens of milliseconds).
+MOCK_ARM_SAMPLE_MAX_AGE_S = 0.25
+
+
+def relax_for_mock(config: Any) -> Any:
+    """The config with the timing limits of ``--hw mock`` (see :data:`MOCK_TIMING`)."""
+    import dataclasses
+
+    if config.safety.arm_sample_max_age_s >= MOCK_ARM_SAMPLE_MAX_AGE_S:
+        return config
+    safety = dataclasses.replace(config.safety, arm_sample_max_age_s=MOCK_ARM_SAMPLE_MAX_AGE_S)
+    return dataclasses.replace(config, safety=safety)
+
+
 def drive_config(config: Any, **overrides: Any) -> DriveConfig:
     """The master's :class:`DriveConfig` from the ``[can]`` and ``[loop]`` sections."""
     c = config.can
