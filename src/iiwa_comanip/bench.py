@@ -473,7 +473,17 @@ def machine_info() -> dict[str, Any]:
     u = platform.uname()
     return {"cpu": _cpu_model(), "cores": os.cpu_count() or 0, "cpus_allowed": cpus_allowed,
             "kernel": f"{u.system} {u.release} {u.version}", "python": platform.python_version(),
-            "numpy": np.__version__, "pinocchio": pinocchio.__version__, "load_avg": load}
+            "numpy": np.__version__, "pinocchio": pinocchio.__version__, "load_avg": load,
+            "cpu_pressure_avg10": _cpu_pressure()}
+
+
+def _cpu_pressure() -> float | None:
+    """``some avg10`` of ``/proc/pressure/cpu`` [%]: share of the last 10 s some task waited for a CPU."""
+    try:
+        first = Path("/proc/pressure/cpu").read_text().splitlines()[0]
+        return float(first.split("avg10=")[1].split()[0])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 # --------------------------------------------------------------------------- all of it
@@ -547,6 +557,17 @@ def _targets(r: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return t
 
 
+def machine_line(m: dict[str, Any], rt_text: str) -> str:
+    """One sentence describing the machine of a :func:`machine_info` dict."""
+    load = " ".join(f"{v:.2f}" for v in m.get("load_avg", []))
+    load_end = " ".join(f"{v:.2f}" for v in m.get("load_avg_end", []))
+    pressure = m.get("cpu_pressure_avg10")
+    return (f"Machine: {m['cpu']}, {m['cores']} cores ({m['cpus_allowed']} allowed), {m['kernel']}; "
+            f"Python {m['python']}, numpy {m['numpy']}, Pinocchio {m['pinocchio']}; load average at start "
+            f"{load}, at end {load_end}" + (f" (CPU pressure {pressure:.0f} %)" if pressure is not None else "")
+            + f"; real-time setup {rt_text}.")
+
+
 def format_report(r: dict[str, Any]) -> str:
     """The result as Markdown tables (for the terminal and the README)."""
     m = r["machine"]
@@ -589,10 +610,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"CAN bus load (worst case) at {bl['rate_hz']:g} Hz and {bl['bitrate'] / 1e6:g} Mbit/s: "
         f"{100 * r['bus_load_fraction']:.1f} %",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} cores ({m['cpus_allowed']} allowed), {m['kernel']}; Python "
-        f"{m['python']}, numpy {m['numpy']}, Pinocchio {m['pinocchio']}; load average at start "
-        f"{' '.join(f'{v:.2f}' for v in m['load_avg'])}, at end {' '.join(f'{v:.2f}' for v in m.get('load_avg_end', []))}; "
-        f"real-time setup {rt_text}.",
+        machine_line(m, rt_text),
     ]
     if "targets" in r:
         lines += ["", "Targets: " + "; ".join(

@@ -100,7 +100,8 @@ def test_cli_json_schema(capsys) -> None:
     assert set(data["loop"]["200"]) == LOOP_KEYS
     assert data["step_to_pinocchio_ratio"] == pytest.approx(
         data["step_median_us"] / data["pinocchio_median_us"], rel=0.01)
-    for key in ("cpu", "cores", "kernel", "python", "numpy", "pinocchio", "load_avg", "realtime"):
+    for key in ("cpu", "cores", "kernel", "python", "numpy", "pinocchio", "load_avg", "load_avg_end",
+                "cpu_pressure_avg10", "realtime"):
         assert key in data["machine"]
     assert data["targets"]["skipped_200hz"]["limit"] == 0
     assert isinstance(data["targets"]["bus_load_fraction"]["pass"], bool)
