@@ -221,7 +221,7 @@ def bench_step(config: Any, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: i
         gc_was_enabled = gc.isenabled()
         gc.disable()
         try:
-            i = j = 0
+            i = 0
             while i < iterations:
                 end = min(i + per_block, iterations)
                 for k in range(i, end):
@@ -234,7 +234,7 @@ def bench_step(config: Any, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: i
                     t0 = clock()
                     raw_calls(inp_raw)
                     raw_ns[k] = clock() - t0
-                i = j = end
+                i = end
         finally:
             if gc_was_enabled:
                 gc.enable()
