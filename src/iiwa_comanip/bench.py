@@ -280,7 +280,7 @@ class LoopResult:
     realtime: dict[str, Any]
     state: str
     exceptions: int
-    #: the same RateLoop with no work for ``baseline_s`` first (the machine's own wake-up jitter), or {}
+    #: the same RateLoop with no work for ``baseline_s`` after the run (the machine's own wake-up jitter), or {}
     baseline: dict[str, Any] = dataclasses.field(default_factory=dict)
     #: worst-case CAN load of the drive cycle at this rate, and whether the config's limit was lifted to
     #: run it on the virtual bus (a real 1 Mbit/s bus could not carry it)
@@ -307,8 +307,8 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     :class:`RateLoop` with the configured busy-wait; each tick refreshes the loop info every 50
     ticks, ticks the world and runs :meth:`Runtime.cycle`, as the daemon does. A nominal simulated
     operator pushes along the first path from the start (co-manipulating). ``realtime``: None =
-    as configured. ``baseline_s`` > 0: first run the same :class:`RateLoop` that long with no work
-    (after the real-time setup, devices open), to show the machine's own wake-up jitter. Applies
+    as configured. ``baseline_s`` > 0: afterwards (devices closed, real-time setup still applied) run
+    the same :class:`RateLoop` that long with no work, to show the machine's own wake-up jitter. Applies
     SCHED_FIFO / mlockall / a frozen GC to the calling thread and process: run it in a child
     process (:func:`run_loop_child`).
     """
@@ -345,67 +345,75 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
                        operator=operator, drive_overrides={"max_bus_load": 1.0} if lifted else None)
     rt_report: dict[str, Any] = {"enabled": False}
     froze_gc = False
+    baseline: dict[str, Any] = {}
     try:
-        hw.drives.start()
-        if hw.world is not None:
-            hw.world.start()
-        if not wait_for_arm_samples(hw.arm_link, controller.arms, 5.0):
-            raise HardwareError("bench loop: no arm samples from the mock world within 5 s")
-        runtime = Runtime(cfg, controller, hw, Odometry(controller.params.geometry, pose0))
-        rt = cfg.loop.realtime
-        if rt.enabled if realtime is None else realtime:
-            report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None, lock_memory=rt.lock_memory,
-                                    timer_slack_ns=rt.timer_slack_ns, freeze_gc=rt.freeze_gc)
-            froze_gc = rt.freeze_gc
-            rt_report = {"enabled": True, "applied": list(report.applied), "degraded": list(report.degraded),
-                         "preempt_rt": report.preempt_rt,
-                         "detail": {s.name: s.detail for s in report.steps}}
-        baseline: dict[str, Any] = {}
-        if baseline_s > 0.0:
-            probe = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
-            for tick in probe:
-                if tick.index * probe.period_s >= baseline_s:
+        try:
+            hw.drives.start()
+            if hw.world is not None:
+                hw.world.start()
+            if not wait_for_arm_samples(hw.arm_link, controller.arms, 5.0):
+                raise HardwareError("bench loop: no arm samples from the mock world within 5 s")
+            runtime = Runtime(cfg, controller, hw, Odometry(controller.params.geometry, pose0))
+            rt = cfg.loop.realtime
+            if rt.enabled if realtime is None else realtime:
+                report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None, lock_memory=rt.lock_memory,
+                                        timer_slack_ns=rt.timer_slack_ns, freeze_gc=rt.freeze_gc)
+                froze_gc = rt.freeze_gc
+                rt_report = {"enabled": True, "applied": list(report.applied), "degraded": list(report.degraded),
+                             "preempt_rt": report.preempt_rt,
+                             "detail": {s.name: s.detail for s in report.steps}}
+            loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+            if start_args is not None:
+                runtime.apply_command("start", start_args)
+            t0 = None
+            for tick in loop:                                   # Daemon._loop, minus UI and stop handling
+                if t0 is None:
+                    t0 = tick.t_s
+                runtime.overrun_streak = loop.overrun_streak
+                if tick.index % 50 == 0:
+                    s = loop.stats()
+                    li = runtime.loop_info
+                    li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
+                    li.overruns, li.skipped = s.overruns, s.skipped
+                world = runtime.hw.world
+                if world is not None:
+                    world.tick(tick.dt_s)
+                runtime.cycle(tick.now_s)
+                if tick.t_s - t0 >= duration_s:
                     break
-            b = probe.stats()
-            baseline = {"duration_s": float(baseline_s), "ticks": b.ticks, "p50_us": b.lateness_p50_us,
-                        "p99_us": b.lateness_p99_us, "max_us": b.lateness_max_us, "overruns": b.overruns,
-                        "skipped": b.skipped}
-        loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
-        if start_args is not None:
-            runtime.apply_command("start", start_args)
-        t0 = None
-        for tick in loop:                                   # Daemon._loop, minus UI and stop handling
-            if t0 is None:
-                t0 = tick.t_s
-            runtime.overrun_streak = loop.overrun_streak
-            if tick.index % 50 == 0:
-                s = loop.stats()
-                li = runtime.loop_info
-                li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
-                li.overruns, li.skipped = s.overruns, s.skipped
-            world = runtime.hw.world
-            if world is not None:
-                world.tick(tick.dt_s)
-            runtime.cycle(tick.now_s)
-            if tick.t_s - t0 >= duration_s:
-                break
-        st = loop.stats()
-        state = controller.state.value
-        exceptions = runtime.exceptions
-        fault = None
-        if controller.fault is not None:
-            fault = controller.fault.as_dict()
-            fault["t_s"] = round(controller.fault.t_s - (t0 if t0 is not None else 0.0), 3)
+            st = loop.stats()
+            state = controller.state.value
+            exceptions = runtime.exceptions
+            fault = None
+            if controller.fault is not None:
+                fault = controller.fault.as_dict()
+                fault["t_s"] = round(controller.fault.t_s - (t0 if t0 is not None else 0.0), 3)
+        finally:
+            hw.close()
+        if baseline_s > 0.0:        # after the run: no RPDOs would reach the drives meanwhile
+            baseline = _idle_loop(cfg, baseline_s)
     finally:
         if froze_gc:
             restore_gc()
-        hw.close()
     return LoopResult(rate_hz=float(rate_hz), duration_s=float(duration_s), ticks=st.ticks,
                       p50_us=st.lateness_p50_us, p99_us=st.lateness_p99_us, max_us=st.lateness_max_us,
                       overruns=st.overruns, skipped=st.skipped, max_overrun_streak=st.max_overrun_streak,
                       work_p50_us=st.work_p50_us, work_p99_us=st.work_p99_us, work_max_us=st.work_max_us,
                       realtime=rt_report, state=state, exceptions=exceptions, baseline=baseline,
                       bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault)
+
+
+def _idle_loop(cfg: Any, duration_s: float) -> dict[str, Any]:
+    """The configured :class:`RateLoop` for ``duration_s`` with no work: the machine's own wake-up jitter."""
+    from iiwa_comanip.runtime.loop import RateLoop
+
+    probe = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+    for tick in probe:
+        if tick.index * probe.period_s >= duration_s:
+            break
+    b = probe.stats()
+    return {"duration_s": float(duration_s), "ticks": b.ticks, "p50_us": b.lateness_p50_us,
+            "p99_us": b.lateness_p99_us, "max_us": b.lateness_max_us, "overruns": b.overruns, "skipped": b.skipped}
 
 
 def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.PathLike[str] | None = None,
