@@ -71,18 +71,36 @@ def robot_config(tmp_path_factory) -> tuple[Path, dict]:
     return hil_robot_config(tmp_path_factory.mktemp("hil-config"), _free_udp_port())
 
 
+class SimArms:
+    """``iiwa-comanip sim-arms`` streaming to the HIL config's arm link (started early, waited for once)."""
+
+    def __init__(self, config: Path, rate_hz: float, log: Path) -> None:
+        self.peer = Peer([sys.executable, "-m", "iiwa_comanip", "sim-arms", "--config", str(config),
+                          "--rate", f"{rate_hz:g}"], log)
+        self.line: str | None = None
+
+    def wait_streaming(self) -> None:
+        if self.line is None:
+            self.line = self.peer.line(scaled(30.0))
+        assert self.line.startswith("sim-arms: streaming left,right to 127.0.0.1:"), self.line
+        assert self.peer.proc.poll() is None, self.peer.stderr()
+
+    def close(self) -> None:
+        if self.peer.proc.poll() is None:
+            self.peer.proc.send_signal(signal.SIGTERM)
+            try:
+                self.peer.proc.wait(timeout=scaled(5.0))
+            except subprocess.TimeoutExpired:
+                pass
+        self.peer.close()
+
+
 @pytest.fixture(scope="module")
 def sim_arms(robot_config, tmp_path_factory):
-    """``iiwa-comanip sim-arms`` streaming to the HIL config's arm link for the whole module."""
+    """Started when the first test asks for it; its start-up overlaps the mock drives' (2 CPUs in the VM)."""
     path, data = robot_config
-    log = tmp_path_factory.mktemp("sim-arms") / "sim-arms.stderr.log"
-    arms = Peer([sys.executable, "-m", "iiwa_comanip", "sim-arms", "--config", str(path),
-                 "--rate", f"{data['loop']['rate_hz']:g}"], log)
-    line = arms.line(scaled(30.0))
-    assert line.startswith("sim-arms: streaming left,right to 127.0.0.1:"), line
+    arms = SimArms(path, data["loop"]["rate_hz"], tmp_path_factory.mktemp("sim-arms") / "sim-arms.stderr.log")
     yield arms
-    arms.proc.send_signal(signal.SIGTERM)
-    arms.proc.wait(timeout=scaled(5.0))
     arms.close()
 
 
@@ -126,6 +144,11 @@ class BusWatch:
     def emcy_codes(self, node: int, t0: float) -> list[tuple[float, int]]:
         from iiwa_comanip.hw.drives import EMCY_COB_BASE
         return [(t, int.from_bytes(d[:2], "little")) for t, d in self.since(t0, EMCY_COB_BASE + node) if d]
+
+    def largest_gap_s(self, cob_id: int, t0: float, t1: float) -> float:
+        """The longest silence of ``cob_id`` between its first frame after ``t0`` and ``t1`` [s]."""
+        times = [t for t, _ in self.since(t0, cob_id) if t <= t1]
+        return max((b - a for a, b in zip(times, times[1:])), default=float("nan"))
 
     def close(self) -> None:
         self._stop.set()
@@ -193,7 +216,9 @@ class Daemon:
         return self.log_path.read_text(errors="replace")
 
     def tail(self) -> str:
-        return self.output()[-3000:]
+        """The end of the daemon's log and what it told systemd, for failure messages."""
+        notes = [m for _, m in self.notify.messages if not m.startswith("WATCHDOG")]
+        return f"notify: {notes[-8:]}\ndaemon log:\n{self.output()[-3000:]}"
 
     def wait_ready(self) -> float:
         ok = self.notify.drain_until(lambda m: any(x == "READY=1" for _, x in m) or self.proc.poll() is not None,
@@ -222,7 +247,7 @@ def _ready_checks(daemon: Daemon, t_ready: float, watchdog_s: float) -> None:
 # ------------------------------------------------------------------ the tests
 def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_config, bus_watch, tmp_path):
     from iiwa_comanip.hw.cia402 import State
-    from iiwa_comanip.hw.drives import NMT_STATE_STOPPED, SYNC_COB_ID
+    from iiwa_comanip.hw.drives import NMT_STATE_STOPPED, RPDO1_COB_BASE, SYNC_COB_ID
 
     path, data = robot_config
     cfg_map = hil_drive_config()
@@ -231,17 +256,21 @@ def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_co
     drives = spawn("mock-drives", argv=[sys.executable, "-m", "iiwa_comanip", "mock-drives", "--interface",
                                         INTERFACE, "--channel", CHANNEL, "--config", str(drives_toml),
                                         "--tick", str(0.4 / cfg_map["cycle_hz"])])
-    line = drives.line(scaled(30.0))
-    assert line.startswith("mock-drives: ready nodes=1,2,3,4"), line
-
-    watchdog_s = 0.2 * TIME_SCALE
-    daemon = Daemon(path, tmp_path, watchdog_s)
+    daemon: Daemon | None = None
     try:
+        line = drives.line(scaled(30.0))
+        assert line.startswith("mock-drives: ready nodes=1,2,3,4"), line
+        sim_arms.wait_streaming()
+
+        watchdog_s = 0.2 * TIME_SCALE
+        daemon = Daemon(path, tmp_path, watchdog_s)
         t_ready = daemon.wait_ready()
         # the drives are enabled: their statuswords on the bus say OPERATION ENABLED, SYNC runs
         enabled = wait_until(lambda: all(bus_watch.last_state(n, t_ready) is State.OPERATION_ENABLED
-                                         for n in NODES), scaled(2.0))
-        assert enabled, [bus_watch.last_state(n, t_ready) for n in NODES]
+                                         for n in NODES), scaled(1.0))
+        gap = lambda: bus_watch.largest_gap_s(RPDO1_COB_BASE + 1, 0.0, time.monotonic())  # noqa: E731
+        assert enabled, (f"after READY: {[bus_watch.last_state(n, t_ready) for n in NODES]}; largest RPDO gap "
+                         f"{gap():.3f} s (drives' timeout {data['can']['rpdo_timeout_ms']} ms)\n{daemon.tail()}")
         assert bus_watch.since(t_ready, SYNC_COB_ID)
         _ready_checks(daemon, t_ready, watchdog_s)
 
@@ -261,11 +290,13 @@ def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_co
                              3 * hb_period_s + scaled(0.5))
         assert stopped, [bus_watch.nmt_state(n, t_exit) for n in NODES]
         assert [bus_watch.nmt_state(n, t_exit) for n in NODES] == [NMT_STATE_STOPPED] * 4
-        # nothing drives them any more, and the mock drives are alive and well
+        # the daemon fed the drives all along, and the mock drives are alive and well
+        assert gap() < data["can"]["rpdo_timeout_ms"] / 1000.0, gap()
         assert drives.proc.poll() is None, drives.stderr()
     finally:
-        daemon.close()
-    drives.proc.send_signal(signal.SIGTERM)
+        if daemon is not None:
+            daemon.close()
+        drives.proc.send_signal(signal.SIGTERM)
     assert drives.proc.wait(timeout=scaled(10.0)) == 0, drives.stderr()
     assert drives.line(scaled(2.0)) == "mock-drives: stopped"
 
@@ -277,13 +308,14 @@ def test_sigkill_of_the_daemon_every_drive_stops_by_its_own_timeout(spawn, sim_a
     path, data = robot_config
     drives = spawn("drives", "drives", json.dumps(hil_drive_config()))
     assert drives.json(scaled(30.0))["ready"]
+    sim_arms.wait_streaming()
     watchdog_s = 0.2 * TIME_SCALE
     daemon = Daemon(path, tmp_path, watchdog_s)
     try:
         t_ready = daemon.wait_ready()
         enabled = wait_until(lambda: (s := drives.ask("status"))["states"] == ["OPERATION ENABLED"] * 4 and s,
-                             scaled(2.0))
-        assert enabled, drives.ask("status")["states"]
+                             scaled(1.0))
+        assert enabled, f"{drives.ask('status')}\n{daemon.tail()}"
         _ready_checks(daemon, t_ready, watchdog_s)
         daemon.proc.kill()
         daemon.proc.wait()
