@@ -302,10 +302,11 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     """Run the daemon's cycle with ``--hw mock`` at ``rate_hz`` for ``duration_s`` and report the loop stats.
 
     The wiring is that of :meth:`Daemon.run` / ``Daemon._loop`` without UI, recorder and systemd
-    notifications: mock hardware (drives started, world started, arm samples awaited), a
-    :class:`Runtime` with wheel odometry, the real-time setup after the devices are open, the
-    :class:`RateLoop` with the configured busy-wait; each tick refreshes the loop info every 50
-    ticks, ticks the world and runs :meth:`Runtime.cycle`, as the daemon does. A nominal simulated
+    notifications: the config relaxed for ``--hw mock``, mock hardware (world started, arm samples
+    awaited), a :class:`Runtime` with wheel odometry, the real-time setup, the :class:`RateLoop` with
+    the configured busy-wait, the drives started last; each tick refreshes the loop info every 50
+    ticks, ticks the world and runs :meth:`Runtime.cycle` at the clock read after it, as the
+    daemon does. A nominal simulated
     operator pushes along the first path from the start (co-manipulating). ``realtime``: None =
     as configured. ``baseline_s`` > 0: afterwards (devices closed, real-time setup still applied) run
     the same :class:`RateLoop` that long with no work, to show the machine's own wake-up jitter. Applies
@@ -315,7 +316,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     from iiwa_comanip.errors import HardwareError
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.daemon import Odometry, Runtime
-    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
+    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.runtime.rt import restore_gc, setup_realtime
     from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
@@ -323,6 +324,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     if not (duration_s > 0.0 and math.isfinite(duration_s)):
         raise ValueError(f"bench_loop duration_s = {duration_s!r}: a finite number > 0 [s]")
     cfg = _with_rate(config, rate_hz)
+    cfg = relax_for_mock(cfg)                                # the daemon's --hw mock timing limits
     load = bus_load_of(cfg)
     lifted = load.fraction > cfg.can.bus_load_limit
     if lifted:
@@ -348,7 +350,6 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     baseline: dict[str, Any] = {}
     try:
         try:
-            hw.drives.start()
             if hw.world is not None:
                 hw.world.start()
             if not wait_for_arm_samples(hw.arm_link, controller.arms, 5.0):
@@ -363,6 +364,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
                              "preempt_rt": report.preempt_rt,
                              "detail": {s.name: s.detail for s in report.steps}}
             loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+            hw.drives.start()                                   # last, as in the daemon (RPDO timeout)
             if start_args is not None:
                 runtime.apply_command("start", start_args)
             t0 = None
@@ -378,7 +380,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
                 world = runtime.hw.world
                 if world is not None:
                     world.tick(tick.dt_s)
-                runtime.cycle(tick.now_s)
+                runtime.cycle(time.monotonic())                 # read after the world's send, as the daemon
                 if tick.t_s - t0 >= duration_s:
                     break
             st = loop.stats()
