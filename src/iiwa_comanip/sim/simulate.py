@@ -64,7 +64,7 @@ from typing import Any, Callable
 import can
 from can.interfaces.virtual import VirtualBus
 
-from iiwa_comanip.errors import ConfigError
+from iiwa_comanip.errors import ConfigError, HardwareError
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,7 @@ LOCKSTEP_T0_S = 30.0
 #: RPDO timeout as configured. 65 s is the largest 16-bit-millisecond consumer time (0x1016).
 SIM_TIMING: dict[str, float] = {"master_heartbeat_timeout_s": 65.0, "drive_heartbeat_timeout_s": 1.0e6}
 _BARRIER_TIMEOUT_S = 2.0
+_MAX_CONSECUTIVE_TIMEOUTS = 5
 _EMCY_BASE = 0x80
 _TPDO1_BASE = 0x180
 _SYNC_ID = 0x80
@@ -409,6 +410,7 @@ class Simulation:
             mock = hw.mock_drives
             link = hw.arm_link
             barrier_timeouts = 0
+            consecutive = [0]
 
             def wait_drives() -> None:
                 nonlocal barrier_timeouts
@@ -421,9 +423,15 @@ class Simulation:
                 targets.update(tpdo_target)
                 if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
                     barrier_timeouts += 1
+                    consecutive[0] += 1
                     log.warning("simulation: CAN barrier timed out at t = %.3f s", clock() - t0)
+                    if consecutive[0] >= _MAX_CONSECUTIVE_TIMEOUTS:
+                        raise HardwareError(f"simulation: the mock drives stopped answering (no TPDO for "
+                                            f"{consecutive[0]} cycles in a row at t = {clock() - t0:.3f} s)")
                     for c in tpdo_ids:            # resynchronize on what arrived
                         tpdo_target[c] = counter.counts[c]
+                else:
+                    consecutive[0] = 0
 
             def wait_emcy() -> None:
                 nonlocal barrier_timeouts
