@@ -72,7 +72,7 @@ def test_bus_load_of_shipped_config_is_the_frame_budget(config) -> None:
     assert load.fraction == pytest.approx(0.19825)                     # 200 Hz, 1 Mbit/s
 
 
-def test_loop_in_process_counts_ticks_and_reports_lifted_bus_limit(config) -> None:
+def test_loop_in_process_counts_ticks_and_reports_its_bus_load(config) -> None:
     r = bench.bench_loop(config, 200.0, 0.1, realtime=False, baseline_s=0.05)
     assert r.ticks >= 1 and r.skipped >= 0 and r.overruns >= 0
     assert r.realtime == {"enabled": False}
@@ -80,6 +80,13 @@ def test_loop_in_process_counts_ticks_and_reports_lifted_bus_limit(config) -> No
     assert r.baseline["ticks"] >= 1 and r.baseline["duration_s"] == 0.05
     assert not r.bus_load_limit_lifted and r.bus_load_fraction == pytest.approx(0.19825)
     assert set(r.as_dict()) == LOOP_KEYS
+
+
+def test_loop_at_1000_hz_lifts_the_bus_load_limit_and_says_so(config) -> None:
+    r = bench.bench_loop(config, 1000.0, 0.05, realtime=False)
+    assert r.bus_load_limit_lifted
+    assert r.bus_load_fraction == pytest.approx((8 * 115 + 55) * 1000 / 1e6 + 5 * 10 * 65 / 1e6)
+    assert r.bus_load_fraction > config.can.bus_load_limit
 
 
 def test_loop_child_failure_is_a_bench_error(tmp_path) -> None:
