@@ -40,7 +40,7 @@ def model_and_tools():
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.controller import build_controller
     config = load_config(None)
-    return build_controller(config).model, config.tools
+    return build_controller(config).model, config.tools      # the daemon's model, built its own way
 
 
 def _push_wrench_at_centre(model, samples_by_arm, zero_by_arm):

@@ -72,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
 
     from iiwa_comanip.errors import ConfigError
     from iiwa_comanip.hw.armlink import ArmLinkSender
+    from iiwa_comanip.model import RobotModel
     from iiwa_comanip.runtime.config import load_config
-    from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("<command line>", "--port", port, "1..65535")
     rate_hz = float(args.rate or config.loop.rate_hz)
 
-    model: Any = build_controller(config).model        # the daemon's model and holding poses
+    model: Any = RobotModel.from_config(config.robot)   # the daemon's model and holding poses
     arms = SimulatedArms(model, config.tools, PartParams(), torque_noise_nm=args.noise_nm,
                          rng=np.random.default_rng(args.seed) if args.noise_nm > 0 else None)
     names = tuple(config.robot.arms)                    # the receiver's arm ids: index in this order
