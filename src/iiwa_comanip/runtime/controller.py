@@ -87,6 +87,10 @@ class ControllerParams:
     drive_decel_rad_s2: float | None = 20.0
     drive_brake_fraction: float = 0.8
     drive_brake_latency_s: float = 0.04
+    #: the limiter restarts from the guarded twist only when the guard changed its output by more than
+    #: this [m/s, rad/s] (each restart zeroes the limiter's acceleration: tiny clips while sliding along
+    #: a wall, every cycle, would freeze it; below this there is no wind-up worth undoing).
+    guard_reset_m_s: float = 0.005
 
 
 @dataclass(slots=True)
@@ -342,7 +346,8 @@ class Controller:
             guarded, clipped = mission.lane.guard(inp.pose, cmd, p.dt_s, self._guard_braking)
             if clipped:
                 cmd = guarded
-                if all(math.isfinite(c) for c in cmd):
+                if (all(math.isfinite(c) for c in cmd)
+                        and max(abs(a - b) for a, b in zip(self.limiter.twist, cmd)) > p.guard_reset_m_s):
                     self.limiter.reset(current_twist=cmd)    # no wind-up: restart from what was sent
         if not all(math.isfinite(c) for c in cmd):
             cmd = ZERO3
