@@ -16,11 +16,9 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import socket
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -40,38 +38,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="trace and summary here (default: a new directory under the recorder directory)")
 
 
-#: loop-overrun streak [cycles] that latches a fault in the demo (see ``run``)
-DEMO_OVERRUN_STREAK = 40
-
-
-def _start_ui(config: Any) -> Any:
-    """The operator interface server (as the daemon starts it), on a free port if the configured
-    one is taken; ``None`` (and a message) if it cannot start.
-
-    The demo starts it BEFORE the daemon and hands it to the runtime on the first cycle, so that the
-    server's start-up (a spawned process, ~1 s) does not fall between enabling the drives and the
-    first cycle (the mock drives would stop on their RPDO timeout).
-    """
-    from iiwa_comanip.errors import ConfigError, UiError
-    from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
-
-    u = config.ui
-    bind = None
-    if not _port_free(u.bind_host, u.port):
-        print(f"port {u.port} on {u.bind_host} is in use: serving the operator interface on a free port")
-        bind = f"{u.bind_host}:0"
-    try:
-        ui_cfg = apply_overrides(UiConfig(token=u.token, bind_host=u.bind_host, port=u.port,
-                                          projector_rotation_deg=u.projector_rotation_deg,
-                                          projector_flip=u.projector_flip), bind)
-        bridge = UiBridge()
-        bridge.start(ui_cfg, sorted(config.paths.paths), sorted(config.profiles.profiles))
-    except (UiError, ConfigError) as exc:
-        print(f"the operator interface could not start ({exc}); continuing without it")
-        return None
-    return bridge
-
-
 def _port_free(host: str, port: int) -> bool:
     if port == 0:
         return True
@@ -86,14 +52,13 @@ def _port_free(host: str, port: int) -> bool:
 class StatusLine:
     """The live status: rewritten in place on a TTY (10 Hz), a plain line every second otherwise.
 
-    Also scores the run on the TRUE pose of the simulated platform (15 Hz samples), and asks the
-    daemon to stop (SIGTERM to this process, which the daemon handles with a controlled stop) one
-    second after ARRIVED, a fault or a cancel.
+    Also scores the run on the TRUE pose of the simulated platform (15 Hz samples), and tells the
+    daemon to stop (:meth:`done`, the daemon's ``stop_when``) one second after ARRIVED, a fault or
+    a cancel.
     """
 
-    def __init__(self, path: Any, stream: TextIO = sys.stdout, settle_s: float = 1.0, ui: Any = None) -> None:
+    def __init__(self, path: Any, stream: TextIO = sys.stdout, settle_s: float = 1.0) -> None:
         self.path = path
-        self.ui = ui
         self.stream = stream
         self.tty = stream.isatty()
         self.period_s = 0.1 if self.tty else 1.0
@@ -119,8 +84,6 @@ class StatusLine:
         state = ctl.state
         if not self.ui_url_shown:
             self.ui_url_shown = True
-            if self.ui is not None and runtime.ui is None:
-                runtime.ui = self.ui          # the demo started the UI server before the daemon
             if runtime.ui is not None and getattr(runtime.ui, "url", ""):
                 self._line(f"operator interface: {runtime.ui.url}/  (projector: {runtime.ui.url}/projector.html)",
                            final=True)
@@ -143,7 +106,6 @@ class StatusLine:
                 self.t_arrived = t
         if self.t_end is not None and not self.stop_requested and t - self.t_end >= self.settle_s:
             self.stop_requested = True
-            signal.raise_signal(signal.SIGTERM)       # the daemon's handler: controlled stop, exit 0
         if t >= self._next_print and out is not None:
             self._next_print = t + self.period_s
             vx, vy, _ = out.twist_cmd
@@ -163,6 +125,10 @@ class StatusLine:
             self.stream.write(text + "\n")
         self.stream.flush()
 
+    def done(self, runtime: Any, t: float) -> bool:
+        """The daemon's ``stop_when``: true once the run is over (and shown for a second)."""
+        return self.stop_requested
+
     def finish(self) -> None:
         if self.tty and self.width:
             self.stream.write("\n")
@@ -174,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.errors import ConfigError
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
-    from iiwa_comanip.runtime.recorder import make_run_dir
+    from iiwa_comanip.runtime.recorder import default_runs_dir, make_run_dir
     from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
 
     if not (math.isfinite(args.max_time) and args.max_time > 0):
@@ -190,33 +156,30 @@ def run(args: argparse.Namespace) -> int:
     d = float(config.paths.lane_half_width_m)
     profile = config.default_profile
     subject = draw_subjects(args.seed, 1)[0]
-    run_dir = args.run_dir or make_run_dir(config.recorder.directory, "demo")
+    run_dir = args.run_dir or make_run_dir(config.recorder.directory or default_runs_dir(), "demo")
 
     def options() -> DaemonOptions:
         operator = NominalOperator(subject, path, d,
                                    admittance_m_s_per_n=profile.max_speed_m_s / (2.0 * profile.max_force_n))
-        return DaemonOptions(hw="mock", ui=False, realtime=False, max_time_s=args.max_time,
-                             run_dir=run_dir, operator=operator, on_cycle=status,
+        ui_bind = None
+        if not _port_free(config.ui.bind_host, config.ui.port):
+            print(f"port {config.ui.port} on {config.ui.bind_host} is in use: serving the operator interface "
+                  "on a free port")
+            ui_bind = f"{config.ui.bind_host}:0"
+        return DaemonOptions(hw="mock", ui=False if args.no_ui else None, ui_optional=True, ui_bind=ui_bind,
+                             realtime=False, max_time_s=args.max_time, run_dir=run_dir, operator=operator,
+                             on_cycle=status, stop_when=status.done,
                              auto_start={"path": name, "route": "forward", "lane_half_width_m": d})
 
-    # No real-time guarantees on a development machine: tolerate longer overrun streaks (the
-    # supervisor's default latches a fault after 5 late cycles in a row, meant for the robot).
-    if config.safety.overrun_streak < DEMO_OVERRUN_STREAK:
-        config = replace(config, safety=replace(config.safety, overrun_streak=DEMO_OVERRUN_STREAK))
     print(f"demo: path {name} forward, d = {d:g} m, simulated operator {subject.name} (seed {args.seed}), "
           f"mock drives on a virtual CAN bus; up to {args.max_time:g} s")
-    bridge = None
-    if not args.no_ui and config.ui.enabled:
-        bridge = _start_ui(config)
-    status = StatusLine(path, ui=bridge)
+    status = StatusLine(path)
     t0 = time.monotonic()
     try:
         daemon = Daemon(config, options())
         rc = daemon.run()
     finally:
         status.finish()
-        if bridge is not None:
-            bridge.stop()
     wall = time.monotonic() - t0
     devs = status.devs
     mean = sum(devs) / len(devs) if devs else math.nan

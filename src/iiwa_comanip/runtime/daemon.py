@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from iiwa_comanip.errors import ComanipError, DriveError, HardwareError, StartRefused
+from iiwa_comanip.errors import DriveError, HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
 from iiwa_comanip.kinematics import mecanum
 from iiwa_comanip.layers.feedback import FeedbackEvent
@@ -285,6 +285,8 @@ class DaemonOptions:
     on_cycle: Callable[[Runtime, float], None] | None = None   #: called after each cycle (demo status line)
     auto_start: dict[str, Any] | None = None   #: a Start command issued once READY (demo)
     injections: tuple[tuple[str, float], ...] = ()  #: (kind, seconds after READY), --hw mock only
+    stop_when: Callable[[Runtime, float], bool] | None = None  #: controlled stop once this is true (demo)
+    ui_optional: bool = False              #: a UI that cannot start is a warning, not an error (demo)
 
 
 class Daemon:
@@ -345,8 +347,14 @@ class Daemon:
                                                   projector_rotation_deg=cfg.ui.projector_rotation_deg,
                                                   projector_flip=cfg.ui.projector_flip), opt.ui_bind)
                 ui = UiBridge()
-                ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
-                log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
+                try:
+                    ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
+                    log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
+                except UiError as exc:
+                    if not opt.ui_optional:
+                        raise
+                    log.warning("the operator interface could not start (%s); continuing without it", exc)
+                    ui = None
             if cfg.recorder.enabled:
                 run_dir = opt.run_dir or make_run_dir(cfg.recorder.directory or default_runs_dir(), "run")
                 recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
@@ -397,12 +405,13 @@ class Daemon:
         stop_t: float | None = None
         t0 = None
         pending = sorted(opt.injections, key=lambda kv: kv[1])
+        stats_every = max(1, int(round(self.config.loop.rate_hz)))
         for tick in loop:
             if t0 is None:
                 t0 = tick.t_s
             t = tick.t_s - t0
             runtime.overrun_streak = loop.overrun_streak
-            if tick.index % 50 == 0:
+            if tick.index % stats_every == 0:        # percentiles over the window: ~0.3 ms, once a second
                 s = loop.stats()
                 li = runtime.loop_info
                 li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
@@ -419,9 +428,10 @@ class Daemon:
                 inject(runtime.hw, pending.pop(0)[0])
             if opt.on_cycle is not None:
                 opt.on_cycle(runtime, t)
-            if stop_t is None and (stop.event.is_set() or t >= t_end):
+            asked = opt.stop_when is not None and opt.stop_when(runtime, t)
+            if stop_t is None and (stop.event.is_set() or t >= t_end or asked):
                 self.exit_reason = (f"signal {signal.Signals(stop.signal).name}" if stop.signal
-                                    else f"time limit {t_end:g} s")
+                                    else "done" if asked else f"time limit {t_end:g} s")
                 log.info("controlled stop (%s)", self.exit_reason)
                 ctl.cancel(f"service stopping ({self.exit_reason})")
                 stop_t = t

@@ -61,19 +61,22 @@ def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
-#: ... and the arm samples may be this old [s] (a loaded machine can deschedule the loop thread
-#: between the simulated arms' send and the receive for tens of milliseconds).
+#: ... the arm samples may be this old [s] (a loaded machine can deschedule the loop thread
+#: between the simulated arms' send and the receive for tens of milliseconds) ...
 MOCK_ARM_SAMPLE_MAX_AGE_S = 0.25
+#: ... and this many consecutive late cycles latch LOOP_OVERRUN (the robot's default is meant for a
+#: real-time kernel; a shared development VM misses deadlines in bursts).
+MOCK_OVERRUN_STREAK = 40
 
 
 def relax_for_mock(config: Any) -> Any:
     """The config with the timing limits of ``--hw mock`` (see :data:`MOCK_TIMING`)."""
     import dataclasses
 
-    if config.safety.arm_sample_max_age_s >= MOCK_ARM_SAMPLE_MAX_AGE_S:
-        return config
-    safety = dataclasses.replace(config.safety, arm_sample_max_age_s=MOCK_ARM_SAMPLE_MAX_AGE_S)
-    return dataclasses.replace(config, safety=safety)
+    s = config.safety
+    safety = dataclasses.replace(s, arm_sample_max_age_s=max(s.arm_sample_max_age_s, MOCK_ARM_SAMPLE_MAX_AGE_S),
+                                 overrun_streak=max(s.overrun_streak, MOCK_OVERRUN_STREAK))
+    return dataclasses.replace(config, safety=safety) if safety != s else config
 
 
 def drive_config(config: Any, **overrides: Any) -> DriveConfig:
