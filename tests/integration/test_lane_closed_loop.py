@@ -42,7 +42,7 @@ class Run:
     time_s: float                 #: Start -> ARRIVED (or the end of the run)
     max_deviation_m: float        #: true pose, every cycle, until the platform stands still
     mean_deviation_m: float       #: true pose at 15 Hz while co-manipulating (the paper's Figure 7)
-    guard_clips: int              #: cycles in which the post-limiter guard changed the limiter's output
+    guard_clips: int              #: cycles in which the post-limiter guard clipped the limiter and restarted it
 
 
 @pytest.fixture(scope="module")
