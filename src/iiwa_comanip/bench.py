@@ -315,7 +315,8 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     """
     from iiwa_comanip.errors import HardwareError
     from iiwa_comanip.runtime.controller import build_controller
-    from iiwa_comanip.runtime.daemon import Odometry, Runtime
+    from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.runtime.pose import OdometryPose
     from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.runtime.rt import restore_gc, setup_realtime
@@ -354,7 +355,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
                 hw.world.start()
             if not wait_for_arm_samples(hw.arm_link, controller.arms, 5.0):
                 raise HardwareError("bench loop: no arm samples from the mock world within 5 s")
-            runtime = Runtime(cfg, controller, hw, Odometry(controller.params.geometry, pose0))
+            runtime = Runtime(cfg, controller, hw, OdometryPose(controller.params.geometry, pose0))
             rt = cfg.loop.realtime
             if rt.enabled if realtime is None else realtime:
                 report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None, lock_memory=rt.lock_memory,

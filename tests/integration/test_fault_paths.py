@@ -15,7 +15,8 @@ import pytest
 
 from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.runtime.controller import ControllerState, build_controller
-from iiwa_comanip.runtime.daemon import Odometry, Runtime
+from iiwa_comanip.runtime.daemon import Runtime
+from iiwa_comanip.runtime.pose import OdometryPose, PoseEstimate
 from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
 from iiwa_comanip.runtime.supervisor import FaultCode
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
@@ -40,7 +41,7 @@ class Rig:
         self.hw.drives.start()
         self.hw.world.start()
         assert wait_for_arm_samples(self.hw.arm_link, self.ctl.arms, 5.0)
-        self.pose_source = Odometry(self.ctl.params.geometry, pose0)
+        self.pose_source = OdometryPose(self.ctl.params.geometry, pose0)
         self.rt = Runtime(config, self.ctl, self.hw, self.pose_source)
         ux, uy = path.segment_direction(0)
         self.push = (60.0 * ux, 60.0 * uy, 0.0)
@@ -65,19 +66,30 @@ class Rig:
 
 
 class NanPose:
+    """A pose source gone bad without reporting it: NaN (the supervisor's NON_FINITE)."""
+
     def __init__(self, inner) -> None:
         self.inner = inner
-        self.pose = inner.pose
 
-    def update(self, dt, wheels):
-        self.inner.update(dt, wheels)
-        return (math.nan, math.nan, 0.0)
+    def update(self, t_s, wheels):
+        self.inner.update(t_s, wheels)
+        return PoseEstimate(math.nan, math.nan, 0.0)
 
 
 class JumpPose(NanPose):
-    def update(self, dt, wheels):
-        x, y, yaw = self.inner.update(dt, wheels)
-        return (x, y + 1.0, yaw)
+    """A 1 m localization jump the source did not catch: the platform seems outside the lane."""
+
+    def update(self, t_s, wheels):
+        x, y, yaw = self.inner.update(t_s, wheels).pose
+        return PoseEstimate(x, y + 1.0, yaw)
+
+
+class FaultyPose(NanPose):
+    """A pose source that reports its own fault (external pose stale)."""
+
+    def update(self, t_s, wheels):
+        est = self.inner.update(t_s, wheels)
+        return PoseEstimate(est.x, est.y, est.yaw, faults=("POSE_STALE: external pose 0.6 s old",))
 
 
 def inject(rig: Rig, case: str) -> None:
@@ -106,12 +118,14 @@ def inject(rig: Rig, case: str) -> None:
         rig.rt.overrun_streak = 1000
     elif case == "OUTSIDE_LANE":
         rig.rt.pose_source = JumpPose(rig.pose_source)
+    elif case == "POSE_FAULT":
+        rig.rt.pose_source = FaultyPose(rig.pose_source)
     else:
         raise AssertionError(case)
 
 
 CASES = ["ARM_STALE", "ARM_MALFORMED", "NON_FINITE", "FORCE_LIMIT", "ARM_DISAGREEMENT", "SINGULARITY",
-         "DRIVE_FAULT", "CAN_ERROR", "LOOP_OVERRUN", "OUTSIDE_LANE"]
+         "DRIVE_FAULT", "CAN_ERROR", "LOOP_OVERRUN", "POSE_FAULT", "OUTSIDE_LANE"]
 
 
 @pytest.mark.parametrize("case", CASES)

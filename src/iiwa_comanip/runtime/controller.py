@@ -463,6 +463,7 @@ def build_controller(config: Any, model: Any | None = None) -> Controller:
                             arm_disagreement_n=s.arm_disagreement_n, min_conditioning=s.min_conditioning,
                             overrun_streak=s.overrun_streak, lane_tolerance_m=s.lane_tolerance_m),
         lane_mode=config.paths.lane_mode, arrival_radius_m=config.paths.arrival_radius_m,
+        drive_decel_rad_s2=config.can.profile_decel_rad_s2,
         led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s)
     return Controller(model, config.tools, config.profiles.profiles, config.paths.paths, params,
                       default_profile=config.profiles.default)

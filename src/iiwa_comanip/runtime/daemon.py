@@ -31,7 +31,6 @@ from typing import Any, Callable
 
 from iiwa_comanip.errors import DriveError, HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
-from iiwa_comanip.kinematics import mecanum
 from iiwa_comanip.layers.feedback import FeedbackEvent
 from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
 from iiwa_comanip.runtime.supervisor import FaultCode
@@ -44,19 +43,6 @@ CUE_KIND = {FeedbackEvent.START: "start", FeedbackEvent.DESTINATION_REACHED: "ar
 _CAN_CODES = {DriveFaultCode.CAN_SEND, DriveFaultCode.BUS_ERROR}
 _INPUT_FAULTS = {FaultCode.ARM_STALE, FaultCode.ARM_MALFORMED, FaultCode.DRIVE_FAULT, FaultCode.CAN_ERROR,
                  FaultCode.LOOP_OVERRUN, FaultCode.INTERNAL}
-
-
-class Odometry:
-    """Pose from the drives' wheel velocities: Mecanum FK, exact SE(2) integration."""
-
-    def __init__(self, geometry: mecanum.MecanumGeometry, pose: tuple[float, float, float]) -> None:
-        self.geometry = geometry
-        self.pose = tuple(float(v) for v in pose)
-
-    def update(self, dt_s: float, wheel_rad_s: Any) -> tuple[float, float, float]:
-        twist = mecanum.fk(self.geometry, wheel_rad_s)
-        self.pose = mecanum.integrate_odometry(self.pose, twist, dt_s)
-        return self.pose
 
 
 @dataclass
@@ -95,7 +81,6 @@ class Runtime:
         self._event_seq = 0
         self._malformed_seen = 0
         self._quick_stopped = False
-        self._last_t: float | None = None
         self._t0: float | None = None
         self._last_result: dict[str, Any] | None = None
         self._status_period_s = 1.0
@@ -164,8 +149,6 @@ class Runtime:
     def _cycle(self, t_s: float) -> CycleOutputs:
         hw = self.hw
         ctl = self.controller
-        dt = ctl.params.dt_s if self._last_t is None else max(t_s - self._last_t, 0.0)
-        self._last_t = t_s
         if self.ui is not None:
             for cmd in self.ui.poll_commands():
                 self.apply_command(cmd.kind, cmd.args, cmd.id)
@@ -185,11 +168,13 @@ class Runtime:
         for f in fb.faults:
             text = f"{f.wheel or 'bus'} (node {f.node_id}): {f.reason}"
             (can_errors if f.node_id == 0 or f.code in _CAN_CODES else drive_faults).append(text)
-        pose = self.pose_source.update(dt, fb.wheel_rad_s) if dt > 0 else self.pose_source.pose
+        est = self.pose_source.update(t_s, fb.wheel_rad_s)
+        pose = est.pose
 
         out = ctl.step(CycleInputs(t_s=t_s, arm_samples=samples, arm_ages_s=ages, pose=pose,
                                    malformed_packets=new_malformed, drive_faults=drive_faults,
-                                   can_errors=can_errors, overrun_streak=self.overrun_streak))
+                                   can_errors=can_errors, overrun_streak=self.overrun_streak,
+                                   pose_faults=est.faults))
         if out.quick_stop and not self._quick_stopped:
             self._stop_drives()
         hw.drives.send(out.wheel_rad_s)
@@ -305,6 +290,7 @@ class Daemon:
                                                    wait_for_arm_samples)
         from iiwa_comanip.runtime.loop import RateLoop
         from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
+        from iiwa_comanip.runtime.pose import make_pose_source
         from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
         from iiwa_comanip.runtime.rt import setup_realtime
 
@@ -360,8 +346,10 @@ class Daemon:
                 recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
                 log.info("recording to %s", run_dir)
             pinger = WatchdogPinger(notifier)
-            runtime = Runtime(cfg, controller, hw, Odometry(controller.params.geometry, pose0), recorder=recorder,
-                              ui=ui, watchdog=pinger, notifier=notifier)
+            pose_source = make_pose_source(cfg.pose, controller.params.geometry, hw.pose_receiver)
+            pose_source.reset(pose0)
+            runtime = Runtime(cfg, controller, hw, pose_source, recorder=recorder, ui=ui, watchdog=pinger,
+                              notifier=notifier)
             self.runtime = runtime
             rt = cfg.loop.realtime
             if (rt.enabled if opt.realtime is None else opt.realtime):

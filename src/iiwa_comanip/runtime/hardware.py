@@ -118,7 +118,8 @@ class MockWorld:
     """
 
     def __init__(self, model: Any, tools: Any, mock_drives: Any, drive_cfg: DriveConfig, geometry: Any,
-                 arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None) -> None:
+                 arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None,
+                 pose_port: int | None = None) -> None:
         import numpy as np
 
         from iiwa_comanip.sim.arms import PartParams, SimulatedArms
@@ -132,6 +133,14 @@ class MockWorld:
         self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
         self.operator = operator
         self.period_s = 1.0 / rate_hz
+        #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one
+        self.pose_sender = None
+        if pose_port is not None:
+            from iiwa_comanip.hw.pose_stream import PoseStreamSender
+
+            self.pose_sender = PoseStreamSender("127.0.0.1", pose_port)
+        self._pose_period_s = 0.05
+        self._next_pose_t = 0.0
         self.arm_link_enabled = True          #: tests cut the arm link by clearing this
         self.constant_wrench: tuple[float, float, float] = (0.0, 0.0, 0.0)   #: operator wrench without an operator
         self._lock = threading.Lock()
@@ -144,6 +153,8 @@ class MockWorld:
 
     def stop(self) -> None:
         self.sender.close()
+        if self.pose_sender is not None:
+            self.pose_sender.close()
 
     def tick(self, dt_s: float) -> None:
         """Advance the world by ``dt_s`` and send one arm sample per arm."""
@@ -157,11 +168,15 @@ class MockWorld:
             if self.operator is not None:
                 wrench = self.operator.wrench(self.t_s, self.plant.true_pose, self.plant.true_twist)
             samples = self.arms.sample(wrench)
+            stamp = time.monotonic()
             if self.arm_link_enabled:
                 self._seq += 1
-                stamp = time.monotonic()
                 for arm, (q, tau) in samples.items():
                     self.sender.send(arm, self._seq, stamp, q, tau)
+            if self.pose_sender is not None and self.t_s >= self._next_pose_t:
+                self._next_pose_t = self.t_s + self._pose_period_s
+                x, y, yaw = self.plant.measured_pose()
+                self.pose_sender.send(stamp, x, y, yaw)
 
 
 @dataclass
@@ -177,6 +192,8 @@ class Hardware:
     mock_bus: can.BusABC | None = None
     mock_drives: Any = None
     world: MockWorld | None = None
+    #: external localization stream (``[pose] source = "external" | "fused"``), else None
+    pose_receiver: Any = None
     _closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -191,6 +208,8 @@ class Hardware:
             steps.append(("mock world", self.world.stop))
         if self.mock_drives is not None:
             steps.append(("mock drives", self.mock_drives.stop))
+        if self.pose_receiver is not None:
+            steps.append(("pose stream", self.pose_receiver.close))
         steps += [("arm link", self.arm_link.close), ("LEDs", self.leds.close), ("audio", self.audio.close),
                   ("CAN bus", self.bus.shutdown)]
         if self.mock_bus is not None:
@@ -250,9 +269,19 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
             mock_bus.shutdown()
         raise
     hw = Hardware(bus, drives, arm_link, leds, audio, mode, mock_bus=mock_bus, mock_drives=mock)
+    if config.pose.source != "odometry":
+        from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
+
+        host, port = (config.pose.stream_bind_host, config.pose.stream_port) if mode == "real" else ("127.0.0.1", 0)
+        try:
+            hw.pose_receiver = PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
+        except BaseException:
+            hw.close()
+            raise
     if mode == "mock":
         hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
-                             world or MockWorldParams(), operator)
+                             world or MockWorldParams(), operator,
+                             pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None)
     return hw
 
 

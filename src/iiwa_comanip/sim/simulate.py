@@ -41,7 +41,7 @@ Design choices (determinism):
   master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
 * **Pose**: the controller gets the plant's ``measured_pose()`` (no noise by default; optional
   localization noise and latency, seeded). This keeps the TPDO-fed odometry (notifier thread) out of
-  the deterministic path; the daemon itself uses :class:`~iiwa_comanip.runtime.daemon.Odometry`.
+  the deterministic path; the daemon uses the configured source (:mod:`iiwa_comanip.runtime.pose`).
 * Seeds: the subject (``draw_subjects(seed, 1)``) or the adversarial operator, the torque noise of
   the simulated arms and the localization noise all derive from ``seed``.
 
@@ -65,6 +65,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.runtime.pose import PoseEstimate
 
 log = logging.getLogger(__name__)
 
@@ -168,8 +169,9 @@ class _PlantPose:
     def pose(self) -> tuple[float, float, float]:
         return self.plant.measured_pose()
 
-    def update(self, dt_s: float, wheel_rad_s: Any) -> tuple[float, float, float]:
-        return self.plant.measured_pose()
+    def update(self, t_s: float, wheel_rad_s: Any) -> PoseEstimate:
+        x, y, yaw = self.plant.measured_pose()
+        return PoseEstimate(x, y, yaw)
 
 
 @dataclass(frozen=True)
