@@ -171,3 +171,20 @@ def test_vacuum_inputs_gate_start(config) -> None:
     run(ctl, plant, arms, 0.05, vacuum_ok=True)
     ctl.start("paper_route", "forward", "transit", 0.25)
     assert ctl.state is ControllerState.COMANIPULATING
+
+
+def test_teaching_moves_without_a_lane_and_finishes_idle(rig) -> None:
+    ctl, plant, arms = rig
+    run(ctl, plant, arms, 0.05)
+    ctl.start_teaching("positioning")
+    assert ctl.state is ControllerState.TEACHING and ctl.profile_name == "positioning"
+    outs = run(ctl, plant, arms, 3.0, wrench=(0.0, 60.0, 0.0))        # sideways: would leave any lane
+    x0, y0, _ = ctl.paths["paper_route"].poses[0]
+    assert plant.true_pose[1] - y0 > 0.3                               # moved left, no lane to stop it
+    assert max(math.hypot(*o.twist_cmd[:2]) for o in outs) <= ctl.profiles["positioning"].max_speed_m_s + 1e-9
+    with pytest.raises(StartRefused, match="already teaching"):
+        ctl.start("paper_route", "forward", "transit", 0.25)
+    ctl.finish_teaching()
+    assert ctl.state is ControllerState.IDLE
+    outs = run(ctl, plant, arms, 3.0, wrench=(0.0, 60.0, 0.0))
+    assert outs[-1].twist_cmd == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)

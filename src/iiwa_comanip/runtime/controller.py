@@ -16,6 +16,9 @@ State machine::
       │                 └──any fault──► FAULT (latched) ──reset (conditions cleared)──► IDLE
       └── start is accepted from IDLE, ARRIVED and CANCELLED
 
+    IDLE ──start_teaching──► TEACHING (force control without a lane, for path teach-in)
+                                │ ──finish_teaching / cancel──► IDLE;  any fault ──► FAULT
+
 Outside COMANIPULATING the limiter brings the commanded twist to zero with the profile's limits;
 in FAULT it uses its emergency-stop profile and asks the drives for a quick stop.
 """
@@ -51,6 +54,7 @@ class ControllerState(str, Enum):
     ARRIVED = "ARRIVED"
     CANCELLED = "CANCELLED"
     FAULT = "FAULT"
+    TEACHING = "TEACHING"
 
 
 class ArmSampleLike(Protocol):
@@ -198,6 +202,8 @@ class Controller:
             raise StartRefused(f"a fault is active ({self.fault.code.value if self.fault else '?'}): reset first")
         if self.state is ControllerState.COMANIPULATING:
             raise StartRefused("co-manipulation is already running: cancel it first")
+        if self.state is ControllerState.TEACHING:
+            raise StartRefused("already teaching a path: finish the teach-in first")
         if path_name not in self.paths:
             raise StartRefused(f"unknown path {path_name!r}; known: {', '.join(sorted(self.paths))}")
         if route not in ("forward", "reverse"):
@@ -229,7 +235,36 @@ class Controller:
                          f"start: path {path_name} {route}, profile {self.profile_name}, d = {d:.2f} m")
         self._events.append(FeedbackEvent.START)
 
+    def start_teaching(self, profile: str | None = "positioning") -> None:
+        """Force control without a lane (path teach-in): force -> filter -> limiter -> IK.
+
+        Raises :class:`StartRefused` with the reason (fault active, already moving, unknown profile).
+        """
+        try:
+            if self.state is ControllerState.FAULT:
+                raise StartRefused(f"a fault is active ({self.fault.code.value if self.fault else '?'}): reset first")
+            if self.state in (ControllerState.COMANIPULATING, ControllerState.TEACHING):
+                raise StartRefused(f"already {self.state.value.lower()}: cancel it first")
+            if profile is not None and profile not in self.profiles:
+                raise StartRefused(f"unknown profile {profile!r}; known: {', '.join(sorted(self.profiles))}")
+        except StartRefused as exc:
+            self.last_command_result = {"kind": "teach", "accepted": False, "reason": exc.reason}
+            raise
+        if profile is not None:
+            self._apply_profile(profile)
+        self.mission = None
+        self.filter.reset()
+        self._transition(ControllerState.TEACHING, f"teaching with profile {self.profile_name} (no lane)")
+        self._events.append(FeedbackEvent.START)
+        self.last_command_result = {"kind": "teach", "accepted": True, "reason": self.last_reason}
+
+    def finish_teaching(self, reason: str = "teaching finished") -> None:
+        if self.state is ControllerState.TEACHING:
+            self._transition(ControllerState.IDLE, reason)
+
     def cancel(self, reason: str = "cancelled by the operator") -> None:
+        if self.state is ControllerState.TEACHING:
+            self.finish_teaching(reason)
         if self.state is ControllerState.COMANIPULATING:
             self._transition(ControllerState.CANCELLED, reason)
             self._events.append(FeedbackEvent.CANCELLED)
@@ -310,6 +345,8 @@ class Controller:
         next_index = 0
         mission = self.mission
         comanip = self.state is ControllerState.COMANIPULATING
+        if self.state is ControllerState.TEACHING and pose_finite:
+            V_f = V_p = self.filter.update(V)             # teach-in: no lane (the path does not exist yet)
         if mission is not None and pose_finite:
             if comanip:
                 V_f = self.filter.update(V)
@@ -337,7 +374,8 @@ class Controller:
             self._latch(fault)
 
         emergency = self.state is ControllerState.FAULT
-        target = V_p if self.state is ControllerState.COMANIPULATING else ZERO3
+        moving = self.state is ControllerState.COMANIPULATING or self.state is ControllerState.TEACHING
+        target = V_p if moving else ZERO3
         cmd = self.limiter.step(target, emergency=emergency)
         cmd = (float(cmd[0]), float(cmd[1]), float(cmd[2]))
         if mission is not None and pose_finite and self._guard_braking is not None:

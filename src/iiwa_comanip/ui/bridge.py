@@ -48,8 +48,8 @@ MAX_PUBLISH_RATE_HZ = 30.0
 SLOT_HEADER = struct.Struct("<QI")
 DEFAULT_SLOT_BYTES = 256 * 1024
 
-States = Literal["IDLE", "COMANIPULATING", "ARRIVED", "CANCELLED", "FAULT"]
-STATES: tuple[str, ...] = ("IDLE", "COMANIPULATING", "ARRIVED", "CANCELLED", "FAULT")
+States = Literal["IDLE", "COMANIPULATING", "ARRIVED", "CANCELLED", "FAULT", "TEACHING"]
+STATES: tuple[str, ...] = ("IDLE", "COMANIPULATING", "ARRIVED", "CANCELLED", "FAULT", "TEACHING")
 ROUTES: tuple[str, ...] = ("forward", "reverse")
 COMMAND_KINDS: tuple[str, ...] = ("start", "cancel", "reset", "profile")
 PROJECTOR_ROTATIONS: tuple[int, ...] = (0, 90, 180, 270)
