@@ -29,6 +29,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+# RateLoop.stats() (np.percentile -> np.unique) imports numpy.ma on its first call, which _loop makes on
+# tick 0 with the drives already enabled: ~10 ms here, 1.2 s in the HIL VM (> the drives' RPDO timeout).
+import numpy.ma  # noqa: E402,F401  (imported at start-up instead)
+
 from iiwa_comanip.errors import DriveError, HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
 from iiwa_comanip.layers.feedback import FeedbackEvent
