@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from iiwa_comanip.errors import ArmLinkError, ArmPacketError
+from iiwa_comanip.hw.udp import DatagramSender
 
 #: ``struct`` format of one datagram (little-endian, no padding).
 PACKET_FORMAT = "<4sBBHId7d7dI"
@@ -321,7 +322,7 @@ class ArmLinkReceiver:
         self.close()
 
 
-class ArmLinkSender:
+class ArmLinkSender(DatagramSender):
     """Sends arm samples (the simulator, HIL tests, or a robot-side bridge written in Python).
 
     ``send`` never raises on a full socket buffer or an unreachable port: it counts the
@@ -331,14 +332,7 @@ class ArmLinkSender:
     def __init__(self, host: str = "127.0.0.1", port: int = 30300, arms: Sequence[str] = DEFAULT_ARMS) -> None:
         self.arms: tuple[str, ...] = tuple(arms)
         self._index = {a: i for i, a in enumerate(self.arms)}
-        self._addr = (host, int(port))
-        self.sent = 0
-        self.send_errors = 0
-        try:
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self._sock.setblocking(False)
-        except OSError as exc:
-            raise ArmLinkError(f"arm link: cannot open a UDP socket to {host}:{port}: {exc}") from exc
+        super().__init__(host, port, "arm link", ArmLinkError)
 
     def send(self, arm: str | int, seq: int, stamp_s: float, q: Sequence[float], tau: Sequence[float]) -> bool:
         """Send one sample; ``arm`` is a name in ``arms`` or an arm id."""
@@ -346,22 +340,3 @@ class ArmLinkSender:
         if arm_id is None:
             raise ArmLinkError(f"arm link: unknown arm {arm!r}; configured: {self.arms!r}")
         return self.send_raw(encode_sample(arm_id, seq, stamp_s, q, tau))
-
-    def send_raw(self, datagram: bytes) -> bool:
-        """Send any bytes (tests use it for malformed datagrams)."""
-        try:
-            self._sock.sendto(datagram, self._addr)
-        except OSError:
-            self.send_errors += 1
-            return False
-        self.sent += 1
-        return True
-
-    def close(self) -> None:
-        self._sock.close()
-
-    def __enter__(self) -> ArmLinkSender:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

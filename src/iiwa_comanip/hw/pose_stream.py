@@ -45,6 +45,7 @@ import zlib
 from dataclasses import dataclass
 
 from iiwa_comanip.errors import PoseStreamError, PosePacketError
+from iiwa_comanip.hw.udp import DatagramSender
 
 __all__ = [
     "PACKET_FORMAT", "PACKET_SIZE", "MAGIC", "VERSION", "FLAG_LOCALIZED",
@@ -289,7 +290,7 @@ class PoseStreamReceiver:
         self.close()
 
 
-class PoseStreamSender:
+class PoseStreamSender(DatagramSender):
     """Sends external poses (the simulator, HIL tests, a localization bridge written in Python).
 
     ``send`` never raises on a full socket buffer or an unreachable port: it counts the datagram
@@ -297,15 +298,8 @@ class PoseStreamSender:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 30300) -> None:
-        self._addr = (host, int(port))
         self.seq = 0
-        self.sent = 0
-        self.send_errors = 0
-        try:
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self._sock.setblocking(False)
-        except OSError as exc:
-            raise PoseStreamError(f"pose stream: cannot open a UDP socket to {host}:{port}: {exc}") from exc
+        super().__init__(host, port, "pose stream", PoseStreamError)
 
     def send(self, stamp_s: float, x: float, y: float, yaw: float,
              cov: tuple[float, float, float, float] = (4e-4, 0.0, 4e-4, 3e-4), quality: float = 1.0, *,
@@ -315,22 +309,3 @@ class PoseStreamSender:
                                        localized=localized))
         self.seq = (self.seq + 1) % _SEQ_MOD
         return ok
-
-    def send_raw(self, datagram: bytes) -> bool:
-        """Send any bytes (tests use it for malformed datagrams)."""
-        try:
-            self._sock.sendto(datagram, self._addr)
-        except OSError:
-            self.send_errors += 1
-            return False
-        self.sent += 1
-        return True
-
-    def close(self) -> None:
-        self._sock.close()
-
-    def __enter__(self) -> PoseStreamSender:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
