@@ -24,10 +24,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 180)")
     p.add_argument("--realtime", action="store_true", help="pace the simulation at the loop rate (wall clock)")
     p.add_argument("--profile", default=None, help="force profile (default: the config's default)")
+    p.add_argument("--pose-source", default="plant", metavar="SOURCE",
+                   help="what the controller's pose comes from: plant (the simulated localization directly), "
+                        "odometry, external or fused (the daemon's [pose] source on the drives' TPDO wheel "
+                        "speeds and the simulated localization); default plant")
+    p.add_argument("--slip", type=float, default=0.0, metavar="FRACTION",
+                   help="wheel slip: fraction of the platform twist lost, in [0, 1) (odometry does not see it); "
+                        "default 0")
+    p.add_argument("--localization", type=_localization, default=(0.0, None, 0.0), metavar="SIGMA_M,SIGMA_DEG,LATENCY_S",
+                   help="localization noise std [m], yaw noise std [deg] and latency [s], e.g. 0.02,1,0.1 "
+                        "(external poses at 20 Hz); default no noise, no latency")
+    p.add_argument("--warmup", type=float, default=0.0, metavar="SECONDS",
+                   help="simulated time the platform stands before Start while the pose source takes its first "
+                        "external poses [s] (default 0)")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-figure", action="store_true", help="do not draw figure.png")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
+
+
+def _localization(text: str) -> tuple[float, float, float]:
+    """``SIGMA_M,SIGMA_DEG,LATENCY_S`` -> three floats (checked by ``SimOptions.validate``)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        a, b, c = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SIGMA_M,SIGMA_DEG,LATENCY_S, e.g. 0.02,1,0.1") from None
+    return a, b, c
 
 
 def progress_bar(total_label: str, quiet: bool) -> tuple[object, object]:
@@ -54,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
 
     options = SimOptions(path=args.path, lane_half_width_m=args.lane_half_width, operator=args.operator,
                          seed=args.seed, route=args.route, max_time_s=args.max_time, realtime=args.realtime,
-                         profile=args.profile)
+                         profile=args.profile, pose_source=args.pose_source, slip=args.slip,
+                         localization_sigma_m=args.localization[0], localization_sigma_yaw_deg=args.localization[1],
+                         localization_latency_s=args.localization[2], warmup_s=args.warmup)
     options.validate()                     # bad d / operator / time before anything starts
     config = load_config(args.config)
     out: Path = args.out
@@ -75,5 +102,9 @@ def run(args: argparse.Namespace) -> int:
           f"{'' if result.lane_excess_m <= 0.01 else f'; LANE EXCEEDED by {result.lane_excess_m:.3f} m'}"
           f"; faults: {', '.join(f['code'] for f in result.faults) or 'none'}; "
           f"{result.sim_time_s:.1f} s simulated in {result.wall_time_s:.1f} s")
+    if result.pose_source != "plant" or args.slip or args.localization[0] or args.localization[2]:
+        print(f"pose ({result.pose_source}): max error {result.max_pose_error_m:.4f} m / "
+              f"{result.max_pose_yaw_error_deg:.2f} deg; odometry alone: max drift {result.max_odometry_drift_m:.4f} m, "
+              f"final {result.final_odometry_drift_m:.4f} m")
     print(f"results in {out}/ (summary.json, trace.csv{'' if args.no_figure else ', figure.png'})")
     return 0

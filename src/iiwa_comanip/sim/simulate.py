@@ -39,11 +39,32 @@ Design choices (determinism):
   that follows the wall clock from 0; lock-step then begins at the fixed ``T0 =`` :data:`LOCKSTEP_T0_S`
   (so every run does the same floating-point arithmetic), after one priming exchange that gives the
   master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
-* **Pose**: the controller gets the plant's ``measured_pose()`` (no noise by default; optional
-  localization noise and latency, seeded). This keeps the TPDO-fed odometry (notifier thread) out of
-  the deterministic path; the daemon uses the configured source (:mod:`iiwa_comanip.runtime.pose`).
+* **Pose** (``SimOptions.pose_source``): ``"plant"`` (default) gives the controller the plant's
+  ``measured_pose()`` directly (no noise by default; optional localization noise and latency, seeded).
+  ``"odometry"`` / ``"external"`` / ``"fused"`` give it the daemon's own source
+  (:func:`~iiwa_comanip.runtime.pose.make_pose_source` on the ``[pose]`` section with that ``source``,
+  reset to the path's first pose), updated by ``Runtime.cycle`` exactly as in the daemon:
+  ``pose_source.update(t_k, drives.read().wheel_rad_s)``. Those wheel speeds are the mock drives'
+  velocities **as the master received them in TPDOs** (velocity actual, integer drive units): the
+  mock drives ramp and answer on the SYNC of cycle ``k-1``, barrier B waits until the master has
+  dispatched those TPDOs, so cycle ``k`` reads exactly them -- deterministic although the TPDOs are
+  received on a notifier thread. They are also the velocities the plant integrates over step ``k``
+  (held for the step; the sources take the trapezoid of two samples). External poses come from
+  :class:`SimLocalization`, which stands in for the daemon's ``PoseStreamReceiver``: polled by the
+  source in ``update``, it gives ``plant.measured_pose()`` at ``localization_rate_hz`` of simulated
+  time (from the first cycle), stamped ``t_k - localization_latency_s`` (the measurement time, exact
+  when the latency is a multiple of ``dt``), with the covariance of the configured noise.
+  ``slip`` makes the plant lose that fraction of every twist component (odometry blind to it).
+  An :class:`~iiwa_comanip.runtime.pose.OdometryPose` runs alongside on the same wheel speeds, so
+  every run reports the pose error of what the controller saw and the drift of odometry alone.
+  ``warmup_s``: simulated time the platform stands (no Start, operator not pushing) while the
+  source takes its first external poses, as on the robot between power-on and Start.
 * Seeds: the subject (``draw_subjects(seed, 1)``) or the adversarial operator, the torque noise of
   the simulated arms and the localization noise all derive from ``seed``.
+
+Pose scores (from Start to the end of the run, every cycle): ``max_pose_error_m`` distance of the
+pose the controller saw to the true position; ``max_odometry_drift_m`` / ``final_odometry_drift_m``
+the same for odometry alone; ``max_pose_yaw_error_deg``.
 
 Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
 the 15 Hz samples from Start to ARRIVED (``mean``, population ``std``); ``max_deviation_m`` is the
@@ -69,10 +90,12 @@ from iiwa_comanip.runtime.pose import PoseEstimate
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SimClock", "CountingVirtualBus", "SimOptions", "SimResult", "Simulation", "simulate",
-           "SIM_TIMING", "LOCKSTEP_T0_S", "OPERATORS", "LANE_TOLERANCE_M"]
+__all__ = ["SimClock", "CountingVirtualBus", "SimLocalization", "SimOptions", "SimResult", "Simulation",
+           "simulate", "SIM_TIMING", "LOCKSTEP_T0_S", "OPERATORS", "POSE_SOURCES", "LANE_TOLERANCE_M"]
 
 OPERATORS = ("nominal", "adversarial")
+#: what the controller's pose comes from (see the module docstring)
+POSE_SOURCES = ("plant", "odometry", "external", "fused")
 #: the must-hold: the true position never leaves the lane by more than this [m]
 LANE_TOLERANCE_M = 0.01
 #: simulated time at which lock-step begins [s] (start-up must take less wall time than this)
@@ -174,6 +197,79 @@ class _PlantPose:
         return PoseEstimate(x, y, yaw)
 
 
+@dataclass(frozen=True, slots=True)
+class _LocSample:
+    """What :meth:`ExternalMeasurement.from_sample` reads of a ``PoseSample``."""
+
+    t_s: float
+    x: float
+    y: float
+    yaw: float
+    cov: tuple[float, float, float, float]
+    quality: float = 1.0
+
+
+class SimLocalization:
+    """The simulated localization system, in place of the daemon's ``PoseStreamReceiver``.
+
+    ``poll(now_s)`` (called by the pose source's ``update``) takes ``plant.measured_pose()`` -- the
+    true pose ``latency_s`` ago plus noise -- when one is due at ``rate_hz`` of simulated time (the
+    first at the first poll), stamped ``now_s - latency_s``; ``new`` / ``latest()`` as the receiver.
+    ``cov`` = (var_xx, var_xy, var_yy, var_yaw) [m², m², m², rad²] sent with every pose.
+    """
+
+    def __init__(self, plant: Any, rate_hz: float, latency_s: float,
+                 cov: tuple[float, float, float, float]) -> None:
+        self.plant = plant
+        self.period_s = 1.0 / float(rate_hz)
+        self.latency_s = float(latency_s)
+        self.cov = cov
+        self.new = False
+        self.sent = 0
+        self._latest: _LocSample | None = None
+        self._next_s = -math.inf
+
+    def poll(self, now_s: float) -> int:
+        self.new = False
+        if now_s + 1e-9 < self._next_s:
+            return 0
+        x, y, yaw = self.plant.measured_pose()
+        self._latest = _LocSample(now_s - self.latency_s, x, y, yaw, self.cov)
+        self._next_s = now_s + self.period_s if self._next_s == -math.inf else self._next_s + self.period_s
+        self.new = True
+        self.sent += 1
+        return 1
+
+    def latest(self) -> _LocSample | None:
+        return self._latest
+
+
+class _ScoredPose:
+    """``pose_source`` for :class:`Runtime`: the configured source, with odometry alongside.
+
+    Both get the same ``(t_s, wheel_rad_s)`` from ``Runtime.cycle``; the last estimates are kept for
+    scoring against the truth.
+    """
+
+    def __init__(self, source: Any, odometry: Any) -> None:
+        self.source = source
+        self.odometry = odometry
+        self.last: PoseEstimate | None = None
+        self.last_odometry: PoseEstimate | None = None
+
+    def update(self, t_s: float, wheel_rad_s: Any) -> PoseEstimate:
+        self.last_odometry = self.odometry.update(t_s, wheel_rad_s)
+        self.last = est = self.source.update(t_s, wheel_rad_s)
+        return est
+
+    def add_measurement(self, m: Any) -> None:
+        self.source.add_measurement(m)
+
+    def reset(self, pose: Any) -> None:
+        self.source.reset(pose)
+        self.odometry.reset(pose)
+
+
 @dataclass(frozen=True)
 class SimOptions:
     """One simulated run.
@@ -183,7 +279,11 @@ class SimOptions:
     ``"forward"`` | ``"reverse"``; ``max_time_s`` bound on simulated time after Start [s];
     ``subject`` overrides the nominal subject drawn from ``seed`` (the experiment passes its own);
     ``settle_s`` simulated time kept after ARRIVED (the platform stops; still lane-checked);
-    ``localization_sigma_m`` / ``localization_latency_s`` optional pose noise / latency.
+    ``localization_sigma_m`` [m] / ``localization_sigma_yaw_deg`` [deg] (``None``: half of
+    ``localization_sigma_m`` in rad, the former default) / ``localization_latency_s`` [s] pose noise
+    and latency, ``localization_rate_hz`` rate of the external poses [Hz];
+    ``pose_source`` one of :data:`POSE_SOURCES`; ``slip`` fraction of the twist lost to wheel slip
+    in [0, 1); ``warmup_s`` simulated time standing before Start [s] (module docstring).
     """
 
     path: str | FsPath = "paper_route"
@@ -200,6 +300,17 @@ class SimOptions:
     torque_bias_nm: float = 0.05
     localization_sigma_m: float = 0.0
     localization_latency_s: float = 0.0
+    localization_sigma_yaw_deg: float | None = None
+    localization_rate_hz: float = 20.0
+    pose_source: str = "plant"
+    slip: float = 0.0
+    warmup_s: float = 0.0
+
+    @property
+    def localization_sigma_yaw_rad(self) -> float:
+        if self.localization_sigma_yaw_deg is None:
+            return self.localization_sigma_m / 2.0
+        return math.radians(self.localization_sigma_yaw_deg)
 
     def validate(self) -> None:
         d = self.lane_half_width_m
@@ -211,11 +322,23 @@ class SimOptions:
             raise ConfigError("--route", "route", self.route, "forward or reverse")
         if not (math.isfinite(self.max_time_s) and self.max_time_s > 0):
             raise ConfigError("--max-time", "max_time_s", self.max_time_s, "a finite number > 0 [s]")
-        for key in ("settle_s", "torque_noise_nm", "torque_bias_nm", "localization_sigma_m",
-                    "localization_latency_s"):
+        if self.pose_source not in POSE_SOURCES:
+            raise ConfigError("--pose-source", "pose_source", self.pose_source, f"one of {', '.join(POSE_SOURCES)}")
+        if not (isinstance(self.slip, (int, float)) and 0.0 <= self.slip < 1.0):
+            raise ConfigError("--slip", "slip", self.slip, "a fraction in [0, 1)")
+        if not (math.isfinite(self.localization_rate_hz) and self.localization_rate_hz > 0):
+            raise ConfigError("--localization", "localization_rate_hz", self.localization_rate_hz,
+                              "a finite number > 0 [Hz]")
+        keys = ["settle_s", "torque_noise_nm", "torque_bias_nm", "localization_sigma_m", "localization_latency_s",
+                "warmup_s"]
+        if self.localization_sigma_yaw_deg is not None:
+            keys.append("localization_sigma_yaw_deg")
+        for key in keys:
             v = getattr(self, key)
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError("<SimOptions>", key, v, "a finite number >= 0")
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError("<SimOptions>" if key in ("settle_s", "torque_noise_nm", "torque_bias_nm")
+                                  else ("--warmup" if key == "warmup_s" else "--localization"),
+                                  key, v, "a finite number >= 0")
 
 
 @dataclass
@@ -244,6 +367,11 @@ class SimResult:
     cycles: int
     wall_time_s: float
     barrier_timeouts: int
+    pose_source: str = "plant"
+    max_pose_error_m: float = 0.0
+    max_pose_yaw_error_deg: float = 0.0
+    max_odometry_drift_m: float = 0.0
+    final_odometry_drift_m: float = 0.0
     deviation_samples_m: list[float] = field(default_factory=list)
     samples: list[tuple[float, float, float, float, float, str]] = field(default_factory=list)
     path_xy: list[tuple[float, float]] = field(default_factory=list)
@@ -258,7 +386,10 @@ class SimResult:
             "path": self.path_name, "route": self.route, "operator": self.operator, "seed": self.seed,
             "subject": self.subject, "end_state": self.end_state, "sim_time_s": self.sim_time_s,
             "cycles": self.cycles, "wall_time_s": round(self.wall_time_s, 3),
-            "barrier_timeouts": self.barrier_timeouts,
+            "barrier_timeouts": self.barrier_timeouts, "pose_source": self.pose_source,
+            "max_pose_error_m": self.max_pose_error_m, "max_pose_yaw_error_deg": self.max_pose_yaw_error_deg,
+            "max_odometry_drift_m": self.max_odometry_drift_m,
+            "final_odometry_drift_m": self.final_odometry_drift_m,
         }
 
 
@@ -337,6 +468,24 @@ class Simulation:
             stop.set()
             th.join(2.0)
 
+    def _pose_source(self, cfg: Any, geom: Any, plant: Any, start_pose: tuple[float, ...]) -> Any:
+        """What ``Runtime`` asks the pose from (module docstring, "Pose")."""
+        import dataclasses
+
+        from iiwa_comanip.runtime.pose import OdometryPose, make_pose_source
+
+        opt = self.options
+        if opt.pose_source == "plant":
+            return _PlantPose(plant)
+        s_xy = opt.localization_sigma_m
+        s_yaw = opt.localization_sigma_yaw_rad
+        receiver = SimLocalization(plant, opt.localization_rate_hz, opt.localization_latency_s,
+                                   (s_xy * s_xy, 0.0, s_xy * s_xy, s_yaw * s_yaw))
+        section = dataclasses.replace(cfg.pose, source=opt.pose_source)
+        source = make_pose_source(section, geom, receiver if opt.pose_source != "odometry" else None)
+        source.reset(start_pose)
+        return _ScoredPose(source, OdometryPose(geom, start_pose))
+
     # ------------------------------------------------------------------ the run
     def run(self, out_dir: str | FsPath | None = None, *,
             progress: Callable[[float, float, str], None] | None = None) -> SimResult:
@@ -366,10 +515,11 @@ class Simulation:
         ss = np.random.SeedSequence(int(opt.seed))
         rng_arms, rng_loc = (np.random.default_rng(s) for s in ss.spawn(2))
         loc = LocalizationParams(latency_s=opt.localization_latency_s, sigma_xy_m=opt.localization_sigma_m,
-                                 sigma_yaw_rad=opt.localization_sigma_m / 2.0)
+                                 sigma_yaw_rad=opt.localization_sigma_yaw_rad)
         start_pose = tuple(float(v) for v in self.path.poses[0])
         plant = PlatformPlant(PlatformParams.from_geometry(controller.params.geometry), start_pose,
-                              localization=loc, rng=rng_loc)
+                              slip=float(opt.slip), localization=loc, rng=rng_loc)
+        pose_source = self._pose_source(cfg, controller.params.geometry, plant, start_pose)
         sim_arms = SimulatedArms(controller.model, controller.tools, PartParams(),
                                  torque_noise_nm=opt.torque_noise_nm, torque_bias_nm=opt.torque_bias_nm,
                                  rng=rng_arms)
@@ -405,10 +555,13 @@ class Simulation:
             tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
             emcy_ids = [_EMCY_BASE + n for n in node_ids]
             counter = _FrameCounter(master_net, tpdo_ids + emcy_ids)
-            runtime = Runtime(cfg, controller, hw, _PlantPose(plant))
+            dt = controller.params.dt_s
+            warmup_k = int(round(opt.warmup_s / dt))
+            max_pose_err = max_yaw_err = max_odom = odom_drift = 0.0
+            scored = pose_source if isinstance(pose_source, _ScoredPose) else None
+            runtime = Runtime(cfg, controller, hw, pose_source)
             if out_dir is not None:
                 recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
-            dt = controller.params.dt_s
             mock = hw.mock_drives
             link = hw.arm_link
             barrier_timeouts = 0
@@ -450,6 +603,14 @@ class Simulation:
             mock.step(t0)
             wait_emcy()
 
+            if scored is not None:
+                # pose source pre-roll (module docstring): the source runs alone, the platform standing,
+                # until it has accepted an external pose, so the controller's first cycle is not stale
+                n_pre = int(math.ceil((opt.localization_latency_s + 1.0 / opt.localization_rate_hz) / dt)) + 1
+                still = (0.0,) * len(node_ids)
+                for j in range(n_pre):
+                    plant.step(dt, still)
+                    scored.update(t0 - (n_pre - 1 - j) * dt, still)
             n_arms = len(arms)
             seq = 0
             loop = None
@@ -463,6 +624,7 @@ class Simulation:
             faults: list[dict[str, Any]] = []
             fault_keys: set[tuple[str, str]] = set()
             start_k: int | None = None
+
             arrived_tau: float | None = None
             end_tau: float | None = None
             next_sample = 0
@@ -496,7 +658,7 @@ class Simulation:
                     time.sleep(0)
                 # 2. the controller cycle
                 out = runtime.cycle(t)
-                if start_k is None:                 # Start once the controller has seen the pose
+                if start_k is None and k > warmup_k:   # Start once the controller has seen the pose
                     controller.start(self.path_name, opt.route, opt.profile, d)
                     start_k = k
                 # 3. the drives
@@ -510,12 +672,32 @@ class Simulation:
                     if key not in fault_keys:
                         fault_keys.add(key)
                         fd = dict(controller.fault.as_dict())
-                        fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - start_k * dt, 3)   # since Start
+                        fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - (start_k or k) * dt, 3)   # since Start
                         faults.append(fd)
                 x, y, yaw = plant.true_pose
+                if start_k is None:                 # warm-up: scored from Start on
+                    continue
                 dev = geom_path.distance_to(x, y)
                 if dev > max_dev:
                     max_dev = dev
+                if scored is not None:
+                    est, od = scored.last, scored.last_odometry
+                    e = math.hypot(est.x - x, est.y - y)
+                    if not e <= max_pose_err:       # NaN (no pose yet) counts
+                        max_pose_err = e
+                    ey = abs(math.remainder(est.yaw - yaw, math.tau))
+                    if not ey <= max_yaw_err:
+                        max_yaw_err = ey
+                    odom_drift = math.hypot(od.x - x, od.y - y)
+                    if odom_drift > max_odom:
+                        max_odom = odom_drift
+                else:
+                    mx, my, myaw = plant.measured_pose()
+                    max_pose_err = max(max_pose_err, math.hypot(mx - x, my - y))
+                    max_yaw_err = max(max_yaw_err, abs(math.remainder(myaw - yaw, math.tau)))
+                    ox, oy, _ = plant.odometry_pose()
+                    odom_drift = math.hypot(ox - x, oy - y)
+                    max_odom = max(max_odom, odom_drift)
                 tau = (k - start_k) * dt
                 if arrived_tau is None and tau * rate >= next_sample - 1e-9:
                     next_sample = int(tau * rate + 1e-9) + 1
@@ -549,7 +731,10 @@ class Simulation:
                 lane_excess_m=max(0.0, float(max_dev) - d), path_name=self.path_name, route=opt.route,
                 operator=opt.operator, seed=int(opt.seed), subject=subject_name, end_state=state.value,
                 sim_time_s=(k - (start_k or 0)) * dt, cycles=k, wall_time_s=0.0,
-                barrier_timeouts=barrier_timeouts, deviation_samples_m=list(devs), samples=samples,
+                barrier_timeouts=barrier_timeouts, pose_source=opt.pose_source,
+                max_pose_error_m=float(max_pose_err), max_pose_yaw_error_deg=math.degrees(max_yaw_err),
+                max_odometry_drift_m=float(max_odom), final_odometry_drift_m=float(odom_drift),
+                deviation_samples_m=list(devs), samples=samples,
                 path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
                 run_dir=str(out_dir) if out_dir is not None else None)
         finally:
