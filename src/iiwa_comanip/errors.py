@@ -172,3 +172,12 @@ class BenchError(ComanipError):
         self.part = part
         self.reason = reason
         super().__init__(f"bench {part}: {reason}")
+
+
+class TeachInError(ComanipError):
+    """A path teach-in ended without a usable recording (refused, fault); ``points`` were recorded."""
+
+    def __init__(self, reason: str, points: int = 0) -> None:
+        self.reason = reason
+        self.points = points
+        super().__init__(f"{reason} ({points} points recorded; nothing written)")

@@ -1,8 +1,12 @@
-"""Path teach-in: Douglas-Peucker, and teach-path --hw mock on the paper route, replayed in its lane."""
+"""Path teach-in: Douglas-Peucker; teach-path --hw sim on the paper route, replayed in its lane;
+teach-path --hw mock through the daemon (TEACHING state) on a short route; how a teach-in ends."""
 
 from __future__ import annotations
 
 import math
+import os
+import threading
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,7 +15,9 @@ from hypothesis import strategies as st
 
 from _pose_sim import drive
 from iiwa_comanip.cli import main
-from iiwa_comanip.pathfile import load_path
+from iiwa_comanip.commands.teach_path import TeachSession, watch_enter
+from iiwa_comanip.layers.path import Path
+from iiwa_comanip.pathfile import load_path, save_path
 from iiwa_comanip.pathsimplify import douglas_peucker, drop_close_points, hausdorff_m, poses_from_polyline
 from iiwa_comanip.resources import config_dir
 
@@ -56,7 +62,7 @@ def test_drop_close_points_and_headings() -> None:
 @pytest.fixture(scope="module")
 def taught(tmp_path_factory):
     out = tmp_path_factory.mktemp("paths") / "taught_route.toml"
-    assert main(["teach-path", "--hw", "mock", "--out", str(out), "--tolerance", "0.05", "--seed", "3"]) == 0
+    assert main(["teach-path", "--hw", "sim", "--out", str(out), "--tolerance", "0.05", "--seed", "3"]) == 0
     return out
 
 
@@ -79,10 +85,134 @@ def test_replayed_taught_path_keeps_the_platform_in_its_lane(taught) -> None:
     assert r.fused_err_max_m < 0.03
 
 
-def test_refuses_existing_file_and_real_hw(tmp_path, capsys) -> None:
+def test_refuses_existing_file_bad_tolerance_and_missing_directory(tmp_path, capsys) -> None:
     f = tmp_path / "x.toml"
     f.write_text("")
     assert main(["teach-path", "--hw", "mock", "--out", str(f)]) == 1
     assert "--force" in capsys.readouterr().err
-    assert main(["teach-path", "--hw", "real", "--out", str(tmp_path / "y.toml")]) == 1
-    assert "not wired yet" in capsys.readouterr().err
+    assert main(["teach-path", "--hw", "sim", "--out", str(tmp_path / "y.toml"), "--tolerance", "0"]) == 1
+    assert "--tolerance" in capsys.readouterr().err
+    assert main(["teach-path", "--hw", "real", "--out", str(tmp_path / "no" / "y.toml")]) == 1
+    assert "existing directory" in capsys.readouterr().err
+    assert main(["teach-path", "--hw", "sim", "--out", str(tmp_path / "z.toml"), "--profile", "nope"]) == 1
+    assert "positioning" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- the daemon (--hw mock)
+
+def test_mock_teach_in_through_the_daemon(tmp_path, capsys) -> None:
+    """The daemon on mock hardware, the controller in TEACHING, a simulated operator along a short
+    route with one bend: the written path has the bend and lies on the route."""
+    ref_file = tmp_path / "short_ref.toml"
+    ref = Path.from_poses(poses_from_polyline([(0.0, 0.0), (1.0, 0.0), (1.5, 0.3)]))
+    save_path(ref_file, "short_ref", ref)
+    out = tmp_path / "taught_short.toml"
+    rc = main(["teach-path", "--hw", "mock", "--out", str(out), "--reference", str(ref_file), "--no-ui",
+               "--run-dir", str(tmp_path / "run"), "--max-time", "40"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert 'source = "odometry"' in text                         # the shipped config: drift warned
+    assert "the simulated operator let go" in text                # ended by the operator, not the time limit
+    pf = load_path(out)
+    assert pf.path.num_poses == 3                                 # start, bend, end
+    assert hausdorff_m(pf.path.poses, ref.poses) < 0.06
+    assert math.hypot(*np.subtract(pf.path.poses[1][:2], (1.0, 0.0))) < 0.06
+    assert math.hypot(*np.subtract(pf.path.poses[-1][:2], (1.5, 0.3))) < 0.06
+    assert abs(pf.path.length_m - ref.length_m) < 0.1
+    assert (tmp_path / "run" / "summary.json").exists()           # the daemon's own recorder ran
+
+
+# --------------------------------------------------------------------------- how a teach-in ends
+
+@pytest.fixture(scope="module")
+def config_and_model():
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import load_config
+
+    config = load_config()
+    return config, RobotModel.from_config(config.robot)
+
+
+@pytest.fixture
+def controller(config_and_model):
+    from iiwa_comanip.runtime.controller import build_controller
+
+    return build_controller(*config_and_model)
+
+
+def _runtime(ctl) -> SimpleNamespace:
+    return SimpleNamespace(controller=ctl, last=None, hw=SimpleNamespace(world=None))
+
+
+def _cycles(session: TeachSession, rt, t0: float, n: int, dt: float = 0.005) -> float:
+    t = t0
+    for _ in range(n):
+        session.on_cycle(rt, t)
+        t += dt
+    return t
+
+
+def test_session_starts_teaching_records_and_ends_with_enter(controller) -> None:
+    rt = _runtime(controller)
+    enter = threading.Event()
+    s = TeachSession("positioning", 20.0, end_request=enter)
+    t = _cycles(s, rt, 10.0, 200)                                  # 1 s
+    assert controller.state.value == "TEACHING" and controller.profile_name == "positioning"
+    assert not s.stop_when(rt, t)
+    assert len(s.rec.samples) == 20                                # 20 Hz for 1 s
+    assert s.rec.samples[0][0] == pytest.approx(0.0)               # teach-in time, from its start
+    enter.set()
+    t = _cycles(s, rt, t, 1)
+    assert controller.state.value == "IDLE"
+    assert s.stop_when(rt, t) and s.rec.finished and s.fault is None
+    assert "Enter" in s.ended
+    _cycles(s, rt, t, 100)                                         # still recorded while coming to rest
+    assert len(s.rec.samples) == 31                                # 0 .. 1.5 s at 20 Hz
+
+
+def test_session_ends_on_tablet_cancel_and_signal(controller) -> None:
+    for reason in ("cancelled by the operator", "service stopping (signal SIGINT)"):
+        rt = _runtime(controller)
+        s = TeachSession("positioning", 20.0)
+        t = _cycles(s, rt, 0.0, 10)
+        controller.cancel(reason)                                 # tablet Cancel / the daemon's controlled stop
+        _cycles(s, rt, t, 1)
+        assert s.stop_when(rt, t) and s.ended == reason and s.rec.finished
+
+
+def test_session_fault_ends_without_recording(controller) -> None:
+    from iiwa_comanip.runtime.supervisor import FaultCode
+
+    rt = _runtime(controller)
+    s = TeachSession("positioning", 20.0)
+    t = _cycles(s, rt, 0.0, 100)
+    n = len(s.rec.samples)
+    controller.latch(FaultCode.ARM_STALE, "left arm silent")
+    _cycles(s, rt, t, 100)
+    assert s.stop_when(rt, t) and not s.rec.finished
+    assert s.fault.startswith("ARM_STALE") and "left arm silent" in s.fault
+    assert len(s.rec.samples) == n                                 # nothing recorded in FAULT
+
+
+def test_session_refused_while_faulted(controller) -> None:
+    from iiwa_comanip.runtime.supervisor import FaultCode
+
+    rt = _runtime(controller)
+    controller.latch(FaultCode.ARM_STALE, "x")
+    s = TeachSession("positioning", 20.0)
+    _cycles(s, rt, 0.0, 5)
+    assert s.refused is not None and "reset first" in s.refused
+    assert s.stop_when(rt, 0.0) and not s.rec.samples
+
+
+def test_watch_enter_sets_on_a_line_not_on_eof() -> None:
+    for data, expected in ((b"\n", True), (b"", False)):
+        r, w = os.pipe()
+        with os.fdopen(r) as rs, os.fdopen(w, "wb") as ws:
+            ev = threading.Event()
+            th = watch_enter(rs, ev)
+            ws.write(data)
+            ws.close()
+            th.join(timeout=5.0)
+            assert not th.is_alive()
+            assert ev.is_set() is expected
