@@ -86,7 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim = parser.add_argument_group("simulated operator (--hw mock, --hw sim)")
     sim.add_argument("--reference", default=None,
                      help="hidden route the simulated operator follows (default config/paths/paper_route.toml)")
-    sim.add_argument("--seed", type=int, default=0, help="seed of noise and operator (default 0)")
+    sim.add_argument("--seed", type=int, default=0,
+                     help="seed of the simulated operator (and of --hw sim's noise) (default 0)")
     sim.add_argument("--slip", type=float, default=0.05, help="--hw sim: wheel slip fraction (default 0.05)")
 
 
@@ -420,6 +421,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(str(out), "--out", str(out), "a file in an existing directory")
     if not (0.0 < args.tolerance < 1.0):
         raise ConfigError("<command line>", "--tolerance", args.tolerance, "a number in (0, 1) m, well under d")
+    if not (math.isfinite(args.record_hz) and 0.0 < args.record_hz <= 1000.0):
+        raise ConfigError("<command line>", "--record-hz", args.record_hz, "a number in (0, 1000] Hz")
     max_time = args.max_time if args.max_time is not None else DEFAULT_MAX_TIME_S[args.hw]
     if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
         raise ConfigError("<command line>", "--max-time", max_time, "a finite number > 0 [s]")
