@@ -63,7 +63,7 @@ Design choices (determinism):
   the simulated arms and the localization noise all derive from ``seed``.
 
 Pose scores (from Start to the end of the run, every cycle): ``max_pose_error_m`` distance of the
-pose the controller saw to the true position; ``max_odometry_drift_m`` / ``final_odometry_drift_m``
+pose the controller saw to the true position (``max_pose_error_t_s`` when, since Start); ``max_odometry_drift_m`` / ``final_odometry_drift_m``
 the same for odometry alone; ``max_pose_yaw_error_deg``.
 
 Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
@@ -369,6 +369,7 @@ class SimResult:
     barrier_timeouts: int
     pose_source: str = "plant"
     max_pose_error_m: float = 0.0
+    max_pose_error_t_s: float = 0.0
     max_pose_yaw_error_deg: float = 0.0
     max_odometry_drift_m: float = 0.0
     final_odometry_drift_m: float = 0.0
@@ -387,7 +388,8 @@ class SimResult:
             "subject": self.subject, "end_state": self.end_state, "sim_time_s": self.sim_time_s,
             "cycles": self.cycles, "wall_time_s": round(self.wall_time_s, 3),
             "barrier_timeouts": self.barrier_timeouts, "pose_source": self.pose_source,
-            "max_pose_error_m": self.max_pose_error_m, "max_pose_yaw_error_deg": self.max_pose_yaw_error_deg,
+            "max_pose_error_m": self.max_pose_error_m, "max_pose_error_t_s": self.max_pose_error_t_s,
+            "max_pose_yaw_error_deg": self.max_pose_yaw_error_deg,
             "max_odometry_drift_m": self.max_odometry_drift_m,
             "final_odometry_drift_m": self.final_odometry_drift_m,
         }
@@ -557,7 +559,7 @@ class Simulation:
             counter = _FrameCounter(master_net, tpdo_ids + emcy_ids)
             dt = controller.params.dt_s
             warmup_k = int(round(opt.warmup_s / dt))
-            max_pose_err = max_yaw_err = max_odom = odom_drift = 0.0
+            max_pose_err = max_yaw_err = max_odom = odom_drift = max_pose_err_tau = 0.0
             scored = pose_source if isinstance(pose_source, _ScoredPose) else None
             runtime = Runtime(cfg, controller, hw, pose_source)
             if out_dir is not None:
@@ -685,6 +687,7 @@ class Simulation:
                     e = math.hypot(est.x - x, est.y - y)
                     if not e <= max_pose_err:       # NaN (no pose yet) counts
                         max_pose_err = e
+                        max_pose_err_tau = (k - start_k) * dt
                     ey = abs(math.remainder(est.yaw - yaw, math.tau))
                     if not ey <= max_yaw_err:
                         max_yaw_err = ey
@@ -693,7 +696,10 @@ class Simulation:
                         max_odom = odom_drift
                 else:
                     mx, my, myaw = plant.measured_pose()
-                    max_pose_err = max(max_pose_err, math.hypot(mx - x, my - y))
+                    e = math.hypot(mx - x, my - y)
+                    if e > max_pose_err:
+                        max_pose_err = e
+                        max_pose_err_tau = (k - start_k) * dt
                     max_yaw_err = max(max_yaw_err, abs(math.remainder(myaw - yaw, math.tau)))
                     ox, oy, _ = plant.odometry_pose()
                     odom_drift = math.hypot(ox - x, oy - y)
@@ -732,7 +738,8 @@ class Simulation:
                 operator=opt.operator, seed=int(opt.seed), subject=subject_name, end_state=state.value,
                 sim_time_s=(k - (start_k or 0)) * dt, cycles=k, wall_time_s=0.0,
                 barrier_timeouts=barrier_timeouts, pose_source=opt.pose_source,
-                max_pose_error_m=float(max_pose_err), max_pose_yaw_error_deg=math.degrees(max_yaw_err),
+                max_pose_error_m=float(max_pose_err), max_pose_error_t_s=float(max_pose_err_tau),
+                max_pose_yaw_error_deg=math.degrees(max_yaw_err),
                 max_odometry_drift_m=float(max_odom), final_odometry_drift_m=float(odom_drift),
                 deviation_samples_m=list(devs), samples=samples,
                 path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
