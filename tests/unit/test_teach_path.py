@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import threading
 from types import SimpleNamespace
 
@@ -15,7 +16,7 @@ from hypothesis import strategies as st
 
 from _pose_sim import drive
 from iiwa_comanip.cli import main
-from iiwa_comanip.commands.teach_path import TeachSession, watch_enter
+from iiwa_comanip.commands.teach_path import TeachSession, pose_source_warning, watch_enter
 from iiwa_comanip.layers.path import Path
 from iiwa_comanip.pathfile import load_path, save_path
 from iiwa_comanip.pathsimplify import douglas_peucker, drop_close_points, hausdorff_m, poses_from_polyline
@@ -106,12 +107,18 @@ def test_mock_teach_in_through_the_daemon(tmp_path, capsys) -> None:
     ref_file = tmp_path / "short_ref.toml"
     ref = Path.from_poses(poses_from_polyline([(0.0, 0.0), (1.0, 0.0), (1.5, 0.3)]))
     save_path(ref_file, "short_ref", ref)
+    cfg_dir = tmp_path / "config"                                 # the shipped config with a fused pose
+    shutil.copytree(config_dir(), cfg_dir)
+    robot = cfg_dir / "robot.toml"
+    text = robot.read_text()
+    assert 'source = "odometry"' in text
+    robot.write_text(text.replace('source = "odometry"', 'source = "fused"', 1))
     out = tmp_path / "taught_short.toml"
-    rc = main(["teach-path", "--hw", "mock", "--out", str(out), "--reference", str(ref_file), "--no-ui",
-               "--run-dir", str(tmp_path / "run"), "--max-time", "40"])
+    rc = main(["teach-path", "--hw", "mock", "--config", str(robot), "--out", str(out), "--reference",
+               str(ref_file), "--no-ui", "--run-dir", str(tmp_path / "run"), "--max-time", "40"])
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert 'source = "odometry"' in text                         # the shipped config: drift warned
+    assert "warning" not in text                                  # no drift warning, no pose faults
     assert "the simulated operator let go" in text                # ended by the operator, not the time limit
     pf = load_path(out)
     assert pf.path.num_poses == 3                                 # start, bend, end
@@ -150,6 +157,15 @@ def _cycles(session: TeachSession, rt, t0: float, n: int, dt: float = 0.005) -> 
         session.on_cycle(rt, t)
         t += dt
     return t
+
+
+def test_odometry_source_is_warned(config_and_model) -> None:
+    import dataclasses
+
+    config = config_and_model[0]
+    assert "drifts with wheel slip" in pose_source_warning(config)       # the shipped config: odometry
+    fused = dataclasses.replace(config, pose=dataclasses.replace(config.pose, source="fused"))
+    assert pose_source_warning(fused) is None
 
 
 def test_session_starts_teaching_records_and_ends_with_enter(controller) -> None:

@@ -398,6 +398,15 @@ def show(poses: list[tuple[float, float, float]], max_dev_m: float, n_samples: i
     return "\n".join(lines)
 
 
+def pose_source_warning(config: Any) -> str | None:
+    """What to tell the integrator about the recorded pose of ``config``'s ``[pose] source``."""
+    if config.pose.source == "odometry":
+        return (f"[pose] source = \"odometry\" in {config.file}: the recording is wheel odometry and drifts "
+                "with wheel slip; set source = \"fused\" with a localization stream (hw/pose_stream.md) for a "
+                "path in the map frame")
+    return None
+
+
 def _mock_config(config: Any, name: str, reference: Any) -> Any:
     """``config`` with ``reference`` as its only path: the daemon's mock platform starts at its first pose."""
     import dataclasses
@@ -443,18 +452,15 @@ def run(args: argparse.Namespace) -> int:
         if not rec.finished:
             print(f"teach-path: warning: the operator had not finished after {max_time:g} s")
     else:
-        if config.pose.source == "odometry":
-            print("teach-path: warning: [pose] source = \"odometry\" in the config: the recording is wheel "
-                  "odometry and drifts with wheel slip; set source = \"fused\" with a localization stream "
-                  "(hw/pose_stream.md) for a path in the map frame")
+        warning = pose_source_warning(config)
+        if warning:
+            print(f"teach-path: warning: {warning}")
         enter = threading.Event()
         operator = None
         if args.hw == "mock":
             operator = teacher_operator(reference, profile, args.seed)
             config = _mock_config(config, ref.name, reference)
         ends = []
-        if args.hw == "mock":
-            ends.append("the simulated operator lets go")
         if args.hw == "real" or sys.stdin.isatty():
             watch_enter(sys.stdin, enter)
             ends.append("Enter here")
@@ -463,8 +469,10 @@ def run(args: argparse.Namespace) -> int:
             ends.append("Cancel on the tablet")
         how = ("the simulated operator guides the mock robot" if args.hw == "mock" else
                "guide the robot along the route")
-        print(f"teach-path: {how} ({args.profile} profile, no lane); it ends when {', '.join(ends[:-1])} or "
-              f"{ends[-1]}" + (f", at the latest after {max_time:g} s" if max_time is not None else ""))
+        print(f"teach-path: {how} ({args.profile} profile, no lane); the teach-in ends "
+              + ("when the simulated operator lets go, or " if args.hw == "mock" else "")
+              + "with " + (f"{', '.join(ends[:-1])} or {ends[-1]}" if len(ends) > 1 else ends[0])
+              + (f", at the latest after {max_time:g} s" if max_time is not None else ""))
         root = logging.getLogger()
         old_level = root.level
         if args.hw == "mock" and not args.verbose:
