@@ -171,6 +171,7 @@ def test_odometry_source_is_warned(config_and_model) -> None:
 def test_session_starts_teaching_records_and_ends_with_enter(controller) -> None:
     rt = _runtime(controller)
     enter = threading.Event()
+    enter.set()                                                    # pressed while the daemon was starting
     s = TeachSession("positioning", 20.0, end_request=enter)
     t = _cycles(s, rt, 10.0, 200)                                  # 1 s
     assert controller.state.value == "TEACHING" and controller.profile_name == "positioning"
@@ -222,7 +223,7 @@ def test_session_refused_while_faulted(controller) -> None:
 
 
 def test_watch_enter_sets_on_a_line_not_on_eof() -> None:
-    for data, expected in ((b"\n", True), (b"", False)):
+    for data, expected in ((b"\n", True), (b"a\n\n", True), (b"", False)):
         r, w = os.pipe()
         with os.fdopen(r) as rs, os.fdopen(w, "wb") as ws:
             ev = threading.Event()

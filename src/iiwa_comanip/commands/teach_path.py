@@ -81,6 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     daemon = parser.add_argument_group("daemon (--hw real, --hw mock)")
     daemon.add_argument("--no-ui", action="store_true",
                         help="do not start the operator interface (then there is no tablet Cancel)")
+    daemon.add_argument("--no-realtime", action="store_true",
+                        help="skip the real-time setup (SCHED_FIFO, mlockall); --hw mock always skips it")
     daemon.add_argument("--run-dir", type=FsPath, default=None,
                         help="the daemon's trace and summary here (default: as `run`)")
     sim = parser.add_argument_group("simulated operator (--hw mock, --hw sim)")
@@ -236,6 +238,7 @@ class TeachSession:
         if not self.started:
             self.started = True
             self._t0 = self._next_t = t
+            self.end_request.clear()                  # an Enter pressed while the daemon was starting
             try:
                 ctl.start_teaching(self.profile)
             except StartRefused as exc:
@@ -299,14 +302,16 @@ class TeachSession:
 
 
 def watch_enter(stream: TextIO, event: threading.Event) -> threading.Thread:
-    """Set ``event`` when a line (Enter) arrives on ``stream``, from a daemon thread (the loop never
-    reads the terminal). End of file (stdin closed, e.g. under systemd) sets nothing."""
+    """Set ``event`` whenever a line (Enter) arrives on ``stream``, from a daemon thread (the loop
+    never reads the terminal). End of file (stdin closed, e.g. under systemd) sets nothing."""
     def read() -> None:
-        try:
-            line = stream.readline()
-        except (OSError, ValueError):
-            return
-        if line:
+        while True:
+            try:
+                line = stream.readline()
+            except (OSError, ValueError):
+                return
+            if not line:
+                return
             event.set()
 
     th = threading.Thread(target=read, name="teach-path-enter", daemon=True)
@@ -475,13 +480,13 @@ def run(args: argparse.Namespace) -> int:
               + (f", at the latest after {max_time:g} s" if max_time is not None else ""))
         root = logging.getLogger()
         old_level = root.level
-        if args.hw == "mock" and not args.verbose:
+        if args.hw == "mock" and not getattr(args, "verbose", 0):
             root.setLevel(logging.WARNING)              # the progress lines are the output
         try:
             session, daemon = teach_daemon(config, args.hw, profile=args.profile, record_hz=args.record_hz,
                                            operator=operator, end_request=enter, max_time_s=max_time,
                                            ui=False if args.no_ui else None,
-                                           realtime=False if args.hw == "mock" else None,
+                                           realtime=False if args.hw == "mock" or args.no_realtime else None,
                                            run_dir=args.run_dir, progress=sys.stdout)
         finally:
             root.setLevel(old_level)
