@@ -147,7 +147,9 @@ def test_fault_on_one_drive_stops_all_four_with_its_reason(spawn, master, cfg_ma
         assert stopped, f"drives still turning: {drives.ask('status')['vel_rad_s']}"
         assert stopped["states"][2] == "FAULT"
         assert all(st != "OPERATION ENABLED" for st in stopped["states"]), stopped["states"]
-        assert not loop.feedback.enabled
-        assert loop.feedback.states[2] is State.FAULT
+        # the master learns the drives' states from their next TPDOs: wait for them, do not race them
+        seen = wait_until(lambda: (fb := loop.feedback) and not fb.enabled and fb.states[2] is State.FAULT and fb,
+                          scaled(2.0))
+        assert seen, f"master feedback: enabled={loop.feedback.enabled}, states={loop.feedback.states}"
     finally:
         loop.stop()
