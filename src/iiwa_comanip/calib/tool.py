@@ -80,7 +80,7 @@ from typing import Any
 
 import numpy as np
 
-from iiwa_comanip.errors import CalibrationError
+from iiwa_comanip.errors import CalibrationError, ModelError
 
 __all__ = [
     "GRAVITY_M_S2", "PARAM_NAMES", "PlanLimits", "PosePlan", "PoseMeasurement", "ToolEstimate", "Sample",
@@ -197,7 +197,7 @@ class PosePlan:
 def _side(model: Any, arm: str) -> float:
     try:
         y = float(np.asarray(model.base_H_tcp(arm, model.hold_q(arm)))[1, 3])
-    except Exception:  # noqa: BLE001 -- a model without hold_q: no side rule
+    except ModelError:  # a model without hold_q: no side rule
         return 0.0
     return 1.0 if y >= 0 else -1.0
 
@@ -330,7 +330,7 @@ def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offset
     # visiting order: nearest neighbour in joint space from the holding pose
     try:
         cur = np.asarray(model.hold_q(arm), dtype=float)
-    except Exception:  # noqa: BLE001
+    except ModelError:  # a model without hold_q: start from the first pose
         cur = q_sel[0]
     order: list[int] = []
     left = list(range(len(picked)))

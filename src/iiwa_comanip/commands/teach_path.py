@@ -275,9 +275,8 @@ class TeachSession:
             self._record(runtime, t)
 
     def _record(self, runtime: Any, t: float) -> None:
-        # the pose the controller used in this cycle (status() at the recording rate, not per cycle)
-        p = runtime.controller.status()["pose"]
-        x, y, yaw = float(p["x"]), float(p["y"]), float(p["yaw"])
+        # the pose the controller used in this cycle
+        x, y, yaw = (float(v) for v in runtime.controller.pose)
         if not (math.isfinite(x) and math.isfinite(y)):
             return
         samples = self.rec.samples

@@ -401,6 +401,11 @@ class Controller:
         return out
 
     # ------------------------------------------------------------------ status
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """``map_H_base`` as ``(x [m], y [m], yaw [rad])``: the pose of the last cycle's inputs."""
+        return self._pose
+
     def status(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the UI and logs (call at UI rate, not every cycle)."""
         out = self.last_output

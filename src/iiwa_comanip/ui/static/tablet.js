@@ -151,7 +151,7 @@ function render(st) {
     ul.appendChild(li);
   }
   $("reset").disabled = state !== "FAULT";
-  $("start").disabled = state === "COMANIPULATING" || state === "FAULT";
+  $("start").disabled = state === "COMANIPULATING" || state === "FAULT" || state === "TEACHING";
   const res = st.last_command_result;
   if (res && res.id === pendingId) {
     say(res.accepted ? res.kind + " accepted" : res.kind + " refused: " + res.reason);
