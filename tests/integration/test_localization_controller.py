@@ -12,7 +12,8 @@ deviation of the plant stays within d + 0.01 m.
 
 Seeds 0 and 1 per d run here (a few seconds of wall time each); ``test_must_hold_sweep`` (slow,
 ``-m slow``) runs seeds 0-7: the true deviation holds on all of them (worst d + 0.006 m), the fused
-bound fails on seed 6 (3.2 cm, marked xfail, see ``_SCALE_LEARNING``).
+bound too since ``FusionParams.scale0_sigma`` went from 0.1 to 0.03 (seed 6 had peaked at 3.2 cm while
+the slip scale was first learnt the wrong way).
 """
 
 from __future__ import annotations
@@ -108,16 +109,8 @@ def test_bad_pose_options_are_clear_errors(tmp_path: Path, capsys: pytest.Captur
     assert "Traceback" not in err
 
 
-#: seed 6 (both d): the fused error peaks at 3.2 cm ~2 s after Start: the slip scale s_x is first
-#: learnt the wrong way (1.04) from a few noisy poses at the onset of motion (FusionParams.scale0_sigma
-#: = 0.1; seed 13, outside this sweep, does the same with s_y = 0.88 at the first lateral motion).
-#: Known, reported to the owner of runtime/pose.py -- strict, so a retuned filter XPASSes and the mark goes.
-_SCALE_LEARNING = pytest.mark.xfail(strict=True, reason="fused error 3.2 cm while the slip scale is learnt "
-                                                       "(FusionParams.scale0_sigma = 0.1)")
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("d", [0.25, 0.5])
-@pytest.mark.parametrize("seed", [pytest.param(s, marks=_SCALE_LEARNING) if s == 6 else s for s in range(8)])
+@pytest.mark.parametrize("seed", range(8))
 def test_must_hold_sweep(config, d: float, seed: int) -> None:  # type: ignore[no-untyped-def]
     _check_must_hold(simulate(config, _options(d, seed)), d)

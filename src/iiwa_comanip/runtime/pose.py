@@ -168,7 +168,9 @@ class FusionParams:
     sigma_yaw_per_m: float = 0.003
     sigma_yaw_per_rad: float = 0.05
     sigma_scale: float = 0.005
-    scale0_sigma: float = 0.1
+    #: 0.03, not 0.1: with a wide prior the first few noisy poses at the onset of motion on an axis
+    #: taught the scale the wrong way (s_x = 1.04 with 5 % slip) and the fused error peaked at 3.2 cm
+    scale0_sigma: float = 0.03
     scale_bounds: tuple[float, float] = (0.5, 1.5)
     estimate_scale: bool = True
     min_var_m2: float = 1e-6
