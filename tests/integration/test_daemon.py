@@ -7,6 +7,7 @@ healthy and stop when the arm link is cut; SIGTERM ends it with exit 0 and the d
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -111,3 +112,29 @@ def test_bad_config_is_one_line_without_traceback(tmp_path: Path) -> None:
     assert res.returncode == 1
     assert "Traceback" not in res.stderr
     assert "rate_hx" in res.stderr and str(cfg) in res.stderr
+
+
+@pytest.mark.parametrize("source", ["fused", "external"])
+def test_localization_sources_come_up_without_a_pose_fault(tmp_path: Path, source: str) -> None:
+    import shutil
+
+    from iiwa_comanip.resources import config_dir
+
+    cfg_dir = tmp_path / "config"
+    shutil.copytree(config_dir(), cfg_dir, ignore=shutil.ignore_patterns("runs"))
+    cfg = cfg_dir / "robot.toml"
+    text = cfg.read_text().replace('source = "odometry"', f'source = "{source}"', 1)
+    # a localization system with 100 ms of latency: its first poses are older than the fused source's
+    # first cycle, so a source started with the loop would report POSE_STALE before any Start
+    text = re.sub(r"^external_latency_s = .*$", "external_latency_s = 0.1", text, count=1, flags=re.M)
+    cfg.write_text(text)
+    proc, notify = start_daemon(tmp_path, "--config", str(cfg), "--max-time", "3")
+    try:
+        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), 90.0), notify.messages
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out[-3000:]
+    assert "POSE_" not in out and "FAULT" not in out, out[-3000:]

@@ -352,6 +352,9 @@ class Daemon:
             pinger = WatchdogPinger(notifier)
             pose_source = make_pose_source(cfg.pose, controller.params.geometry, hw.pose_receiver)
             pose_source.reset(pose0)
+            if hw.pose_receiver is not None:
+                notifier.status("waiting for the localization stream")
+                self._warm_up_pose(pose_source, hw, cfg.loop.rate_hz)
             runtime = Runtime(cfg, controller, hw, pose_source, recorder=recorder, ui=ui, watchdog=pinger,
                               notifier=notifier)
             self.runtime = runtime
@@ -389,6 +392,26 @@ class Daemon:
             log.info("stopped: %s", self.exit_reason or "error")
             if listener is not None:
                 listener.stop()
+
+    @staticmethod
+    def _warm_up_pose(pose_source: Any, hw: Any, rate_hz: float, timeout_s: float = 3.0) -> None:
+        """Run an external/fused pose source standing still until it reports no fault (or ``timeout_s``).
+
+        External poses arrive with their latency: stamped before the source's first cycle they are too
+        old for it, so a source updated only from the loop's first cycle on would report POSE_STALE
+        at once and latch a fault before anyone pressed Start.
+        """
+        period = 1.0 / rate_hz
+        end = time.monotonic() + timeout_s
+        faults: tuple[str, ...] = ()
+        while time.monotonic() < end:
+            if hw.world is not None:
+                hw.world.tick(period)
+            faults = pose_source.update(time.monotonic(), (0.0, 0.0, 0.0, 0.0)).faults
+            if not faults:
+                return
+            time.sleep(period)
+        log.warning("localization not ready after %.1f s: %s", timeout_s, "; ".join(faults))
 
     def _loop(self, runtime: Runtime, loop: Any, stop: _StopRequest) -> None:
         opt = self.options
