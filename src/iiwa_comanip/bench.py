@@ -372,16 +372,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
             for tick in loop:                                   # Daemon._loop, minus UI and stop handling
                 if t0 is None:
                     t0 = tick.t_s
-                runtime.overrun_streak = loop.overrun_streak
-                if tick.index % 50 == 0:
-                    s = loop.stats()
-                    li = runtime.loop_info
-                    li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
-                    li.overruns, li.skipped = s.overruns, s.skipped
-                world = runtime.hw.world
-                if world is not None:
-                    world.tick(tick.dt_s)
-                runtime.cycle(time.monotonic())                 # read after the world's send, as the daemon
+                runtime.loop_cycle(tick, loop)                  # the daemon's loop iteration
                 if tick.t_s - t0 >= duration_s:
                     break
             st = loop.stats()

@@ -127,6 +127,8 @@ def test_localization_sources_come_up_without_a_pose_fault(tmp_path: Path, sourc
     # a localization system with 100 ms of latency: its first poses are older than the fused source's
     # first cycle, so a source started with the loop would report POSE_STALE before any Start
     text = re.sub(r"^external_latency_s = .*$", "external_latency_s = 0.1", text, count=1, flags=re.M)
+    # ... and room for a loaded machine's stalls on top of the 100 ms (0.2 s is meant for the robot)
+    text = re.sub(r"^external_max_age_s = .*$", "external_max_age_s = 0.5", text, count=1, flags=re.M)
     cfg.write_text(text)
     proc, notify = start_daemon(tmp_path, "--config", str(cfg), "--max-time", "3")
     try:

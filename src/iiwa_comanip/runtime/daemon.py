@@ -207,6 +207,22 @@ class Runtime:
         self.last = out
         return out
 
+    def loop_cycle(self, tick: Any, loop: Any) -> CycleOutputs:
+        """One iteration of a :class:`~iiwa_comanip.runtime.loop.RateLoop` (the daemon's and the bench's):
+        the loop's figures into the status (percentiles ~0.3 ms: once a second), the mock world's
+        tick, then :meth:`cycle` at the time read after that tick (the arm link compares receive times
+        with the senders' stamps: a receive time before the send would poison its staleness check)."""
+        self.overrun_streak = loop.overrun_streak
+        if tick.index % max(1, int(round(self.loop_info.rate_hz))) == 0:
+            s = loop.stats()
+            li = self.loop_info
+            li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
+            li.overruns, li.skipped = s.overruns, s.skipped
+        world = self.hw.world
+        if world is not None:
+            world.tick(tick.dt_s)
+        return self.cycle(time.monotonic())
+
     # ------------------------------------------------------------------ reporting
     def trace_row(self, t_s: float, pose: Any, out: CycleOutputs) -> Any:
         from iiwa_comanip.runtime.recorder import TraceRow
@@ -420,23 +436,11 @@ class Daemon:
         stop_t: float | None = None
         t0 = None
         pending = sorted(opt.injections, key=lambda kv: kv[1])
-        stats_every = max(1, int(round(self.config.loop.rate_hz)))
         for tick in loop:
             if t0 is None:
                 t0 = tick.t_s
             t = tick.t_s - t0
-            runtime.overrun_streak = loop.overrun_streak
-            if tick.index % stats_every == 0:        # percentiles over the window: ~0.3 ms, once a second
-                s = loop.stats()
-                li = runtime.loop_info
-                li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
-                li.overruns, li.skipped = s.overruns, s.skipped
-            world = runtime.hw.world
-            if world is not None:
-                world.tick(tick.dt_s)
-            # the cycle's time is read now, after the world's tick: the arm link compares receive
-            # times with the senders' stamps, so a receive time before the send would poison it
-            out = runtime.cycle(time.monotonic())
+            out = runtime.loop_cycle(tick, loop)
             while pending and t >= pending[0][1]:
                 from iiwa_comanip.runtime.hardware import inject
 
