@@ -12,8 +12,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="robot config TOML (default: the shipped config/robot.toml)")
     p.add_argument("--hw", choices=("mock", "real"), default="real",
-                   help="real: SocketCAN drives, UDP arm link, gpiod LEDs, speaker; mock: emulated drives on a "
-                        "virtual CAN bus, simulated arms and platform (default: real)")
+                   help="real: the [can] bus (SocketCAN), the UDP arm link, LEDs and audio as configured "
+                        "([leds] backend, [audio] backend); mock: emulated drives on a virtual CAN bus, simulated "
+                        "arms and platform, recording LEDs and audio (default: real)")
     p.add_argument("--ui-bind", metavar="HOST:PORT", default=None,
                    help="serve the operator interface here instead of the config's ui.bind_host:ui.port "
                         "(the token comes from the config or $IIWA_COMANIP_UI_TOKEN)")
