@@ -883,12 +883,21 @@ def _main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--nodes", default="1,2,3,4", help="node ids FL,FR,RR,RL")
     parser.add_argument("--wheels", default="1,1,1,1", help="wheel velocities FL,FR,RR,RL [rad/s]")
     parser.add_argument("--seconds", type=float, default=2.0)
+    parser.add_argument("--config", default=None,
+                        help="robot config TOML: node ids, directions, gear, encoder and timeouts from its [can] "
+                             "section (bring-up: the wheel direction test); overrides --nodes and --bitrate")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
-    kwargs: dict[str, Any] = {"node_ids": tuple(int(x) for x in args.nodes.split(","))}
-    if args.bitrate:
-        kwargs["bitrate"] = args.bitrate
-    config = DriveConfig(**kwargs)
+    if args.config:
+        from iiwa_comanip.runtime.config import load_config
+        from iiwa_comanip.runtime.hardware import drive_config
+
+        config = drive_config(load_config(args.config, load_paths=False))
+    else:
+        kwargs: dict[str, Any] = {"node_ids": tuple(int(x) for x in args.nodes.split(","))}
+        if args.bitrate:
+            kwargs["bitrate"] = args.bitrate
+        config = DriveConfig(**kwargs)
     wheels = tuple(float(x) for x in args.wheels.split(","))
     bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=config.bitrate)
     drives = WheelDrives(bus, config)
