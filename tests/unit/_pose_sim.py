@@ -1,7 +1,7 @@
 """Test helper: drive the simulated platform along a path with a pose source in the loop.
 
 operator (true pose) -> wrench -> SimulatedArms -> tau -> RobotModel -> ForceLayer (as
-``iiwa_comanip.sim._closedloop``) -> MovingAverage -> Lane (sees the
+the former layer-level tuning harness) -> MovingAverage -> Lane (sees the
 ESTIMATED pose) -> MotionLimiter -> Mecanum IK -> PlatformPlant (drive ramps, slip, noisy delayed
 localization). The pose source gets the plant's wheel speeds (the drives' velocity feedback) every
 cycle and the plant's ``measured_pose()`` at ``loc_rate_hz``, stamped ``time - latency``.
@@ -16,14 +16,17 @@ import numpy as np
 
 from iiwa_comanip.kinematics import mecanum
 from iiwa_comanip.layers.filter import MovingAverage
-from iiwa_comanip.layers.force import ForceLayer, ForceProfile
+from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.path import Braking, Lane, Path
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
 from iiwa_comanip.runtime.pose import ExternalMeasurement, FusedPose, FusionParams, OdometryPose
-from iiwa_comanip.sim._closedloop import TOOLS
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 from iiwa_comanip.sim.operator import NominalOperator, Subject
 from iiwa_comanip.sim.plant import DriveRamp, LocalizationParams, PlatformParams, PlatformPlant
+
+
+#: the simulated tools (2 kg vacuum tools, CoM 8 cm below the TCP)
+TOOLS = {"left": ToolParams(2.0, (0.0, 0.01, 0.08)), "right": ToolParams(2.0, (0.0, -0.01, 0.08))}
 
 GEOM = mecanum.MecanumGeometry()
 #: the must-hold condition: 2 cm / 1 deg noise, 100 ms latency

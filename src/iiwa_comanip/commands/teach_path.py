@@ -28,8 +28,7 @@ platform stands still (or at ``--max-time``, or with Enter on a terminal). The m
 at the reference's first pose and has no slip and no localization noise: this exercises the
 command's wiring (daemon, TEACHING, recording, end, writing), not the pose's accuracy.
 
-``--hw sim``: no daemon; the layers composed in lock-step with simulated time (like
-``sim/_closedloop.py``), faster than real time, on a platform with drive ramps, ``--slip`` and a
+``--hw sim``: no daemon; the layers composed in lock-step with simulated time, faster than real time, on a platform with drive ramps, ``--slip`` and a
 noisy, delayed localization fused by :class:`~iiwa_comanip.runtime.pose.FusedPose`. This exercises
 the recording's accuracy: the must-hold test (the taught paper route, replayed, keeps the platform
 inside its lane) runs on it.
