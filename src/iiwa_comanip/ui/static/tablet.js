@@ -120,8 +120,9 @@ $("profile").onchange = () => {
 // ---------------------------------------------------------------- live view
 function forceText(f) {
   if (!Array.isArray(f) || f.length < 3) return "–";
-  const n = Math.hypot(f[0], f[1], f[2]);
-  return fmt(n, 1, "N") + "  (" + f.map((v) => fmt(v, 1)).join(", ") + ")";
+  // the push in the floor plane is what moves the platform (fz carries the part's weight)
+  const n = Math.hypot(f[0], f[1]);
+  return fmt(n, 1, "N") + " in plane  (" + f.map((v) => fmt(v, 1)).join(", ") + ")";
 }
 
 function render(st) {
@@ -129,6 +130,10 @@ function render(st) {
   document.body.dataset.state = state;
   $("state").textContent = state;
   $("v-path").textContent = st.path ? st.path + " (" + (st.route || "?") + ", " + (st.profile || "?") + ")" : "–";
+  // the profile select shows the active profile (unless the operator is choosing one right now)
+  const prof = $("profile");
+  if (st.profile && document.activeElement !== prof && prof.value !== st.profile &&
+      Array.from(prof.options).some((o) => o.value === st.profile)) prof.value = st.profile;
   const pct = typeof st.progress_pct === "number" ? st.progress_pct : null;
   $("v-progress").textContent = fmt(pct, 0, "%");
   $("progress-bar").style.width = (pct === null ? 0 : Math.max(0, Math.min(100, pct))) + "%";
