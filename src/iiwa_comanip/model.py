@@ -106,6 +106,8 @@ class ArmEstimate:
     base_R_tcp: np.ndarray
     tcp_wrench: np.ndarray
     sigma_min: float
+    #: (3,) TCP position in the base frame [m] (for the force layer's midpoint-torque option)
+    base_p_tcp: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -286,10 +288,11 @@ class ArmModel:
         fid = self._tcp_fid
         r = pin.computeGeneralizedGravity(model, data, qm) - taum  # = J^T W
         pin.computeJointJacobians(model, data, qm)  # forward kinematics + joint Jacobians
-        base_R_tcp = pin.updateFramePlacement(model, data, fid).rotation.copy()
+        placement = pin.updateFramePlacement(model, data, fid)
+        base_R_tcp = placement.rotation.copy()
         J = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
         wrench, s_min = self._solve(J, r)
-        return ArmEstimate(base_R_tcp, wrench, s_min)
+        return ArmEstimate(base_R_tcp, wrench, s_min, placement.translation.copy())
 
     def estimate_tcp_wrench(self, q: object, tau: object) -> np.ndarray:
         """(6,) ``[F [N]; T [Nm]]`` the environment applies at the TCP, in the TCP frame."""

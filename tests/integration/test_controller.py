@@ -188,3 +188,24 @@ def test_teaching_moves_without_a_lane_and_finishes_idle(rig) -> None:
     assert ctl.state is ControllerState.IDLE
     outs = run(ctl, plant, arms, 3.0, wrench=(0.0, 60.0, 0.0))
     assert outs[-1].twist_cmd == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+
+
+def test_midpoint_torque_option_turns_a_twist_of_the_part_into_rotation(config) -> None:
+    """A rigid part twisted by the operator loads the two arms mostly with opposite forces: eq. 6
+    alone sees little of it; the profile option torque_about_midpoint adds their moment."""
+    import dataclasses
+
+    def mean_wz(midpoint: bool) -> float:
+        ctl = build_controller(config)
+        prof = dataclasses.replace(ctl.profiles["positioning"], torque_about_midpoint=midpoint)
+        ctl.profiles["positioning"] = prof
+        path = config.paths.paths["paper_route"]
+        plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+        arms = SimulatedArms(ctl.model, config.tools, PartParams())
+        ctl.start_teaching("positioning")
+        outs = run(ctl, plant, arms, 1.0, wrench=(0.0, 0.0, 30.0))      # 30 Nm about z on the part
+        return sum(o.V[2] for o in outs[-50:]) / 50
+
+    without, with_midpoint = mean_wz(False), mean_wz(True)
+    assert with_midpoint > 0.0
+    assert with_midpoint > 2.0 * max(without, 0.0)

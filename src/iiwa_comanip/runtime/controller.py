@@ -309,6 +309,7 @@ class Controller:
         arm_checks: dict[str, ArmCheck] = {}
         rotations: dict[str, np.ndarray] = {}
         wrenches: dict[str, np.ndarray] = {}
+        positions: dict[str, np.ndarray] = {}
         all_finite = True
         for arm in self.arms:
             sample = inp.arm_samples.get(arm)
@@ -326,13 +327,16 @@ class Controller:
             finite = bool(np.isfinite(est.tcp_wrench).all())
             rotations[arm] = est.base_R_tcp
             wrenches[arm] = est.tcp_wrench
+            positions[arm] = est.base_p_tcp
             arm_checks[arm] = ArmCheck(age_s=age, finite=finite, sigma_min=float(est.sigma_min))
             all_finite = all_finite and finite
 
         V = V_f = V_p = ZERO3
         forces: dict[str, tuple[float, float, float]] = {}
         if all_finite:
-            fout = self.force_layer.step(rotations, wrenches)
+            # TCP positions only matter for the profile option torque_about_midpoint (force layer docs)
+            fout = self.force_layer.step(rotations, wrenches,
+                                         positions if self.force_layer.profile.torque_about_midpoint else None)
             for arm in self.arms:
                 f = fout.arm_F_e[arm]
                 forces[arm] = (float(f[0]), float(f[1]), float(f[2]))
