@@ -374,6 +374,34 @@ def test_mock_heartbeat_consumer_timeout_is_exact_with_injected_clock() -> None:
         r.close()
 
 
+def test_mock_rpdo_timeout_can_be_suspended_and_rearms_from_now() -> None:
+    """The simulator's wall-clock bring-up switch: a gap while suspended is not a timeout; back on,
+    the deadline counts from the moment it was switched on (not from the last RPDO)."""
+    clock = FakeClock()
+    cfg = DriveConfig(master_heartbeat_timeout_s=60.0, rpdo_timeout_s=0.2, drive_heartbeat_timeout_s=60.0,
+                      tpdo_timeout_s=60.0, transition_timeout_s=1.5, sdo_timeout_s=1.0)
+    r = Rig(cfg, mock_clock=clock, tick_s=None)
+    try:
+        r.drives.start()
+        r.drives.send((0.0,) * 4)
+        assert wait_for(lambda: all(r.mock.drive(n).last_rpdo_t == clock.t for n in NODES))
+        r.mock.set_rpdo_monitoring(False)
+        clock.t += 5.0                          # far beyond the 0.2 s event timer
+        r.mock.step()
+        assert all(r.mock.state(n) is State.OPERATION_ENABLED for n in NODES)
+        r.mock.set_rpdo_monitoring(True)        # re-armed at clock.t
+        clock.t += 0.199
+        r.mock.step()
+        assert all(r.mock.state(n) is State.OPERATION_ENABLED for n in NODES)
+        clock.t += 0.002
+        r.mock.step()
+        assert all(r.mock.state(n) is not State.OPERATION_ENABLED for n in NODES)
+        assert all(any(e.startswith("rpdo timeout") for _, e in r.mock.events(n)) for n in NODES)
+    finally:
+        r.drives.shutdown(timeout_s=0.2)
+        r.close()
+
+
 def test_mock_velocity_ramp_uses_sdo_written_acceleration() -> None:
     clock = FakeClock()
     cfg = DriveConfig(profile_accel_rad_s2=10.0, profile_decel_rad_s2=5.0, master_heartbeat_timeout_s=5.0,

@@ -19,6 +19,7 @@ the slip scale was first learnt the wrong way).
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -75,6 +76,26 @@ def test_fused_runs_are_deterministic_and_the_slip_is_real(config) -> None:  # t
     no_slip = simulate(config, _options(0.5, 3, max_time_s=4.0, slip=0.0))
     assert no_slip.max_odometry_drift_m < 0.005
     assert a.max_odometry_drift_m > 0.04                     # ~5 % of the ~1.3 m driven in 4 s
+
+
+def test_a_stalled_bring_up_does_not_fault_the_run(config, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """A loaded CI machine descheduled the simulator for longer than the drives' 50 ms RPDO timeout
+    right after the wall-clock bring-up: the mock drives faulted before lock-step began and every
+    barrier timed out. The bring-up now runs with the RPDO timeout suspended: same run as unstalled."""
+    from iiwa_comanip.hw.drives import WheelDrives
+
+    opts = _options(0.5, 3, max_time_s=1.0)
+    ref = simulate(config, opts)
+    real_start = WheelDrives.start
+
+    def stalled_start(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        real_start(self, *args, **kwargs)
+        time.sleep(0.3)                     # the helper thread keeps stepping the mock drives meanwhile
+
+    monkeypatch.setattr(WheelDrives, "start", stalled_start)
+    r = simulate(config, opts)
+    assert r.barrier_timeouts == 0 and r.faults == []
+    assert r.samples == ref.samples
 
 
 def test_cli_reports_pose_error_and_odometry_drift(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -109,6 +109,7 @@ class MockDrives:
         self._stop = threading.Event()
         self._started = False
         self._units_per_rad_s = self.config.units_per_rad_s
+        self._rpdo_monitoring = True
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -199,6 +200,21 @@ class MockDrives:
     def events(self, node_id: int) -> list[tuple[float, str]]:
         with self._lock:
             return list(self._drives[node_id].events)
+
+    def set_rpdo_monitoring(self, enabled: bool) -> None:
+        """Enforce the RPDO event timer (0x1400:5) or not; on by default, as on a real drive.
+
+        A simulator switches it off while the master's blocking bring-up runs on the wall clock: a
+        gap there is the test machine descheduling a thread, not the master falling silent. Switching
+        it back on re-arms every armed deadline from the clock's current time.
+        """
+        with self._lock:
+            if enabled and not self._rpdo_monitoring:
+                now = self._clock()
+                for drive in self._drives.values():
+                    if drive.last_rpdo_t is not None:
+                        drive.last_rpdo_t = now
+            self._rpdo_monitoring = bool(enabled)
 
     def inject_fault(self, node_id: int, emcy_code: int = 0x2310, *, persistent: bool = False) -> None:
         """Raise a drive fault: EMCY ``emcy_code``, FAULT REACTION ACTIVE (fault bit), ramp to 0,
@@ -335,7 +351,7 @@ class MockDrives:
                 drive.last_master_hb_t = None                        # re-armed by the next heartbeat
                 self._comm_lost(drive, EMCY_HEARTBEAT, f"heartbeat timeout after {age * 1000:.0f} ms")
         event_ms = self._obj(drive, 0x1400, 5)
-        if event_ms and drive.last_rpdo_t is not None:
+        if event_ms and drive.last_rpdo_t is not None and self._rpdo_monitoring:
             age = now - drive.last_rpdo_t
             if age > event_ms / 1000:
                 drive.last_rpdo_t = None

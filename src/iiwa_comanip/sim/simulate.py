@@ -36,7 +36,9 @@ Design choices (determinism):
   in simulated time grows, so the simulator relaxes the heartbeat timeouts (:data:`SIM_TIMING`). The
   RPDO timeout stays as configured: "master silent -> drives stop" still holds in simulated time.
 * **Start-up** (NMT, SDO configuration, enable) is blocking code with timeouts: it runs on a clock
-  that follows the wall clock from 0; lock-step then begins at the fixed ``T0 =`` :data:`LOCKSTEP_T0_S`
+  that follows the wall clock from 0, with the mock drives' RPDO timeout suspended (on a loaded test
+  machine a thread descheduled for 50 ms would otherwise fault the drives before the run begins; the
+  timeout is re-armed at ``T0`` and holds in simulated time from there); lock-step then begins at the fixed ``T0 =`` :data:`LOCKSTEP_T0_S`
   (so every run does the same floating-point arithmetic), after one priming exchange that gives the
   master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
 * **Pose** (``SimOptions.pose_source``): ``"plant"`` (default) gives the controller the plant's
@@ -546,17 +548,18 @@ class Simulation:
         recorder = None
         result: SimResult | None = None
         try:
+            node_ids = tuple(dcfg.node_ids)
+            tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
+            emcy_ids = [_EMCY_BASE + n for n in node_ids]
+            # subscribed before the bring-up, so its EMCY counts start with the mock bus's own
+            counter = _FrameCounter(hw.drives.network, tpdo_ids + emcy_ids)
+            hw.mock_drives.set_rpdo_monitoring(False)     # wall-clock bring-up (module docstring)
             self._start_drives(hw)
             if clock() >= LOCKSTEP_T0_S - 1.0:
                 log.warning("start-up took %.1f s: lock-step begins late, the run may not be reproducible", clock())
                 t0 = math.ceil(clock()) + 1.0
             else:
                 t0 = LOCKSTEP_T0_S
-            master_net = hw.drives.network
-            node_ids = tuple(dcfg.node_ids)
-            tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
-            emcy_ids = [_EMCY_BASE + n for n in node_ids]
-            counter = _FrameCounter(master_net, tpdo_ids + emcy_ids)
             dt = controller.params.dt_s
             warmup_k = int(round(opt.warmup_s / dt))
             max_pose_err = max_yaw_err = max_odom = odom_drift = max_pose_err_tau = 0.0
@@ -598,6 +601,7 @@ class Simulation:
 
             # priming exchange at T0: fresh TPDOs on the simulated clock before the first cycle
             clock.set(t0)
+            mock.set_rpdo_monitoring(True)
             sync_seen = [hw.bus.sent(_SYNC_ID)]
             tpdo_target = {c: counter.counts[c] for c in tpdo_ids}
             hw.drives.send((0.0,) * len(node_ids))
