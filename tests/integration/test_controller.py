@@ -92,6 +92,43 @@ def test_start_refused_outside_the_lane_with_reason(rig) -> None:
     assert ctl.last_command_result["accepted"] is False
 
 
+def _with_pose_margin(config, margin_m: float):
+    import dataclasses
+
+    return dataclasses.replace(config, paths=dataclasses.replace(config.paths, pose_margin_m=margin_m))
+
+
+def test_pose_margin_narrows_the_enforced_lane_and_is_checked_at_start(config) -> None:
+    """``paths.pose_margin_m``: the lane on the estimated pose is d - margin; d stays what the
+    operator chose (status, OUTSIDE_LANE); a start that leaves too narrow a lane is refused."""
+    ctl = build_controller(_with_pose_margin(config, 0.1))
+    path = config.paths.paths["paper_route"]
+    x0, y0, yaw0 = path.poses[0]
+    ux, uy = path.segment_direction(0)
+    plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+    arms = SimulatedArms(ctl.model, config.tools, PartParams(), torque_noise_nm=0.2, rng=np.random.default_rng(3))
+    run(ctl, plant, arms, 0.05)
+    with pytest.raises(StartRefused, match="minus the pose margin 0.100 m leaves 0.020 m"):
+        ctl.start("paper_route", "forward", "transit", 0.12)
+    ctl.start("paper_route", "forward", "transit", 0.25)
+    assert ctl.mission.lane.half_width_m == pytest.approx(0.15)
+    assert ctl.status()["lane_half_width_m"] == 0.25
+    # push hard sideways (and a little along the path): the platform stops at the narrowed wall
+    push = (20.0 * ux - 80.0 * uy, 20.0 * uy + 80.0 * ux, 0.0)
+    outs = run(ctl, plant, arms, 4.0, wrench=push, t0=0.05)
+    worst = max(o.deviation_m for o in outs)
+    assert 0.14 < worst <= 0.15 + 0.005, worst
+    assert ctl.fault is None
+    # 0.2 m off the path: inside d = 0.25, outside d - margin
+    ctl.cancel("test")
+    run(ctl, plant, arms, 2.0, t0=4.05)
+    off = (x0 - 0.2 * uy, y0 + 0.2 * ux, yaw0)
+    plant.__init__(PlatformParams.from_geometry(ctl.params.geometry), off)
+    run(ctl, plant, arms, 0.05, t0=6.05)
+    with pytest.raises(StartRefused, match="0.20 m from path .* half-width 0.25 m less the pose margin 0.10 m"):
+        ctl.start("paper_route", "forward", "transit", 0.25)
+
+
 @pytest.mark.parametrize("kw", [dict(path_name="nowhere"), dict(route="sideways"), dict(profile="fast"),
                                 dict(lane_half_width_m=0.0), dict(lane_half_width_m=math.nan)])
 def test_start_refused_for_bad_arguments(rig, kw) -> None:

@@ -65,6 +65,19 @@ def test_must_hold_with_the_real_controller(config, d: float, seed: int) -> None
     assert r.max_pose_yaw_error_deg < 1.0
 
 
+def test_a_pose_margin_keeps_the_true_platform_within_d(config) -> None:  # type: ignore[no-untyped-def]
+    """``paths.pose_margin_m`` = 3 cm (above the fused error): the TRUE platform stays within d itself,
+    not just d + 0.01 m, and the run still arrives; it did ride the narrowed wall (d - margin)."""
+    import dataclasses
+
+    d, margin = 0.25, 0.03
+    cfg = dataclasses.replace(config, paths=dataclasses.replace(config.paths, pose_margin_m=margin))
+    r = simulate(cfg, _options(d, 0))
+    assert r.completed and r.end_state == "ARRIVED" and r.faults == [], r.faults
+    assert r.max_pose_error_m < margin
+    assert d - margin - 0.01 < r.max_deviation_m <= d, r.max_deviation_m
+
+
 def test_fused_runs_are_deterministic_and_the_slip_is_real(config) -> None:  # type: ignore[no-untyped-def]
     """Same seed, same numbers (the TPDO wheel speeds are read behind the CAN barrier); without slip
     odometry stays within the TPDO quantisation of the truth, with slip it drifts."""

@@ -275,6 +275,9 @@ class PathsSection:
                                    lo=0.0, hi=5.0, lo_open=True)
     lane_mode: Literal["projection", "paper"] = opt("projection", doc="projection (slide along the virtual "
                                                     "wall) or paper (literal eq. 23-24)")
+    pose_margin_m: float = opt(0.0, doc="taken off d before the lane is enforced on the estimated pose; set "
+                               "it to the localization's worst error so the true platform stays within d",
+                               unit="m", lo=0.0, hi=1.0)
     paths: Mapping[str, Any] = derived(factory=lambda: types.MappingProxyType({}))
 
 

@@ -71,6 +71,9 @@ class ControllerParams:
     safety: SafetyLimits = SafetyLimits()
     lane_mode: str = "projection"
     arrival_radius_m: float = 0.15
+    #: taken off the operator's d before the lane is enforced [m]: the lane lives on the *estimated*
+    #: pose, so a localization error e lets the true platform reach d + e; a margin >= e keeps it in d
+    pose_margin_m: float = 0.0
     min_lane_half_width_m: float = 0.05
     max_lane_half_width_m: float = 2.0
     led_dead_band_m_s: float = 0.03
@@ -218,16 +221,23 @@ class Controller:
             raise StartRefused("the grippers' vacuum is not established on both arms")
         if profile is not None:
             self._apply_profile(profile)
+        margin = self.params.pose_margin_m
+        enforced = d - margin
+        if enforced < self.params.min_lane_half_width_m:
+            raise StartRefused(f"lane half-width {d:.3f} m minus the pose margin {margin:.3f} m leaves "
+                               f"{enforced:.3f} m, below the minimum {self.params.min_lane_half_width_m} m: "
+                               "choose a wider lane")
         path = self.paths[path_name]
         if route == "reverse":
             path = path.reversed()
-        lane = Lane(path, d, mode=self.params.lane_mode, arrival_radius_m=self.params.arrival_radius_m,
+        lane = Lane(path, enforced, mode=self.params.lane_mode, arrival_radius_m=self.params.arrival_radius_m,
                     braking=self._braking(self.profiles[self.profile_name]))
         x, y, _ = self._pose
         if not lane.contains(x, y):
             dev = lane.distance_to_path(x, y)
+            within = f"{d:.2f} m" + (f" less the pose margin {margin:.2f} m" if margin else "")
             raise StartRefused(f"the platform is {dev:.2f} m from path {path_name!r} ({route}), "
-                               f"outside the lane of half-width {d:.2f} m: bring it into the lane first")
+                               f"outside the lane of half-width {within}: bring it into the lane first")
         lane.reset(self._pose)
         self.mission = _Mission(path_name, route, path, lane, float(d))
         self.filter.reset()
@@ -510,6 +520,7 @@ def build_controller(config: Any, model: Any | None = None) -> Controller:
                             arm_disagreement_n=s.arm_disagreement_n, min_conditioning=s.min_conditioning,
                             overrun_streak=s.overrun_streak, lane_tolerance_m=s.lane_tolerance_m),
         lane_mode=config.paths.lane_mode, arrival_radius_m=config.paths.arrival_radius_m,
+        pose_margin_m=config.paths.pose_margin_m,
         drive_decel_rad_s2=config.can.profile_decel_rad_s2,
         led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s)
     return Controller(model, config.tools, config.profiles.profiles, config.paths.paths, params,
