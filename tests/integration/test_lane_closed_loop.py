@@ -11,7 +11,6 @@ pose, every cycle, including the stop after arrival or a fault. Must hold: ``max
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -5,8 +5,6 @@ from __future__ import annotations
 import logging
 import wave
 
-import pytest
-
 from iiwa_comanip.hw.audio import (
     CUES, SAMPLE_RATE_HZ, TONES, RecordingAudioBackend, SpeakerAudioBackend, ensure_cue_files, tone_pcm,
 )

@@ -29,7 +29,6 @@ The receive path reuses one buffer and one numpy view over it, and builds one
 from __future__ import annotations
 
 import math
-import socket
 import struct
 import zlib
 from collections.abc import Sequence
@@ -38,7 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from iiwa_comanip.errors import ArmLinkError, ArmPacketError
-from iiwa_comanip.hw.udp import DatagramSender
+from iiwa_comanip.hw.udp import (BAD_CRC, BAD_MAGIC, BAD_SIZE, BAD_VERSION, NON_FINITE, SEQ_MOD, ClockOffset,
+                                 DatagramReceiver, DatagramSender, seq_newer)
 
 #: ``struct`` format of one datagram (little-endian, no padding).
 PACKET_FORMAT = "<4sBBHId7d7dI"
@@ -54,15 +54,8 @@ _MAGIC_U32 = struct.unpack("<I", MAGIC)[0]
 _FLOATS_OFFSET = 12                            # stamp, q[7], tau[7]
 _N_FLOATS = 1 + 2 * N_JOINTS
 _CRC_OFFSET = PACKET_SIZE - 4
-_SEQ_MOD = 1 << 32
-_SEQ_HALF = 1 << 31
 
-# Reject reasons (also the names of the ArmLinkStats counters).
-BAD_SIZE = "bad_size"
-BAD_MAGIC = "bad_magic"
-BAD_VERSION = "bad_version"
-BAD_CRC = "bad_crc"
-NON_FINITE = "non_finite"
+# Reject reasons (also the names of the ArmLinkStats counters): those of hw.udp, and
 UNKNOWN_ARM = "unknown_arm"
 
 
@@ -114,7 +107,7 @@ def encode_sample(arm_id: int, seq: int, stamp_s: float, q: Sequence[float], tau
         raise ArmPacketError("arm_id", f"arm id {arm_id} not in 0..255")
     if len(q) != N_JOINTS or len(tau) != N_JOINTS:
         raise ArmPacketError("size", f"q and tau need {N_JOINTS} values, got {len(q)} and {len(tau)}")
-    body = _PACKET.pack(MAGIC, VERSION, arm_id, 0, seq % _SEQ_MOD, float(stamp_s),
+    body = _PACKET.pack(MAGIC, VERSION, arm_id, 0, seq % SEQ_MOD, float(stamp_s),
                         *map(float, q), *map(float, tau), 0)
     crc = zlib.crc32(memoryview(body)[:_CRC_OFFSET])
     return body[:_CRC_OFFSET] + struct.pack("<I", crc)
@@ -163,32 +156,22 @@ def _sample_from(buf: bytes | bytearray, arms: Sequence[str], recv_s: float) -> 
     return ArmSample(arms[arm_id], arm_id, seq, float(floats[0]), q, tau, recv_s)
 
 
-def seq_newer(seq: int, last: int) -> bool:
-    """Serial-number order (RFC 1982) on uint32: ``seq`` is newer than ``last``.
-
-    ``(seq - last) mod 2**32`` in ``[1, 2**31)``; so 0 follows 2**32 - 1.
-    """
-    d = (seq - last) % _SEQ_MOD
-    return 0 < d < _SEQ_HALF
-
-
 class _ArmState:
     """Per-arm receive state (no allocation per datagram: the raw bytes are copied in place)."""
 
-    __slots__ = ("last_seq", "last_recv_s", "raw", "raw_view", "pending", "offset_s", "offset_t_s", "sample")
+    __slots__ = ("last_seq", "last_recv_s", "raw", "raw_view", "pending", "clock", "sample")
 
-    def __init__(self) -> None:
+    def __init__(self, drift_rate: float) -> None:
         self.last_seq = -1                 # -1: nothing accepted yet
         self.last_recv_s = -math.inf
         self.raw = bytearray(PACKET_SIZE)  # last accepted datagram, decoded at the end of poll
         self.raw_view = memoryview(self.raw)
         self.pending = False
-        self.offset_s = math.inf           # estimate of min(recv - stamp) [s]
-        self.offset_t_s = 0.0              # receiver time of the last offset update [s]
+        self.clock = ClockOffset(drift_rate)   # min(recv - stamp) [s]
         self.sample: ArmSample | None = None
 
 
-class ArmLinkReceiver:
+class ArmLinkReceiver(DatagramReceiver):
     """Receives the arm stream on a non-blocking UDP socket.
 
     :meth:`poll` reads every pending datagram (at most ``max_per_poll``), keeps per arm the
@@ -217,25 +200,13 @@ class ArmLinkReceiver:
         self.max_per_poll = int(max_per_poll)
         self.drift_rate = float(drift_rate)
         self.stats = ArmLinkStats(accepted_by_arm={a: 0 for a in self.arms})
-        self._state = [_ArmState() for _ in self.arms]
+        self._state = [_ArmState(self.drift_rate) for _ in self.arms]
         self._index = {a: i for i, a in enumerate(self.arms)}
         self._buf = bytearray(PACKET_SIZE + 1)   # one spare byte: an oversized datagram shows as n > size
         self._view = memoryview(self._buf)
         self._floats = np.frombuffer(self._buf, dtype="<f8", count=_N_FLOATS, offset=_FLOATS_OFFSET)
         self._finite = np.empty(_N_FLOATS, dtype=bool)
-        try:
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            if rcvbuf_bytes:
-                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
-            self._sock.bind((bind_host, int(port)))
-            self._sock.setblocking(False)
-        except OSError as exc:
-            raise ArmLinkError(f"arm link: cannot bind UDP {bind_host}:{port}: {exc}") from exc
-
-    @property
-    def port(self) -> int:
-        """The bound UDP port."""
-        return int(self._sock.getsockname()[1])
+        super().__init__(bind_host, port, "arm link", ArmLinkError, rcvbuf_bytes=rcvbuf_bytes)
 
     def poll(self, now_s: float) -> int:
         """Read every pending datagram without blocking; returns how many were accepted.
@@ -269,15 +240,10 @@ class ArmLinkReceiver:
                     stats.reordered += 1
                     continue
                 stats.resyncs += 1
-                st.offset_s = math.inf
-            # transit delay against the best offset seen, the offset relaxing upward by drift_rate
+                st.clock.reset()
+            # transit delay against the best offset seen (hw.udp.ClockOffset)
             raw_offset = now_s - stamp_s
-            if st.offset_s != math.inf:
-                st.offset_s += self.drift_rate * max(0.0, now_s - st.offset_t_s)
-            st.offset_t_s = now_s
-            if raw_offset < st.offset_s:
-                st.offset_s = raw_offset
-            if raw_offset - st.offset_s > self.max_age_s:
+            if raw_offset - st.clock.update(now_s, raw_offset) > self.max_age_s:
                 stats.stale += 1
                 continue
             st.last_seq = seq
@@ -308,18 +274,6 @@ class ArmLinkReceiver:
             return self._index[arm]
         except KeyError:
             raise ArmLinkError(f"arm link: unknown arm {arm!r}; configured: {self.arms!r}") from None
-
-    def fileno(self) -> int:
-        return self._sock.fileno()
-
-    def close(self) -> None:
-        self._sock.close()
-
-    def __enter__(self) -> ArmLinkReceiver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class ArmLinkSender(DatagramSender):

@@ -832,33 +832,33 @@ class WheelDrives:
                 raise DriveError(node.id, str(FaultCode.SDO), f"writing {what}: {exc}") from exc
 
     def _configure_rpdo(self, node: canopen.RemoteNode) -> None:
-        for number, pdo_map in node.rpdo.map.items():
-            if number != 1:
-                _disable_pdo(pdo_map)
-        rpdo = node.rpdo[1]
-        rpdo.clear()
-        rpdo.add_variable(0x6040)
-        rpdo.add_variable(0x60FF)
-        rpdo.cob_id = RPDO1_COB_BASE + node.id
-        rpdo.trans_type = TRANS_TYPE_SYNC
-        rpdo.event_timer = int(round(self.config.rpdo_timeout_s * 1000))
-        rpdo.enabled = True
-        rpdo.save()
+        _map_pdo1(node.rpdo, RPDO1_COB_BASE + node.id, (0x6040, 0x60FF),
+                  event_timer_ms=int(round(self.config.rpdo_timeout_s * 1000)))
 
     def _configure_tpdo(self, i: int, node: canopen.RemoteNode) -> None:
-        for number, pdo_map in node.tpdo.map.items():
-            if number != 1:
-                _disable_pdo(pdo_map)
-        tpdo = node.tpdo[1]
-        tpdo.clear()
-        tpdo.add_variable(0x6041)
-        tpdo.add_variable(0x606C)
-        tpdo.cob_id = TPDO1_COB_BASE + node.id
-        tpdo.trans_type = TRANS_TYPE_SYNC
-        tpdo.enabled = True
-        tpdo.save()       # also subscribes the map to its COB-ID
+        tpdo = _map_pdo1(node.tpdo, TPDO1_COB_BASE + node.id, (0x6041, 0x606C))   # save() subscribes it
         if not tpdo.callbacks:
             tpdo.add_callback(functools.partial(self._on_tpdo, i))
+
+
+def _map_pdo1(maps: canopen.pdo.PdoBase, cob_id: int, objects: tuple[int, ...], *,
+              event_timer_ms: int | None = None) -> canopen.pdo.PdoMap:
+    """PDO 1 of ``maps`` (a node's ``rpdo`` or ``tpdo``) = ``objects``, on SYNC, at ``cob_id``;
+    every other PDO of ``maps`` disabled. Written to the drive by SDO (``save``)."""
+    for number, pdo_map in maps.map.items():
+        if number != 1:
+            _disable_pdo(pdo_map)
+    pdo = maps[1]
+    pdo.clear()
+    for index in objects:
+        pdo.add_variable(index)
+    pdo.cob_id = cob_id
+    pdo.trans_type = TRANS_TYPE_SYNC
+    if event_timer_ms is not None:
+        pdo.event_timer = event_timer_ms
+    pdo.enabled = True
+    pdo.save()
+    return pdo
 
 
 def _disable_pdo(pdo_map: canopen.pdo.PdoMap) -> None:

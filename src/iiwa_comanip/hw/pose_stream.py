@@ -39,13 +39,13 @@ pose; every rejected datagram is counted in :class:`PoseStreamStats`, none raise
 from __future__ import annotations
 
 import math
-import socket
 import struct
 import zlib
 from dataclasses import dataclass
 
 from iiwa_comanip.errors import PoseStreamError, PosePacketError
-from iiwa_comanip.hw.udp import DatagramSender
+from iiwa_comanip.hw.udp import (BAD_CRC, BAD_MAGIC, BAD_SIZE, BAD_VERSION, NON_FINITE, SEQ_MOD, ClockOffset,
+                                 DatagramReceiver, DatagramSender, seq_newer)
 
 __all__ = [
     "PACKET_FORMAT", "PACKET_SIZE", "MAGIC", "VERSION", "FLAG_LOCALIZED",
@@ -63,15 +63,8 @@ FLAG_LOCALIZED = 0x01
 _PACKET = struct.Struct(PACKET_FORMAT)
 _BODY = struct.Struct("<4sBBHI9df")
 _CRC_OFFSET = PACKET_SIZE - 4
-_SEQ_MOD = 1 << 32
-_SEQ_HALF = 1 << 31
 
-# Reject reasons (also the names of the PoseStreamStats counters).
-BAD_SIZE = "bad_size"
-BAD_MAGIC = "bad_magic"
-BAD_VERSION = "bad_version"
-BAD_CRC = "bad_crc"
-NON_FINITE = "non_finite"
+# Reject reasons (also the names of the PoseStreamStats counters): those of hw.udp, and
 BAD_COVARIANCE = "bad_covariance"
 NOT_LOCALIZED = "not_localized"
 
@@ -131,7 +124,7 @@ def encode_pose(seq: int, stamp_s: float, x: float, y: float, yaw: float,
     """One datagram; ``seq`` is taken modulo 2**32. Pure function (no validation of the values:
     tests build malformed datagrams with it; the receiver validates)."""
     flags = FLAG_LOCALIZED if localized else 0
-    body = _BODY.pack(MAGIC, VERSION, flags, 0, seq % _SEQ_MOD, float(stamp_s), float(age_s),
+    body = _BODY.pack(MAGIC, VERSION, flags, 0, seq % SEQ_MOD, float(stamp_s), float(age_s),
                       float(x), float(y), float(yaw), *(float(c) for c in cov), float(quality))
     return body + struct.pack("<I", zlib.crc32(body))
 
@@ -176,13 +169,7 @@ def decode_pose(data: bytes) -> PoseSample:
     return _sample(fields)
 
 
-def seq_newer(seq: int, last: int) -> bool:
-    """Serial-number order (RFC 1982) on uint32: ``seq`` is newer than ``last``."""
-    d = (seq - last) % _SEQ_MOD
-    return 0 < d < _SEQ_HALF
-
-
-class PoseStreamReceiver:
+class PoseStreamReceiver(DatagramReceiver):
     """Receives the external pose stream on a non-blocking UDP socket.
 
     :meth:`poll` reads every pending datagram (at most ``max_per_poll``) and keeps the newest
@@ -208,25 +195,14 @@ class PoseStreamReceiver:
         self._latest: PoseSample | None = None
         self._last_seq = -1
         self._last_recv_s = -math.inf
-        self._offset_s = math.inf
-        self._offset_t_s = 0.0
+        self._clock = ClockOffset(self.drift_rate)
         self._buf = bytearray(PACKET_SIZE + 1)   # one spare byte: an oversized datagram shows as n > size
-        try:
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self._sock.bind((bind_host, int(port)))
-            self._sock.setblocking(False)
-        except OSError as exc:
-            raise PoseStreamError(f"pose stream: cannot bind UDP {bind_host}:{port}: {exc}") from exc
-
-    @property
-    def port(self) -> int:
-        """The bound UDP port."""
-        return int(self._sock.getsockname()[1])
+        super().__init__(bind_host, port, "pose stream", PoseStreamError)
 
     @property
     def clock_offset_s(self) -> float:
         """Current estimate of ``receiver clock - sender clock - transit`` [s] (inf before the first pose)."""
-        return self._offset_s
+        return self._clock.offset_s
 
     def poll(self, now_s: float) -> int:
         """Read every pending datagram without blocking; returns how many were accepted.
@@ -256,13 +232,8 @@ class PoseStreamReceiver:
                     stats.reordered += 1
                     continue
                 stats.resyncs += 1
-                self._offset_s = math.inf
-            raw_offset = now_s - (stamp + age)
-            if self._offset_s != math.inf:
-                self._offset_s += self.drift_rate * max(0.0, now_s - self._offset_t_s)
-            self._offset_t_s = now_s
-            if raw_offset < self._offset_s:
-                self._offset_s = raw_offset
+                self._clock.reset()
+            self._clock.update(now_s, now_s - (stamp + age))
             self._last_seq = seq
             self._last_recv_s = now_s
             newest = fields
@@ -270,24 +241,12 @@ class PoseStreamReceiver:
             accepted += 1
         self.new = newest is not None
         if newest is not None:
-            self._latest = _sample(newest, newest[5] + self._offset_s - self.extra_latency_s, now_s)
+            self._latest = _sample(newest, newest[5] + self._clock.offset_s - self.extra_latency_s, now_s)
         return accepted
 
     def latest(self) -> PoseSample | None:
         """The newest accepted pose (``t_s`` on the receiver's clock), or None before the first."""
         return self._latest
-
-    def fileno(self) -> int:
-        return self._sock.fileno()
-
-    def close(self) -> None:
-        self._sock.close()
-
-    def __enter__(self) -> PoseStreamReceiver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class PoseStreamSender(DatagramSender):
@@ -307,5 +266,5 @@ class PoseStreamSender(DatagramSender):
         """Send one pose stamped ``stamp_s`` (sender's clock) with the next sequence number."""
         ok = self.send_raw(encode_pose(self.seq, stamp_s, x, y, yaw, cov, quality, age_s=age_s,
                                        localized=localized))
-        self.seq = (self.seq + 1) % _SEQ_MOD
+        self.seq = (self.seq + 1) % SEQ_MOD
         return ok

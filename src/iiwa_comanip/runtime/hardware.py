@@ -320,7 +320,3 @@ def wait_for_arm_samples(arm_link: ArmLinkReceiver, arms: tuple[str, ...], timeo
             return True
         time.sleep(0.005)
     return False
-
-
-def no_nan(values: Any) -> bool:
-    return all(math.isfinite(v) for v in values)

@@ -113,10 +113,6 @@ class Notifier:
         """``WATCHDOG=1``: the service is alive. Send only while the loop is healthy."""
         return self.send("WATCHDOG=1")
 
-    def watchdog_trigger(self) -> bool:
-        """``WATCHDOG=trigger``: ask systemd to act as if the watchdog had expired."""
-        return self.send("WATCHDOG=trigger")
-
     def stopping(self, status: str | None = None) -> bool:
         """``STOPPING=1``: shutdown has begun."""
         return self.send("STOPPING=1", *(() if status is None else (_status(status),)))
