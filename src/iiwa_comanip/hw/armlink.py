@@ -96,9 +96,14 @@ class ArmLinkStats:
     accepted_by_arm: dict[str, int] = field(default_factory=dict)
 
     @property
-    def rejected(self) -> int:
+    def malformed(self) -> int:
+        """Rejected as malformed: size, magic, version, CRC, non-finite value, unknown arm."""
         return (self.bad_size + self.bad_magic + self.bad_version + self.bad_crc + self.non_finite
-                + self.unknown_arm + self.reordered + self.stale)
+                + self.unknown_arm)
+
+    @property
+    def rejected(self) -> int:
+        return self.malformed + self.reordered + self.stale
 
 
 def encode_sample(arm_id: int, seq: int, stamp_s: float, q: Sequence[float], tau: Sequence[float]) -> bytes:

@@ -159,8 +159,7 @@ class Runtime:
 
         link = hw.arm_link
         link.poll(t_s)
-        st = link.stats
-        malformed = st.bad_size + st.bad_magic + st.bad_version + st.bad_crc + st.non_finite + st.unknown_arm
+        malformed = link.stats.malformed
         new_malformed = malformed - self._malformed_seen
         self._malformed_seen = malformed
         samples = {a: link.latest(a) for a in self.arms}
