@@ -91,7 +91,8 @@ def test_fused_runs_are_deterministic_and_the_slip_is_real(config) -> None:  # t
     assert a.max_odometry_drift_m > 0.04                     # ~5 % of the ~1.3 m driven in 4 s
 
 
-def test_a_stalled_bring_up_does_not_fault_the_run(config, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+def test_a_stalled_bring_up_does_not_fault_the_run(  # type: ignore[no-untyped-def]
+        config, monkeypatch: pytest.MonkeyPatch) -> None:
     """A loaded CI machine descheduled the simulator for longer than the drives' 50 ms RPDO timeout
     right after the wall-clock bring-up: the mock drives faulted before lock-step began and every
     barrier timed out. The bring-up now runs with the RPDO timeout suspended: same run as unstalled."""

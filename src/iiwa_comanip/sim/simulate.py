@@ -38,9 +38,9 @@ Design choices (determinism):
 * **Start-up** (NMT, SDO configuration, enable) is blocking code with timeouts: it runs on a clock
   that follows the wall clock from 0, with the mock drives' RPDO timeout suspended (on a loaded test
   machine a thread descheduled for 50 ms would otherwise fault the drives before the run begins; the
-  timeout is re-armed at ``T0`` and holds in simulated time from there); lock-step then begins at the fixed ``T0 =`` :data:`LOCKSTEP_T0_S`
-  (so every run does the same floating-point arithmetic), after one priming exchange that gives the
-  master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
+  timeout is re-armed at ``T0`` and holds in simulated time from there); lock-step then begins at
+  the fixed ``T0 =`` :data:`LOCKSTEP_T0_S` (so every run does the same floating-point arithmetic),
+  after one priming exchange that gives the master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
 * **Pose** (``SimOptions.pose_source``): ``"plant"`` (default) gives the controller the plant's
   ``measured_pose()`` directly (no noise by default; optional localization noise and latency, seeded).
   ``"odometry"`` / ``"external"`` / ``"fused"`` give it the daemon's own source
