@@ -317,9 +317,10 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.daemon import Runtime
     from iiwa_comanip.runtime.pose import OdometryPose
-    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+    from iiwa_comanip.runtime.hardware import wait_for_arm_samples
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.runtime.rt import restore_gc, setup_realtime
+    from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware, relax_for_mock
     from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
 
     if not (duration_s > 0.0 and math.isfinite(duration_s)):
@@ -343,9 +344,9 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
         d = cfg.paths.lane_half_width_m
         operator = NominalOperator(draw_subjects(operator_seed, 1)[0], path, d)
         start_args = {"path": path_name, "route": "forward", "lane_half_width_m": d}
-    hw = open_hardware(cfg, "mock", model=controller.model, tools=controller.tools,
-                       geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
-                       operator=operator, drive_overrides={"max_bus_load": 1.0} if lifted else None)
+    hw = open_mock_hardware(cfg, model=controller.model, tools=controller.tools,
+                            geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
+                            operator=operator, drive_overrides={"max_bus_load": 1.0} if lifted else None)
     rt_report: dict[str, Any] = {"enabled": False}
     froze_gc = False
     baseline: dict[str, Any] = {}

@@ -17,9 +17,10 @@ from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.runtime.controller import ControllerState, build_controller
 from iiwa_comanip.runtime.daemon import Runtime
 from iiwa_comanip.runtime.pose import OdometryPose, PoseEstimate
-from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+from iiwa_comanip.runtime.hardware import wait_for_arm_samples
 from iiwa_comanip.runtime.supervisor import FaultCode
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware, relax_for_mock
 
 pytestmark = [pytest.mark.slow,
               # CAN_ERROR: python-can's heartbeat thread ends on the injected send error (reported as a fault)
@@ -36,8 +37,8 @@ class Rig:
         self.ctl = build_controller(config)
         path = self.ctl.paths["paper_route"]
         pose0 = tuple(path.poses[0])
-        self.hw = open_hardware(config, "mock", model=self.ctl.model, tools=self.ctl.tools,
-                                geometry=self.ctl.params.geometry, world=MockWorldParams(start_pose=pose0))
+        self.hw = open_mock_hardware(config, model=self.ctl.model, tools=self.ctl.tools,
+                                     geometry=self.ctl.params.geometry, world=MockWorldParams(start_pose=pose0))
         self.hw.drives.start()
         self.hw.world.start()
         assert wait_for_arm_samples(self.hw.arm_link, self.ctl.arms, 5.0)

@@ -141,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
     from iiwa_comanip.runtime.recorder import default_runs_dir, make_run_dir
+    from iiwa_comanip.sim.mock_hardware import MockHardware
     from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
 
     if not (math.isfinite(args.max_time) and args.max_time > 0):
@@ -166,8 +167,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"port {config.ui.port} on {config.ui.bind_host} is in use: serving the operator interface "
                   "on a free port")
             ui_bind = f"{config.ui.bind_host}:0"
-        return DaemonOptions(hw="mock", ui=False if args.no_ui else None, ui_optional=True, ui_bind=ui_bind,
-                             realtime=False, max_time_s=args.max_time, run_dir=run_dir, operator=operator,
+        return DaemonOptions(hardware=MockHardware(operator), ui=False if args.no_ui else None, ui_optional=True,
+                             ui_bind=ui_bind, realtime=False, max_time_s=args.max_time, run_dir=run_dir,
                              on_cycle=status, stop_when=status.done,
                              auto_start={"path": name, "route": "forward", "lane_half_width_m": d})
 

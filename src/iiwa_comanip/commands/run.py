@@ -31,11 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from iiwa_comanip.errors import ConfigError, HardwareError
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
-
-    from iiwa_comanip.errors import ConfigError
-    from iiwa_comanip.runtime.hardware import INJECTIONS
+    from iiwa_comanip.runtime.hardware import RealHardware
+    from iiwa_comanip.runtime.interfaces import HardwareFactory
+    from iiwa_comanip.sim.mock_hardware import INJECTIONS, Injector, MockHardware
 
     injections = []
     for item in args.inject:
@@ -48,7 +49,10 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--inject", "inject", item, f"KIND@SECONDS with KIND in {', '.join(INJECTIONS)}")
         injections.append((kind, t))
     config = load_config(args.config)
-    options = DaemonOptions(hw=args.hw, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
+    if injections and args.hw != "mock":
+        raise HardwareError("--inject works only with --hw mock")
+    hardware: HardwareFactory = MockHardware() if args.hw == "mock" else RealHardware()
+    options = DaemonOptions(hardware=hardware, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
                             realtime=False if args.no_realtime else None, max_time_s=args.max_time,
-                            run_dir=args.run_dir, injections=tuple(injections))
+                            run_dir=args.run_dir, on_cycle=Injector(tuple(injections)) if injections else None)
     return Daemon(config, options).run()

@@ -355,11 +355,15 @@ def teach_daemon(config: Any, hw: str, *, profile: str | None = "positioning", r
     With ``hw="mock"`` the daemon's mock platform starts at the first pose of the first path of
     ``config`` (pass a config whose ``paths`` hold the reference, see :func:`run`)."""
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.runtime.hardware import RealHardware
+    from iiwa_comanip.runtime.interfaces import HardwareFactory
+    from iiwa_comanip.sim.mock_hardware import MockHardware
 
     session = TeachSession(profile, record_hz, end_request=end_request, operator=operator)
     printer = ProgressPrinter(session, progress).start() if progress is not None else None
-    options = DaemonOptions(hw=hw, ui=ui, ui_optional=hw == "mock", realtime=realtime, max_time_s=max_time_s,
-                            run_dir=run_dir, operator=operator, on_cycle=session.on_cycle,
+    hardware: HardwareFactory = MockHardware(operator) if hw == "mock" else RealHardware()
+    options = DaemonOptions(hardware=hardware, ui=ui, ui_optional=hw == "mock", realtime=realtime,
+                            max_time_s=max_time_s, run_dir=run_dir, on_cycle=session.on_cycle,
                             stop_when=session.stop_when)
     daemon = Daemon(config, options)
     try:

@@ -58,8 +58,13 @@ class ControllerState(str, Enum):
 
 
 class ArmSampleLike(Protocol):
-    q: Any
-    tau: Any
+    """What the controller reads of an arm sample (``runtime.interfaces.ArmSampleView``)."""
+
+    @property
+    def q(self) -> np.ndarray: ...               # (7,) [rad]
+
+    @property
+    def tau(self) -> np.ndarray: ...             # (7,) [Nm]
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,13 +2,18 @@
 
 :class:`Runtime` is one cycle's I/O around :meth:`Controller.step` (gather inputs from the
 devices, step, send outputs); the daemon calls it from a :class:`~iiwa_comanip.runtime.loop.RateLoop`,
-the simulator calls it in lock-step with simulated time. :class:`Daemon` is ``iiwa-comanip run``:
+the simulator calls it in lock-step with simulated time. :class:`Daemon` is ``iiwa-comanip run``;
+its devices come from the :class:`~iiwa_comanip.runtime.interfaces.HardwareFactory` the command
+chose (``DaemonOptions.hardware``: real or mock). :meth:`Daemon.run` runs these phases in order:
 
-1. load and validate the config; build the model and the controller;
-2. open the devices (``--hw real`` or ``--hw mock``), boot and enable the drives (blocking);
-3. wait for arm samples, start the UI server process and the recorder, ``READY=1``;
-4. the loop, until SIGTERM/SIGINT: then a controlled stop (cancel, ramp to zero, disable the
-   drives), ``STOPPING=1``, exit 0.
+1. ``_open``: model and controller (on the config as the factory adapts it: ``--hw mock`` relaxes the
+   timing), the devices opened, the mock world started, arm samples awaited;
+2. ``_start_ui``: the operator interface's server process; ``_start_recorder``: the recorder;
+3. ``_start_runtime``: the pose source (warmed up on the localization stream) and the :class:`Runtime`;
+4. ``_setup_realtime``; ``_enable_drives``: boot and enable the drives (blocking), ``READY=1``;
+5. ``_loop``, until SIGTERM/SIGINT, ``max_time_s`` or ``stop_when``: then a controlled stop
+   (cancel, ramp to zero); ``_teardown``: ``STOPPING=1``, recorder summary, UI stopped, drives
+   disabled and devices closed; exit 0.
 
 Every exit path stops the platform: a fault latches a quick stop; an exception in a cycle is
 caught, logged and latched as an ``INTERNAL`` fault; leaving the loop disables the drives; and
@@ -27,7 +32,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 # RateLoop.stats() (np.percentile -> np.unique) imports numpy.ma on its first call, which _loop makes on
 # tick 0 with the drives already enabled: ~10 ms here, 1.2 s in the HIL VM (> the drives' RPDO timeout).
@@ -37,7 +42,12 @@ from iiwa_comanip.errors import DriveError, HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
 from iiwa_comanip.layers.feedback import FeedbackEvent
 from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
+from iiwa_comanip.runtime.interfaces import Hardware, HardwareFactory
 from iiwa_comanip.runtime.supervisor import FaultCode
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.loop import RateLoop
+    from iiwa_comanip.runtime.pose import PoseSource
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +78,7 @@ class LoopInfo:
 class Runtime:
     """One cycle of I/O around the controller; the same for the daemon and the simulator."""
 
-    def __init__(self, config: Any, controller: Controller, hw: Any, pose_source: Any, *,
+    def __init__(self, config: Any, controller: Controller, hw: Hardware, pose_source: Any, *,
                  recorder: Any = None, ui: Any = None, watchdog: Any = None, notifier: Any = None) -> None:
         self.config = config
         self.controller = controller
@@ -276,25 +286,43 @@ def _nonblocking_logging() -> logging.handlers.QueueListener | None:
     return listener
 
 
+def _install_signal_handlers(stop: _StopRequest) -> dict[int, Any]:
+    """SIGTERM and SIGINT set ``stop`` (only from the main thread; elsewhere nothing is installed)."""
+    old: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            old[sig] = signal.signal(sig, stop)
+    return old
+
+
+def _restore_signal_handlers(old: dict[int, Any]) -> None:
+    for sig, handler in old.items():
+        signal.signal(sig, handler)
+
+
 @dataclass
 class DaemonOptions:
-    hw: str = "mock"
+    #: the devices: ``runtime.hardware.RealHardware()`` (``--hw real``) or ``sim.mock_hardware.MockHardware(operator)``
+    hardware: HardwareFactory
     ui_bind: str | None = None
     ui: bool | None = None                 #: None: as configured
     realtime: bool | None = None           #: None: as configured
     max_time_s: float | None = None        #: stop by itself after this long (tests, demo)
     arm_wait_s: float = 5.0
     run_dir: Path | None = None
-    operator: Any = None                   #: a simulated operator for --hw mock (demo)
-    on_cycle: Callable[[Runtime, float], None] | None = None   #: called after each cycle (demo status line)
+    on_cycle: Callable[[Runtime, float], None] | None = None   #: called after each cycle (demo status line, --inject)
     auto_start: dict[str, Any] | None = None   #: a Start command issued once READY (demo)
-    injections: tuple[tuple[str, float], ...] = ()  #: (kind, seconds after READY), --hw mock only
     stop_when: Callable[[Runtime, float], bool] | None = None  #: controlled stop once this is true (demo)
     ui_optional: bool = False              #: a UI that cannot start is a warning, not an error (demo)
 
 
 class Daemon:
-    """``iiwa-comanip run``: see the module docstring."""
+    """``iiwa-comanip run``: see the module docstring.
+
+    :meth:`run` is the start-up phases in their order, the loop, and the teardown; each phase keeps
+    what it opened on ``self`` (``hw``, ``ui``, ``recorder``) so that :meth:`_teardown` closes exactly
+    what was opened, whichever phase failed.
+    """
 
     def __init__(self, config: Any, options: DaemonOptions) -> None:
         self.config = config
@@ -302,114 +330,147 @@ class Daemon:
         self.runtime: Runtime | None = None
         self.summary: Any = None
         self.exit_reason = ""
+        self.hw: Hardware | None = None
+        self.ui: Any = None
+        self.recorder: Any = None
+        self.notifier: Any = None
 
     def run(self) -> int:
-        from iiwa_comanip.runtime.controller import build_controller
-        from iiwa_comanip.runtime.hardware import (MockWorldParams, open_hardware, relax_for_mock,
-                                                   wait_for_arm_samples)
-        from iiwa_comanip.runtime.loop import RateLoop
-        from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
-        from iiwa_comanip.runtime.pose import make_pose_source
-        from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
-        from iiwa_comanip.runtime.rt import setup_realtime
+        """Start up, run the loop until a stop is asked, stop the platform; 0 after a controlled stop.
 
-        opt = self.options
-        cfg = self.config = relax_for_mock(self.config) if opt.hw == "mock" else self.config
-        if opt.injections and opt.hw != "mock":
-            raise HardwareError("--inject works only with --hw mock")
+        Everything slow happens before the drives are enabled: once enabled they expect an RPDO
+        every cycle and stop themselves (RPDO timeout) if the loop does not start at once.
+        """
+        from iiwa_comanip.runtime.notify import Notifier
+
+        cfg = self.config = self.options.hardware.configure(self.config)
         stop = _StopRequest()
-        in_main = threading.current_thread() is threading.main_thread()
-        old_handlers = {}
-        if in_main:
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                old_handlers[sig] = signal.signal(sig, stop)
-        notifier = Notifier()
+        old_handlers = _install_signal_handlers(stop)
+        self.notifier = Notifier()
         listener = _nonblocking_logging()
-        hw = ui = recorder = None
         try:
-            notifier.status("starting")
-            controller = build_controller(cfg)
-            pose0 = (cfg.pose.initial_x_m, cfg.pose.initial_y_m, math.radians(cfg.pose.initial_yaw_deg))
-            if opt.hw == "mock" and controller.paths:
-                # the simulated platform starts at the first pose of the first shipped path
-                pose0 = tuple(controller.paths[sorted(controller.paths)[0]].poses[0])
-            hw = open_hardware(cfg, opt.hw, model=controller.model, tools=controller.tools,
-                               geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
-                               operator=opt.operator)
-            # Everything slow happens before the drives are enabled: once enabled they expect an
-            # RPDO every cycle and stop themselves (RPDO timeout) if the loop does not start at once.
-            if hw.world is not None:
-                hw.world.start()
-            notifier.status("waiting for arm samples")
-            if not wait_for_arm_samples(hw.arm_link, controller.arms, opt.arm_wait_s):
-                raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on UDP "
-                                    f"{cfg.arm_link.bind_host}:{hw.arm_link.port} within {opt.arm_wait_s:g} s")
-            ui_enabled = cfg.ui.enabled if opt.ui is None else opt.ui
-            if ui_enabled:
-                from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
-
-                ui_cfg = apply_overrides(UiConfig(token=cfg.ui.token, bind_host=cfg.ui.bind_host, port=cfg.ui.port,
-                                                  projector_rotation_deg=cfg.ui.projector_rotation_deg,
-                                                  projector_flip=cfg.ui.projector_flip), opt.ui_bind)
-                ui = UiBridge()
-                try:
-                    ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
-                    log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
-                except UiError as exc:
-                    if not opt.ui_optional:
-                        raise
-                    log.warning("the operator interface could not start (%s); continuing without it", exc)
-                    ui = None
-            if cfg.recorder.enabled:
-                run_dir = opt.run_dir or make_run_dir(cfg.recorder.directory or default_runs_dir(), "run")
-                recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
-                log.info("recording to %s", run_dir)
-            pinger = WatchdogPinger(notifier)
-            pose_source = make_pose_source(cfg.pose, controller.params.geometry, hw.pose_receiver)
-            pose_source.reset(pose0)
-            if hw.pose_receiver is not None:
-                notifier.status("waiting for the localization stream")
-                self._warm_up_pose(pose_source, hw, cfg.loop.rate_hz)
-            runtime = Runtime(cfg, controller, hw, pose_source, recorder=recorder, ui=ui, watchdog=pinger,
-                              notifier=notifier)
-            self.runtime = runtime
-            rt = cfg.loop.realtime
-            if (rt.enabled if opt.realtime is None else opt.realtime):
-                report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None,
-                                        lock_memory=rt.lock_memory, timer_slack_ns=rt.timer_slack_ns,
-                                        freeze_gc=rt.freeze_gc)
-                log.info("real-time setup: %s", report.as_dict())
-            loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
-            notifier.status("enabling the wheel drives")
-            hw.drives.start()
-            notifier.ready(f"ready: {runtime.status_line()}")
-            log.info("ready: drives enabled, arm samples arriving, loop at %g Hz", cfg.loop.rate_hz)
-            if opt.auto_start:
-                runtime.apply_command("start", opt.auto_start)
+            self.notifier.status("starting")
+            controller, hw = self._open(cfg)
+            self._start_ui(cfg, controller)
+            self._start_recorder(cfg, controller)
+            runtime = self._start_runtime(cfg, controller, hw)
+            self._setup_realtime(cfg)
+            loop = self._enable_drives(cfg, runtime)
             self._loop(runtime, loop, stop)
             return 0
         finally:
-            if in_main:
-                for sig, handler in old_handlers.items():
-                    signal.signal(sig, handler)
-            notifier.stopping(f"stopping: {self.exit_reason}")
-            if recorder is not None:
-                extra = {}
-                if self.runtime is not None:
-                    ctl = self.runtime.controller
-                    extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
-                             "faults": [ctl.fault.as_dict()] if ctl.fault else []}
-                self.summary = recorder.close(**extra)
-            if ui is not None:
-                ui.stop()
-            if hw is not None:
-                hw.close()
-            log.info("stopped: %s", self.exit_reason or "error")
+            _restore_signal_handlers(old_handlers)
+            self._teardown()
             if listener is not None:
                 listener.stop()
 
+    # ------------------------------------------------------------------ start-up phases, in order
+    def _open(self, cfg: Any) -> tuple[Controller, Hardware]:
+        """Model and controller, the devices (drives opened, not started), the mock world, arm samples."""
+        from iiwa_comanip.runtime.controller import build_controller
+        from iiwa_comanip.runtime.hardware import wait_for_arm_samples
+
+        opt = self.options
+        controller = build_controller(cfg)
+        hw = self.hw = opt.hardware.open(cfg, controller)
+        if hw.world is not None:
+            hw.world.start()
+        self.notifier.status("waiting for arm samples")
+        if not wait_for_arm_samples(hw.arm_link, controller.arms, opt.arm_wait_s):
+            raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on UDP "
+                                f"{cfg.arm_link.bind_host}:{hw.arm_link.port} within {opt.arm_wait_s:g} s")
+        return controller, hw
+
+    def _start_ui(self, cfg: Any, controller: Controller) -> None:
+        """The operator interface's server process (blocks until it listens), if enabled."""
+        opt = self.options
+        if not (cfg.ui.enabled if opt.ui is None else opt.ui):
+            return
+        from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
+
+        ui_cfg = apply_overrides(UiConfig(token=cfg.ui.token, bind_host=cfg.ui.bind_host, port=cfg.ui.port,
+                                          projector_rotation_deg=cfg.ui.projector_rotation_deg,
+                                          projector_flip=cfg.ui.projector_flip), opt.ui_bind)
+        ui = self.ui = UiBridge()
+        try:
+            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
+            log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
+        except UiError as exc:
+            if not opt.ui_optional:
+                raise
+            log.warning("the operator interface could not start (%s); continuing without it", exc)
+            self.ui = None
+
+    def _start_recorder(self, cfg: Any, controller: Controller) -> None:
+        """The trace recorder (its writer thread), if enabled."""
+        from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
+
+        if cfg.recorder.enabled:
+            run_dir = self.options.run_dir or make_run_dir(cfg.recorder.directory or default_runs_dir(), "run")
+            self.recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
+            log.info("recording to %s", run_dir)
+
+    def _start_runtime(self, cfg: Any, controller: Controller, hw: Hardware) -> Runtime:
+        """The pose source (warmed up on the localization stream) and the cycle's :class:`Runtime`."""
+        from iiwa_comanip.runtime.hardware import initial_pose
+        from iiwa_comanip.runtime.notify import WatchdogPinger
+        from iiwa_comanip.runtime.pose import make_pose_source
+
+        pinger = WatchdogPinger(self.notifier)
+        pose0 = hw.world.start_pose if hw.world is not None else initial_pose(cfg)
+        pose_source = make_pose_source(cfg.pose, controller.params.geometry, hw.pose_receiver)
+        pose_source.reset(pose0)
+        if hw.pose_receiver is not None:
+            self.notifier.status("waiting for the localization stream")
+            self._warm_up_pose(pose_source, hw, cfg.loop.rate_hz)
+        runtime = Runtime(cfg, controller, hw, pose_source, recorder=self.recorder, ui=self.ui, watchdog=pinger,
+                          notifier=self.notifier)
+        self.runtime = runtime
+        return runtime
+
+    def _setup_realtime(self, cfg: Any) -> None:
+        """SCHED_FIFO, affinity, mlockall, ... for this (the loop's) thread, if enabled."""
+        from iiwa_comanip.runtime.rt import setup_realtime
+
+        rt = cfg.loop.realtime
+        if rt.enabled if self.options.realtime is None else self.options.realtime:
+            report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None,
+                                    lock_memory=rt.lock_memory, timer_slack_ns=rt.timer_slack_ns,
+                                    freeze_gc=rt.freeze_gc)
+            log.info("real-time setup: %s", report.as_dict())
+
+    def _enable_drives(self, cfg: Any, runtime: Runtime) -> RateLoop:
+        """The loop's schedule, the drives booted and enabled (last), ``READY=1``, the demo's Start."""
+        from iiwa_comanip.runtime.loop import RateLoop
+
+        loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+        self.notifier.status("enabling the wheel drives")
+        runtime.hw.drives.start()
+        self.notifier.ready(f"ready: {runtime.status_line()}")
+        log.info("ready: drives enabled, arm samples arriving, loop at %g Hz", cfg.loop.rate_hz)
+        if self.options.auto_start:
+            runtime.apply_command("start", self.options.auto_start)
+        return loop
+
+    # ------------------------------------------------------------------ teardown
+    def _teardown(self) -> None:
+        """``STOPPING=1``, the recorder's summary, the UI stopped, the devices closed (drives disabled first)."""
+        self.notifier.stopping(f"stopping: {self.exit_reason}")
+        if self.recorder is not None:
+            extra = {}
+            if self.runtime is not None:
+                ctl = self.runtime.controller
+                extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
+                         "faults": [ctl.fault.as_dict()] if ctl.fault else []}
+            self.summary = self.recorder.close(**extra)
+        if self.ui is not None:
+            self.ui.stop()
+        if self.hw is not None:
+            self.hw.close()
+        log.info("stopped: %s", self.exit_reason or "error")
+
     @staticmethod
-    def _warm_up_pose(pose_source: Any, hw: Any, rate_hz: float, timeout_s: float = 3.0) -> None:
+    def _warm_up_pose(pose_source: PoseSource, hw: Hardware, rate_hz: float, timeout_s: float = 3.0) -> None:
         """Run an external/fused pose source standing still until it reports no fault (or ``timeout_s``).
 
         External poses arrive with their latency: stamped before the source's first cycle they are too
@@ -428,22 +489,20 @@ class Daemon:
             time.sleep(period)
         log.warning("localization not ready after %.1f s: %s", timeout_s, "; ".join(faults))
 
-    def _loop(self, runtime: Runtime, loop: Any, stop: _StopRequest) -> None:
+    # ------------------------------------------------------------------ the loop and the controlled stop
+    def _loop(self, runtime: Runtime, loop: RateLoop, stop: _StopRequest) -> None:
+        """Cycles on the loop's schedule; on SIGTERM/SIGINT, ``max_time_s`` or ``stop_when``: Cancel and run
+        on until the commanded twist is zero (at most 3 s)."""
         opt = self.options
         ctl = runtime.controller
         t_end = math.inf if opt.max_time_s is None else opt.max_time_s
         stop_t: float | None = None
         t0 = None
-        pending = sorted(opt.injections, key=lambda kv: kv[1])
         for tick in loop:
             if t0 is None:
                 t0 = tick.t_s
             t = tick.t_s - t0
             out = runtime.loop_cycle(tick, loop)
-            while pending and t >= pending[0][1]:
-                from iiwa_comanip.runtime.hardware import inject
-
-                inject(runtime.hw, pending.pop(0)[0])
             if opt.on_cycle is not None:
                 opt.on_cycle(runtime, t)
             asked = opt.stop_when is not None and opt.stop_when(runtime, t)

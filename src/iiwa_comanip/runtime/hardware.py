@@ -1,40 +1,33 @@
-"""The robot's devices for the daemon: real (``--hw real``) or mock (``--hw mock``) behind one record.
+"""The robot's devices for the daemon (``--hw real``), and what every device bundle shares.
 
 Real: SocketCAN (``can.interface``/``can.channel``) with the CiA 402 master, the UDP arm link,
-gpiod LEDs and the speaker. Mock: the same master on a python-can ``virtual`` bus with four
-emulated drives on it, a simulated platform that integrates the mock drives' wheel velocities,
-simulated arms that send the same UDP stream on loopback, recording LEDs and audio.
+gpiod LEDs and the speaker, and the workshop localization's UDP pose stream when the pose source
+needs it. :class:`RealHardware` is the :class:`~iiwa_comanip.runtime.interfaces.HardwareFactory`
+of ``--hw real``; :class:`Devices` the bundle it opens (a
+:class:`~iiwa_comanip.runtime.interfaces.Hardware`). The mock devices of ``--hw mock`` build on
+:func:`open_devices` and :class:`Devices` in :mod:`iiwa_comanip.sim.mock_hardware`.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import os
-import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import can
 
 from iiwa_comanip.errors import ConfigError, HardwareError
-from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
+from iiwa_comanip.hw.armlink import ArmLinkReceiver
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
+from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
+from iiwa_comanip.runtime.interfaces import ArmLink, World
 
 log = logging.getLogger(__name__)
-
-_virtual_ids = itertools.count(1)
-
-
-#: ``--hw mock`` runs on development and CI machines without real-time guarantees: the
-#: communication timeouts are relaxed there so that a loaded machine does not stop the demo.
-#: (The HIL and integration tests exercise the real timeouts with configs of their own.)
-MOCK_TIMING: dict[str, float] = {"rpdo_timeout_s": 0.5, "tpdo_timeout_s": 0.5,
-                                 "master_heartbeat_timeout_s": 1.0, "drive_heartbeat_timeout_s": 1.0}
 
 
 #: Environment variable: a factor >= 1 on the master's *blocking* CAN timeouts (boot-up, SDO, state
@@ -61,24 +54,6 @@ def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
-#: ... the arm samples may be this old [s] (a loaded machine can deschedule the loop thread
-#: between the simulated arms' send and the receive for tens of milliseconds) ...
-MOCK_ARM_SAMPLE_MAX_AGE_S = 0.25
-#: ... and this many consecutive late cycles latch LOOP_OVERRUN (the robot's default is meant for a
-#: real-time kernel; a shared development VM misses deadlines in bursts).
-MOCK_OVERRUN_STREAK = 40
-
-
-def relax_for_mock(config: Any) -> Any:
-    """The config with the timing limits of ``--hw mock`` (see :data:`MOCK_TIMING`)."""
-    import dataclasses
-
-    s = config.safety
-    safety = dataclasses.replace(s, arm_sample_max_age_s=max(s.arm_sample_max_age_s, MOCK_ARM_SAMPLE_MAX_AGE_S),
-                                 overrun_streak=max(s.overrun_streak, MOCK_OVERRUN_STREAK))
-    return dataclasses.replace(config, safety=safety) if safety != s else config
-
-
 def drive_config(config: Any, **overrides: Any) -> DriveConfig:
     """The master's :class:`DriveConfig` from the ``[can]`` and ``[loop]`` sections."""
     c = config.can
@@ -98,89 +73,14 @@ def drive_config(config: Any, **overrides: Any) -> DriveConfig:
     return DriveConfig(**kwargs)
 
 
-@dataclass
-class MockWorldParams:
-    """Simulated world of ``--hw mock``."""
-
-    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    torque_noise_nm: float = 0.2
-    torque_bias_nm: float = 0.0
-    seed: int = 0
-
-
-class MockWorld:
-    """Simulated platform + arms (+ optional operator), ticked by the loop before each cycle.
-
-    Ticking from the loop thread (not a thread of its own) keeps the simulated arms' stream as
-    regular as the loop itself on a loaded machine. Each tick: the platform integrates the mock drives' actual wheel velocities (their CiA 402
-    ramps are the drive dynamics), the operator (if any) pushes the part, the arms' joint torques
-    are computed by Pinocchio and sent on the UDP arm link exactly as the robot's arms would.
-    """
-
-    def __init__(self, model: Any, tools: Any, mock_drives: Any, drive_cfg: DriveConfig, geometry: Any,
-                 arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None,
-                 pose_port: int | None = None) -> None:
-        import numpy as np
-
-        from iiwa_comanip.sim.arms import PartParams, SimulatedArms
-        from iiwa_comanip.sim.plant import PlatformParams, PlatformPlant
-
-        self.mock_drives = mock_drives
-        self.node_ids = tuple(drive_cfg.node_ids)
-        self.plant = PlatformPlant(PlatformParams.from_geometry(geometry), params.start_pose)
-        self.arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=params.torque_noise_nm,
-                                  torque_bias_nm=params.torque_bias_nm, rng=np.random.default_rng(params.seed))
-        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
-        self.operator = operator
-        self.period_s = 1.0 / rate_hz
-        #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one
-        self.pose_sender = None
-        if pose_port is not None:
-            from iiwa_comanip.hw.pose_stream import PoseStreamSender
-
-            self.pose_sender = PoseStreamSender("127.0.0.1", pose_port)
-        self._pose_period_s = 0.05
-        self._next_pose_t = 0.0
-        self.arm_link_enabled = True          #: tests cut the arm link by clearing this
-        self.constant_wrench: tuple[float, float, float] = (0.0, 0.0, 0.0)   #: operator wrench without an operator
-        self._lock = threading.Lock()
-        self._seq = 0
-        self.t_s = 0.0
-
-    def start(self) -> None:
-        """Send the first arm samples (the daemon waits for them before READY)."""
-        self.tick(0.0)
-
-    def stop(self) -> None:
-        self.sender.close()
-        if self.pose_sender is not None:
-            self.pose_sender.close()
-
-    def tick(self, dt_s: float) -> None:
-        """Advance the world by ``dt_s`` and send one arm sample per arm."""
-        with self._lock:
-            md = self.mock_drives
-            wheels = tuple(md.velocity_rad_s(n) for n in self.node_ids)
-            if dt_s > 0.0:
-                self.plant.step(dt_s, wheels)
-                self.t_s += dt_s
-            wrench = self.constant_wrench
-            if self.operator is not None:
-                wrench = self.operator.wrench(self.t_s, self.plant.true_pose, self.plant.true_twist)
-            samples = self.arms.sample(wrench)
-            stamp = time.monotonic()
-            if self.arm_link_enabled:
-                self._seq += 1
-                for arm, (q, tau) in samples.items():
-                    self.sender.send(arm, self._seq, stamp, q, tau)
-            if self.pose_sender is not None and self.t_s >= self._next_pose_t:
-                self._next_pose_t = self.t_s + self._pose_period_s
-                x, y, yaw = self.plant.measured_pose()
-                self.pose_sender.send(stamp, x, y, yaw)
+def initial_pose(config: Any) -> tuple[float, float, float]:
+    """The configured start pose ``[pose] initial_*`` as ``(x [m], y [m], yaw [rad])``, map frame."""
+    p = config.pose
+    return (p.initial_x_m, p.initial_y_m, math.radians(p.initial_yaw_deg))
 
 
 @dataclass
-class Hardware:
+class Devices:
     """The devices the daemon drives; :meth:`close` releases them in a safe order."""
 
     bus: can.BusABC
@@ -189,127 +89,98 @@ class Hardware:
     leds: LedBackend
     audio: AudioBackend
     mode: str
-    mock_bus: can.BusABC | None = None
-    mock_drives: Any = None
-    world: MockWorld | None = None
     #: external localization stream (``[pose] source = "external" | "fused"``), else None
-    pose_receiver: Any = None
-    _closers: list[Callable[[], None]] = field(default_factory=list)
+    pose_receiver: PoseStreamReceiver | None = None
+    world: World | None = None
 
     def close(self) -> None:
         """Disable the drives, then close everything; never raises."""
+        for name, fn in self._close_steps():
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001 - closing must go on whatever one device does
+                log.warning("closing %s: %s", name, exc)
+
+    def _close_steps(self) -> list[tuple[str, Callable[[], Any]]]:
+        """``(name, close)`` in the order :meth:`close` runs them: the drives first, the CAN bus last."""
         def shutdown() -> None:
             fb = self.drives.shutdown()
             log.info("wheel drives disabled: %s", ", ".join(s.label for s in fb.states))
 
         steps: list[tuple[str, Callable[[], Any]]] = [
             ("drives shutdown", shutdown), ("drives close", self.drives.close)]
-        if self.world is not None:
-            steps.append(("mock world", self.world.stop))
-        if self.mock_drives is not None:
-            steps.append(("mock drives", self.mock_drives.stop))
         if self.pose_receiver is not None:
             steps.append(("pose stream", self.pose_receiver.close))
         steps += [("arm link", self.arm_link.close), ("LEDs", self.leds.close), ("audio", self.audio.close),
                   ("CAN bus", self.bus.shutdown)]
-        if self.mock_bus is not None:
-            steps.append(("mock CAN bus", self.mock_bus.shutdown))
-        for name, fn in steps:
-            try:
-                fn()
-            except Exception as exc:  # noqa: BLE001 - closing must go on whatever one device does
-                log.warning("closing %s: %s", name, exc)
+        return steps
 
 
-def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = None, geometry: Any = None,
-                  world: MockWorldParams | None = None, operator: Any = None,
-                  drive_overrides: dict[str, Any] | None = None) -> Hardware:
-    """Open the devices of ``mode`` (``"real"`` or ``"mock"``); the drives are not started yet."""
-    if mode not in ("real", "mock"):
-        raise HardwareError(f"--hw {mode!r}: allowed 'real' or 'mock'")
-    arms = tuple(config.robot.arms)
-    overrides = dict(MOCK_TIMING if mode == "mock" else {})
-    overrides.update(blocking_timeout_overrides())
+def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
+                 arm_port: int) -> tuple[WheelDrives, ArmLinkReceiver, LedBackend, AudioBackend]:
+    """The master on ``bus``, the arm link receiver, and the LEDs and audio (the configured backends
+    in ``mode`` ``"real"``, recording ones otherwise). The caller owns ``bus`` if this raises."""
+    drives = WheelDrives(bus, dcfg)
+    arm_link = ArmLinkReceiver(arm_host, arm_port, arms=tuple(config.robot.arms),
+                               max_age_s=config.safety.arm_sample_max_age_s)
+    leds: LedBackend
+    if mode == "real" and config.leds.backend == "gpiod":
+        leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
+    else:
+        leds = RecordingLedBackend()
+    audio: AudioBackend
+    if mode == "real" and config.audio.backend == "speaker":
+        audio = SpeakerAudioBackend(config.audio.cue_dir, config.audio.player)
+    else:
+        audio = RecordingAudioBackend()
+    return drives, arm_link, leds, audio
+
+
+def open_pose_receiver(config: Any, host: str, port: int) -> PoseStreamReceiver | None:
+    """The localization stream's receiver when ``[pose] source`` needs one, else None."""
+    if config.pose.source == "odometry":
+        return None
+    return PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
+
+
+def open_real_hardware(config: Any, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
+    """Open the robot's devices (``--hw real``); the drives are not started yet."""
+    overrides = blocking_timeout_overrides()
     overrides.update(drive_overrides or {})
     dcfg = drive_config(config, **overrides)
-    if mode == "real":
-        try:
-            bus = can.Bus(interface=config.can.interface, channel=config.can.channel, bitrate=config.can.bitrate)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise HardwareError(f"cannot open CAN {config.can.interface}:{config.can.channel}: {exc}") from exc
-        mock_bus = mock = None
-        arm_host, arm_port = config.arm_link.bind_host, config.arm_link.port
-    else:
-        channel = f"iiwa-comanip-mock-{next(_virtual_ids)}-{time.monotonic_ns()}"
-        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        mock_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        from iiwa_comanip.hw.mock_drives import MockDrives
-
-        mock = MockDrives(mock_bus, dcfg).start()
-        arm_host, arm_port = "127.0.0.1", 0
     try:
-        drives = WheelDrives(bus, dcfg)
-        arm_link = ArmLinkReceiver(arm_host, arm_port, arms=arms,
-                                   max_age_s=config.safety.arm_sample_max_age_s)
-        leds: LedBackend
-        if mode == "real" and config.leds.backend == "gpiod":
-            leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
-        else:
-            leds = RecordingLedBackend()
-        audio: AudioBackend
-        if mode == "real" and config.audio.backend == "speaker":
-            audio = SpeakerAudioBackend(config.audio.cue_dir, config.audio.player)
-        else:
-            audio = RecordingAudioBackend()
+        bus = can.Bus(interface=config.can.interface, channel=config.can.channel, bitrate=config.can.bitrate)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise HardwareError(f"cannot open CAN {config.can.interface}:{config.can.channel}: {exc}") from exc
+    try:
+        drives, arm_link, leds, audio = open_devices(config, "real", bus, dcfg, config.arm_link.bind_host,
+                                                     config.arm_link.port)
     except BaseException:
-        if mock is not None:
-            mock.stop()
         bus.shutdown()
-        if mock_bus is not None:
-            mock_bus.shutdown()
         raise
-    hw = Hardware(bus, drives, arm_link, leds, audio, mode, mock_bus=mock_bus, mock_drives=mock)
-    if config.pose.source != "odometry":
-        from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
-
-        host, port = (config.pose.stream_bind_host, config.pose.stream_port) if mode == "real" else ("127.0.0.1", 0)
-        try:
-            hw.pose_receiver = PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
-        except BaseException:
-            hw.close()
-            raise
-    if mode == "mock":
-        hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
-                             world or MockWorldParams(), operator,
-                             pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None)
+    hw = Devices(bus, drives, arm_link, leds, audio, "real")
+    try:
+        hw.pose_receiver = open_pose_receiver(config, config.pose.stream_bind_host, config.pose.stream_port)
+    except BaseException:
+        hw.close()
+        raise
     return hw
 
 
-#: fault injections of ``--hw mock`` (``iiwa-comanip run --inject KIND@SECONDS``), for tests and demos
-INJECTIONS = ("arm-link-cut", "arm-link-garbage", "drive-fault", "drive-silent", "push")
+@dataclass
+class RealHardware:
+    """The :class:`~iiwa_comanip.runtime.interfaces.HardwareFactory` of ``--hw real``."""
+
+    mode: str = "real"
+
+    def configure(self, config: Any) -> Any:
+        return config
+
+    def open(self, config: Any, controller: Any) -> Devices:
+        return open_real_hardware(config)
 
 
-def inject(hw: Hardware, kind: str) -> None:
-    """Apply one mock fault injection now (see :data:`INJECTIONS`)."""
-    if hw.world is None or hw.mock_drives is None:
-        raise HardwareError(f"--inject {kind}: only with --hw mock")
-    node = hw.drives.config.node_ids[1]
-    if kind == "arm-link-cut":
-        hw.world.arm_link_enabled = False
-    elif kind == "arm-link-garbage":
-        hw.world.sender.send_raw(b"\x00" * 17)
-    elif kind == "drive-fault":
-        hw.mock_drives.inject_fault(node, 0x2310)
-    elif kind == "drive-silent":
-        hw.mock_drives.silence(node)
-    elif kind == "push":
-        hw.world.constant_wrench = (60.0, 0.0, 0.0)
-    else:
-        raise HardwareError(f"--inject {kind!r}: allowed {', '.join(INJECTIONS)}")
-    log.warning("mock fault injection: %s", kind)
-
-
-def wait_for_arm_samples(arm_link: ArmLinkReceiver, arms: tuple[str, ...], timeout_s: float,
+def wait_for_arm_samples(arm_link: ArmLink, arms: tuple[str, ...], timeout_s: float,
                          clock: Callable[[], float] = time.monotonic) -> bool:
     """Poll the arm link until every arm has a fresh sample (before the loop starts)."""
     deadline = clock() + timeout_s

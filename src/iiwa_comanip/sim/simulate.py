@@ -428,7 +428,8 @@ class Simulation:
         from iiwa_comanip.hw.drives import WheelDrives
         from iiwa_comanip.hw.leds import RecordingLedBackend
         from iiwa_comanip.hw.mock_drives import MockDrives
-        from iiwa_comanip.runtime.hardware import Hardware, drive_config
+        from iiwa_comanip.runtime.hardware import drive_config
+        from iiwa_comanip.sim.mock_hardware import MockDevices
 
         cfg = self.config
         dcfg = drive_config(cfg, **SIM_TIMING)
@@ -449,8 +450,8 @@ class Simulation:
                     except Exception:  # noqa: BLE001 - best effort while failing
                         pass
             raise
-        return Hardware(bus, drives, link, RecordingLedBackend(clock=clock), RecordingAudioBackend(clock=clock),
-                        "sim", mock_bus=mock_bus, mock_drives=mock), dcfg
+        return MockDevices(bus, drives, link, RecordingLedBackend(clock=clock), RecordingAudioBackend(clock=clock),
+                           "sim", mock_bus=mock_bus, mock_drives=mock), dcfg
 
     @staticmethod
     def _start_drives(hw: Any) -> None:
