@@ -42,9 +42,11 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
@@ -289,29 +291,41 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     """The ASGI app (FastAPI wrapped in the security-header middleware) over ``core``.
 
     A background task refreshes the status cache every ``poll_period_s`` (default: a third of
-    the status period); ``GET /api/status`` also refreshes it."""
+    the status period); ``GET /api/status`` also refreshes it. The routes are added by phase:
+    error handlers, read-only API, status stream, commands, pages."""
     cfg = core.cfg
     period_s = poll_period_s if poll_period_s is not None else 1.0 / (3.0 * cfg.status_rate_hz)
+    app = FastAPI(title="iiwa-comanip operator interface", docs_url=None, redoc_url=None,
+                  openapi_url=None, lifespan=_status_poller(core, period_s))
+    app.state.core = core
+    _add_error_handlers(app)
+    _add_read_routes(app, core)
+    _add_stream_route(app, core)
+    _add_command_routes(app, core)
+    _add_pages(app)
+    return _SecurityHeaders(app)
 
+
+def _status_poller(core: ServerCore, period_s: float) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """The app's lifespan: a task refreshing ``core``'s status cache every ``period_s`` while it serves."""
     async def poller() -> None:
         while True:
             core.refresh()
             await asyncio.sleep(period_s)
 
-    from contextlib import asynccontextmanager
-
     @asynccontextmanager
-    async def lifespan(_app: FastAPI):  # type: ignore[no-untyped-def]
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         task = asyncio.create_task(poller())
         try:
             yield
         finally:
             task.cancel()
 
-    app = FastAPI(title="iiwa-comanip operator interface", docs_url=None, redoc_url=None,
-                  openapi_url=None, lifespan=lifespan)
-    app.state.core = core
+    return lifespan
 
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every error is ``{"error": "..."}`` with its status code."""
     @app.exception_handler(ApiError)
     async def _api_error(_req: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse({"error": exc.message}, status_code=exc.status)
@@ -324,7 +338,11 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     async def _validation_error(_req: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"error": "malformed request"}, status_code=400)
 
-    # -- read-only -----------------------------------------------------------------------
+
+def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
+    """The open, read-only GET endpoints: status, paths, profiles, ui-config."""
+    cfg = core.cfg
+
     @app.get("/api/status")
     async def status() -> Response:
         core.refresh()
@@ -347,6 +365,11 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
                 "status_rate_hz": cfg.status_rate_hz,
                 "max_lane_half_width_m": cfg.max_lane_half_width_m,
                 "routes": list(ROUTES)}
+
+
+def _add_stream_route(app: FastAPI, core: ServerCore) -> None:
+    """``/api/stream``: each new status at most ``status_rate_hz``, up to :data:`MAX_STREAM_CLIENTS` clients."""
+    cfg = core.cfg
 
     @app.websocket("/api/stream")
     async def stream(ws: WebSocket) -> None:
@@ -381,7 +404,12 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
                 except (RuntimeError, OSError):
                     pass
 
-    # -- commands ------------------------------------------------------------------------
+
+def _add_command_routes(app: FastAPI, core: ServerCore) -> None:
+    """``POST /api/start|cancel|reset|profile``: token, rate limit, body size, JSON, schema, then queued
+    (the module docstring has the order and the status codes)."""
+    cfg = core.cfg
+
     async def command(request: Request, kind: str) -> JSONResponse:
         if not core.check_token(request.headers.get("authorization")):
             if not core.auth_bucket.take():
@@ -421,7 +449,9 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     async def profile(request: Request) -> JSONResponse:
         return await command(request, "profile")
 
-    # -- pages ---------------------------------------------------------------------------
+
+def _add_pages(app: FastAPI) -> None:
+    """The tablet and projector pages and their assets (no CDN, no build step)."""
     @app.get("/")
     async def root() -> RedirectResponse:
         return RedirectResponse("/tablet")
@@ -437,7 +467,6 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
         return FileResponse(STATIC_DIR / "projector.html", media_type="text/html")
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
-    return _SecurityHeaders(app)  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------- the child process
