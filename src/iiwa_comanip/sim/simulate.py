@@ -494,15 +494,12 @@ class Simulation:
     # ------------------------------------------------------------------ the run
     def run(self, out_dir: str | FsPath | None = None, *,
             progress: Callable[[float, float, str], None] | None = None) -> SimResult:
-        import numpy as np
-
+        """The world, the devices and their bring-up, the priming exchange at ``T0``, the lock-step
+        cycles until the end of the run, the result; the devices are closed whatever happens."""
         from iiwa_comanip.hw.armlink import ArmLinkSender
-        from iiwa_comanip.runtime.controller import ControllerState, build_controller
+        from iiwa_comanip.runtime.controller import build_controller
         from iiwa_comanip.runtime.daemon import Runtime
-        from iiwa_comanip.runtime.recorder import Recorder, TraceRow
-        from iiwa_comanip.sim.arms import PartParams, SimulatedArms
-        from iiwa_comanip.sim.operator import AdversarialOperator, NominalOperator, draw_subjects
-        from iiwa_comanip.sim.plant import LocalizationParams, PlatformParams, PlatformPlant
+        from iiwa_comanip.runtime.recorder import Recorder
 
         opt = self.options
         cfg = self.config
@@ -510,39 +507,7 @@ class Simulation:
         controller = self._controller if self._controller is not None else build_controller(cfg)
         controller.paths[self.path_name] = self._base_path
         arms = controller.arms
-        d = float(opt.lane_half_width_m)
-        profile_name = opt.profile or controller.profile_name
-        if profile_name not in controller.profiles:
-            raise ConfigError("--profile", "profile", opt.profile, f"one of {', '.join(sorted(controller.profiles))}")
-        profile = controller.profiles[profile_name]
-
-        # the world, all seeded from opt.seed
-        ss = np.random.SeedSequence(int(opt.seed))
-        rng_arms, rng_loc = (np.random.default_rng(s) for s in ss.spawn(2))
-        loc = LocalizationParams(latency_s=opt.localization_latency_s, sigma_xy_m=opt.localization_sigma_m,
-                                 sigma_yaw_rad=opt.localization_sigma_yaw_rad)
-        start_pose = tuple(float(v) for v in self.path.poses[0])
-        plant = PlatformPlant(PlatformParams.from_geometry(controller.params.geometry), start_pose,
-                              slip=float(opt.slip), localization=loc, rng=rng_loc)
-        pose_source = self._pose_source(cfg, controller.params.geometry, plant, start_pose)
-        sim_arms = SimulatedArms(controller.model, controller.tools, PartParams(),
-                                 torque_noise_nm=opt.torque_noise_nm, torque_bias_nm=opt.torque_bias_nm,
-                                 rng=rng_arms)
-        subject_name = ""
-        if opt.operator == "nominal":
-            subject = opt.subject if opt.subject is not None else draw_subjects(int(opt.seed), 1)[0]
-            subject_name = subject.name
-            # the robot's admittance as the person feels it: eq. 8-9 on the mean of the two arms
-            admittance = profile.max_speed_m_s / (2.0 * profile.max_force_n)
-            operator: Any = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
-                                            grip_offset_m=tuple(float(v) for v in sim_arms.grip_offset_m[:2]))
-        else:
-            s = cfg.safety
-            # up to the saturation of the force mapping on both arms, below the supervisor's limit
-            operator = AdversarialOperator(int(opt.seed), max_force_n=min(2.4 * profile.max_force_n,
-                                                                          1.6 * s.max_force_n),
-                                           max_torque_nm=2.0 * profile.max_torque_nm)
-
+        world = self._make_world(controller)
         clock = SimClock()
         hw, dcfg = self._open(clock, controller.model, arms)
         sender = ArmLinkSender("127.0.0.1", hw.arm_link.port, arms=arms)
@@ -550,10 +515,7 @@ class Simulation:
         result: SimResult | None = None
         try:
             node_ids = tuple(dcfg.node_ids)
-            tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
-            emcy_ids = [_EMCY_BASE + n for n in node_ids]
-            # subscribed before the bring-up, so its EMCY counts start with the mock bus's own
-            counter = _FrameCounter(hw.drives.network, tpdo_ids + emcy_ids)
+            barriers = _Barriers(hw, clock, node_ids)   # subscribed before the bring-up: EMCYs counted from it
             hw.mock_drives.set_rpdo_monitoring(False)     # wall-clock bring-up (module docstring)
             self._start_drives(hw)
             if clock() >= LOCKSTEP_T0_S - 1.0:
@@ -561,194 +523,13 @@ class Simulation:
                 t0 = math.ceil(clock()) + 1.0
             else:
                 t0 = LOCKSTEP_T0_S
-            dt = controller.params.dt_s
-            warmup_k = int(round(opt.warmup_s / dt))
-            max_pose_err = max_yaw_err = max_odom = odom_drift = max_pose_err_tau = 0.0
-            scored = pose_source if isinstance(pose_source, _ScoredPose) else None
-            runtime = Runtime(cfg, controller, hw, pose_source)
+            runtime = Runtime(cfg, controller, hw, world.pose_source)
             if out_dir is not None:
                 recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
-            mock = hw.mock_drives
-            link = hw.arm_link
-            barrier_timeouts = 0
-            consecutive = [0]
-
-            def wait_drives() -> None:
-                nonlocal barrier_timeouts
-                targets = {c: hw.mock_bus.sent(c) for c in emcy_ids}
-                sync_now = hw.bus.sent(_SYNC_ID)
-                n_sync = sync_now - sync_seen[0]
-                sync_seen[0] = sync_now
-                for c in tpdo_ids:
-                    tpdo_target[c] += n_sync
-                targets.update(tpdo_target)
-                if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
-                    barrier_timeouts += 1
-                    consecutive[0] += 1
-                    log.warning("simulation: CAN barrier timed out at t = %.3f s", clock() - t0)
-                    if consecutive[0] >= _MAX_CONSECUTIVE_TIMEOUTS:
-                        raise HardwareError(f"simulation: the mock drives stopped answering (no TPDO for "
-                                            f"{consecutive[0]} cycles in a row at t = {clock() - t0:.3f} s)")
-                    for c in tpdo_ids:            # resynchronize on what arrived
-                        tpdo_target[c] = counter.counts[c]
-                else:
-                    consecutive[0] = 0
-
-            def wait_emcy() -> None:
-                nonlocal barrier_timeouts
-                targets = {c: hw.mock_bus.sent(c) for c in emcy_ids}
-                if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
-                    barrier_timeouts += 1
-
-            # priming exchange at T0: fresh TPDOs on the simulated clock before the first cycle
-            clock.set(t0)
-            mock.set_rpdo_monitoring(True)
-            sync_seen = [hw.bus.sent(_SYNC_ID)]
-            tpdo_target = {c: counter.counts[c] for c in tpdo_ids}
-            hw.drives.send((0.0,) * len(node_ids))
-            wait_drives()
-            mock.step(t0)
-            wait_emcy()
-
-            if scored is not None:
-                # pose source pre-roll (module docstring): the source runs alone, the platform standing,
-                # until it has accepted an external pose, so the controller's first cycle is not stale
-                n_pre = int(math.ceil((opt.localization_latency_s + 1.0 / opt.localization_rate_hz) / dt)) + 1
-                still = (0.0,) * len(node_ids)
-                for j in range(n_pre):
-                    plant.step(dt, still)
-                    scored.update(t0 - (n_pre - 1 - j) * dt, still)
-            n_arms = len(arms)
-            seq = 0
-            loop = None
-            if opt.realtime:
-                from iiwa_comanip.runtime.loop import RateLoop
-                loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
-            geom_path = self.path
-            max_dev = 0.0
-            devs: list[float] = []
-            samples: list[tuple[float, float, float, float, float, str]] = []
-            faults: list[dict[str, Any]] = []
-            fault_keys: set[tuple[str, str]] = set()
-            start_k: int | None = None
-
-            arrived_tau: float | None = None
-            end_tau: float | None = None
-            next_sample = 0
-            k = 0
-            rate = cfg.recorder.rate_hz
-            state = ControllerState.IDLE
-            while True:
-                if loop is not None:
-                    loop.wait_next()
-                k += 1
-                t = t0 + k * dt
-                clock.set(t)
-                # 1. the world
-                plant.step(dt, tuple(mock.velocity_rad_s(n) for n in node_ids))
-                tau = (k - start_k) * dt if start_k is not None else 0.0
-                wrench = (0.0, 0.0, 0.0)
-                if start_k is not None:
-                    wrench = operator.wrench(tau, plant.true_pose, plant.true_twist)
-                seq += 1
-                received0 = link.stats.received
-                for arm, (q, torques) in sim_arms.sample(wrench).items():
-                    sender.send(arm, seq, t, q, torques)
-                deadline = time.monotonic() + _BARRIER_TIMEOUT_S
-                while link.stats.received - received0 < n_arms:
-                    link.poll(t)
-                    if link.stats.received - received0 >= n_arms:
-                        break
-                    if time.monotonic() > deadline:
-                        barrier_timeouts += 1
-                        break
-                    time.sleep(0)
-                # 2. the controller cycle
-                out = runtime.cycle(t)
-                if start_k is None and k > warmup_k:   # Start once the controller has seen the pose
-                    controller.start(self.path_name, opt.route, opt.profile, d)
-                    start_k = k
-                # 3. the drives
-                wait_drives()
-                mock.step(t)
-                wait_emcy()
-                # 4. scores
-                state = controller.state
-                if controller.fault is not None:
-                    key = (controller.fault.code.value, controller.fault.message)
-                    if key not in fault_keys:
-                        fault_keys.add(key)
-                        fd = dict(controller.fault.as_dict())
-                        fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - (start_k or k) * dt, 3)   # since Start
-                        faults.append(fd)
-                x, y, yaw = plant.true_pose
-                if start_k is None:                 # warm-up: scored from Start on
-                    continue
-                dev = geom_path.distance_to(x, y)
-                if dev > max_dev:
-                    max_dev = dev
-                if scored is not None:
-                    est, od = scored.last, scored.last_odometry
-                    e = math.hypot(est.x - x, est.y - y)
-                    if not e <= max_pose_err:       # NaN (no pose yet) counts
-                        max_pose_err = e
-                        max_pose_err_tau = (k - start_k) * dt
-                    ey = abs(math.remainder(est.yaw - yaw, math.tau))
-                    if not ey <= max_yaw_err:
-                        max_yaw_err = ey
-                    odom_drift = math.hypot(od.x - x, od.y - y)
-                    if odom_drift > max_odom:
-                        max_odom = odom_drift
-                else:
-                    mx, my, myaw = plant.measured_pose()
-                    e = math.hypot(mx - x, my - y)
-                    if e > max_pose_err:
-                        max_pose_err = e
-                        max_pose_err_tau = (k - start_k) * dt
-                    max_yaw_err = max(max_yaw_err, abs(math.remainder(myaw - yaw, math.tau)))
-                    ox, oy, _ = plant.odometry_pose()
-                    odom_drift = math.hypot(ox - x, oy - y)
-                    max_odom = max(max_odom, odom_drift)
-                tau = (k - start_k) * dt
-                if arrived_tau is None and tau * rate >= next_sample - 1e-9:
-                    next_sample = int(tau * rate + 1e-9) + 1
-                    pct = 100.0 * out.progress
-                    devs.append(dev)
-                    samples.append((tau, pct, dev, x, y, state.value))
-                    if recorder is not None:
-                        forces = tuple(out.forces_n.get(a, (math.nan,) * 3) for a in arms)
-                        recorder.offer(tau, TraceRow(tau, (x, y, yaw), pct, dev, tuple(out.V), tuple(out.V_f),
-                                                     tuple(out.V_p), forces, state.value))
-                    if progress is not None:
-                        progress(tau, pct, state.value)
-                if state is ControllerState.ARRIVED and arrived_tau is None:
-                    arrived_tau = tau
-                if end_tau is None and state in (ControllerState.ARRIVED, ControllerState.FAULT,
-                                                 ControllerState.CANCELLED):
-                    end_tau = tau
-                if tau >= opt.max_time_s:
-                    if state is ControllerState.COMANIPULATING:
-                        controller.cancel(f"simulated time limit {opt.max_time_s:g} s")
-                        state = controller.state
-                    break
-                if end_tau is not None and tau - end_tau >= opt.settle_s:
-                    break
-            completed = arrived_tau is not None
-            arr = np.asarray(devs, dtype=float)
-            result = SimResult(
-                completed=completed, time_s=arrived_tau, max_deviation_m=float(max_dev),
-                mean_deviation_m=float(arr.mean()) if arr.size else 0.0,
-                std_deviation_m=float(arr.std()) if arr.size else 0.0, faults=faults, lane_half_width_m=d,
-                lane_excess_m=max(0.0, float(max_dev) - d), path_name=self.path_name, route=opt.route,
-                operator=opt.operator, seed=int(opt.seed), subject=subject_name, end_state=state.value,
-                sim_time_s=(k - (start_k or 0)) * dt, cycles=k, wall_time_s=0.0,
-                barrier_timeouts=barrier_timeouts, pose_source=opt.pose_source,
-                max_pose_error_m=float(max_pose_err), max_pose_error_t_s=float(max_pose_err_tau),
-                max_pose_yaw_error_deg=math.degrees(max_yaw_err),
-                max_odometry_drift_m=float(max_odom), final_odometry_drift_m=float(odom_drift),
-                deviation_samples_m=list(devs), samples=samples,
-                path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
-                run_dir=str(out_dir) if out_dir is not None else None)
+            self._prime(hw, clock, barriers, world, t0, controller.params.dt_s)
+            scores = _Scores(self.path, world, arms, cfg.recorder.rate_hz, recorder, progress)
+            k, start_k = self._lockstep(controller, runtime, hw, clock, barriers, world, sender, scores, t0)
+            result = self._result(scores, world, barriers, k, start_k, controller.params.dt_s, out_dir)
         finally:
             clock.release()
             try:
@@ -761,6 +542,320 @@ class Simulation:
         if recorder is not None:
             recorder.close(**result.summary_fields())
         return result
+
+    def _make_world(self, controller: Any) -> _World:
+        """Plant, pose source, simulated arms and operator, all seeded from ``options.seed``."""
+        import numpy as np
+
+        from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+        from iiwa_comanip.sim.operator import AdversarialOperator, NominalOperator, draw_subjects
+        from iiwa_comanip.sim.plant import LocalizationParams, PlatformParams, PlatformPlant
+
+        opt = self.options
+        d = float(opt.lane_half_width_m)
+        profile_name = opt.profile or controller.profile_name
+        if profile_name not in controller.profiles:
+            raise ConfigError("--profile", "profile", opt.profile, f"one of {', '.join(sorted(controller.profiles))}")
+        profile = controller.profiles[profile_name]
+        ss = np.random.SeedSequence(int(opt.seed))
+        rng_arms, rng_loc = (np.random.default_rng(s) for s in ss.spawn(2))
+        loc = LocalizationParams(latency_s=opt.localization_latency_s, sigma_xy_m=opt.localization_sigma_m,
+                                 sigma_yaw_rad=opt.localization_sigma_yaw_rad)
+        start_pose = tuple(float(v) for v in self.path.poses[0])
+        plant = PlatformPlant(PlatformParams.from_geometry(controller.params.geometry), start_pose,
+                              slip=float(opt.slip), localization=loc, rng=rng_loc)
+        pose_source = self._pose_source(self.config, controller.params.geometry, plant, start_pose)
+        sim_arms = SimulatedArms(controller.model, controller.tools, PartParams(),
+                                 torque_noise_nm=opt.torque_noise_nm, torque_bias_nm=opt.torque_bias_nm,
+                                 rng=rng_arms)
+        subject_name = ""
+        if opt.operator == "nominal":
+            subject = opt.subject if opt.subject is not None else draw_subjects(int(opt.seed), 1)[0]
+            subject_name = subject.name
+            # the robot's admittance as the person feels it: eq. 8-9 on the mean of the two arms
+            admittance = profile.max_speed_m_s / (2.0 * profile.max_force_n)
+            operator: Any = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
+                                            grip_offset_m=tuple(float(v) for v in sim_arms.grip_offset_m[:2]))
+        else:
+            s = self.config.safety
+            # up to the saturation of the force mapping on both arms, below the supervisor's limit
+            operator = AdversarialOperator(int(opt.seed), max_force_n=min(2.4 * profile.max_force_n,
+                                                                          1.6 * s.max_force_n),
+                                           max_torque_nm=2.0 * profile.max_torque_nm)
+        scored = pose_source if isinstance(pose_source, _ScoredPose) else None
+        return _World(plant, pose_source, scored, sim_arms, operator, subject_name, len(controller.arms))
+
+    def _prime(self, hw: Any, clock: SimClock, barriers: _Barriers, world: _World, t0: float, dt: float) -> None:
+        """The priming exchange at ``T0`` (fresh TPDOs on the simulated clock before the first cycle), then
+        the pose source's pre-roll: it runs alone, the platform standing, until it has accepted an
+        external pose, so the controller's first cycle is not stale (module docstring)."""
+        opt = self.options
+        clock.set(t0)
+        hw.mock_drives.set_rpdo_monitoring(True)
+        barriers.arm(t0)
+        hw.drives.send((0.0,) * len(barriers.node_ids))
+        barriers.wait_drives()
+        hw.mock_drives.step(t0)
+        barriers.wait_emcy()
+        if world.scored is not None:
+            n_pre = int(math.ceil((opt.localization_latency_s + 1.0 / opt.localization_rate_hz) / dt)) + 1
+            still = (0.0,) * len(barriers.node_ids)
+            for j in range(n_pre):
+                world.plant.step(dt, still)
+                world.scored.update(t0 - (n_pre - 1 - j) * dt, still)
+
+    def _lockstep(self, controller: Any, runtime: Any, hw: Any, clock: SimClock, barriers: _Barriers,
+                  world: _World, sender: Any, scores: _Scores, t0: float) -> tuple[int, int | None]:
+        """The cycles ``k = 1, 2, ...`` of the module docstring until the time limit or ``settle_s`` after
+        the end; returns ``(k, start_k)`` (the last cycle, the cycle of the Start or None)."""
+        from iiwa_comanip.runtime.controller import ControllerState
+
+        opt = self.options
+        dt = controller.params.dt_s
+        warmup_k = int(round(opt.warmup_s / dt))
+        loop = None
+        if opt.realtime:
+            from iiwa_comanip.runtime.loop import RateLoop
+            loop = RateLoop(self.config.loop.rate_hz, busy_wait_s=self.config.loop.busy_wait_us * 1e-6)
+        start_k: int | None = None
+        k = 0
+        while True:
+            if loop is not None:
+                loop.wait_next()
+            k += 1
+            t = t0 + k * dt
+            clock.set(t)
+            # 1. the world (seq = k)
+            self._step_world(world, hw, barriers, sender, k, t, dt, (k - start_k) * dt if start_k is not None else None)
+            # 2. the controller cycle
+            out = runtime.cycle(t)
+            if start_k is None and k > warmup_k:   # Start once the controller has seen the pose
+                controller.start(self.path_name, opt.route, opt.profile, float(opt.lane_half_width_m))
+                start_k = k
+            # 3. the drives
+            barriers.wait_drives()
+            hw.mock_drives.step(t)
+            barriers.wait_emcy()
+            # 4. scores
+            scores.state = controller.state
+            scores.note_fault(controller.fault, t, t0, (start_k or k) * dt)
+            if start_k is None:                 # warm-up: scored from Start on
+                continue
+            tau = (k - start_k) * dt
+            scores.update(tau, out)
+            if tau >= opt.max_time_s:
+                if scores.state is ControllerState.COMANIPULATING:
+                    controller.cancel(f"simulated time limit {opt.max_time_s:g} s")
+                    scores.state = controller.state
+                break
+            if scores.end_tau is not None and tau - scores.end_tau >= opt.settle_s:
+                break
+        return k, start_k
+
+    @staticmethod
+    def _step_world(world: _World, hw: Any, barriers: _Barriers, sender: Any, seq: int, t: float, dt: float,
+                    tau: float | None) -> None:
+        """Step 1 of a cycle: the plant on the mock drives' wheel velocities, the operator's wrench
+        (``tau`` [s] since Start; None before it: nobody pushes), the arm samples over UDP, barrier A."""
+        plant = world.plant
+        plant.step(dt, tuple(hw.mock_drives.velocity_rad_s(n) for n in barriers.node_ids))
+        wrench = (0.0, 0.0, 0.0)
+        if tau is not None:
+            wrench = world.operator.wrench(tau, plant.true_pose, plant.true_twist)
+        received0 = hw.arm_link.stats.received
+        for arm, (q, torques) in world.sim_arms.sample(wrench).items():
+            sender.send(arm, seq, t, q, torques)
+        barriers.wait_arms(hw.arm_link, received0, world.n_arms, t)
+
+    def _result(self, scores: _Scores, world: _World, barriers: _Barriers, k: int, start_k: int | None,
+                dt: float, out_dir: str | FsPath | None) -> SimResult:
+        import numpy as np
+
+        opt = self.options
+        d = float(opt.lane_half_width_m)
+        arr = np.asarray(scores.devs, dtype=float)
+        return SimResult(
+            completed=scores.arrived_tau is not None, time_s=scores.arrived_tau,
+            max_deviation_m=float(scores.max_dev), mean_deviation_m=float(arr.mean()) if arr.size else 0.0,
+            std_deviation_m=float(arr.std()) if arr.size else 0.0, faults=scores.faults, lane_half_width_m=d,
+            lane_excess_m=max(0.0, float(scores.max_dev) - d), path_name=self.path_name, route=opt.route,
+            operator=opt.operator, seed=int(opt.seed), subject=world.subject_name, end_state=scores.state.value,
+            sim_time_s=(k - (start_k or 0)) * dt, cycles=k, wall_time_s=0.0,
+            barrier_timeouts=barriers.timeouts, pose_source=opt.pose_source,
+            max_pose_error_m=float(scores.max_pose_err), max_pose_error_t_s=float(scores.max_pose_err_tau),
+            max_pose_yaw_error_deg=math.degrees(scores.max_yaw_err),
+            max_odometry_drift_m=float(scores.max_odom), final_odometry_drift_m=float(scores.odom_drift),
+            deviation_samples_m=list(scores.devs), samples=scores.samples,
+            path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
+            run_dir=str(out_dir) if out_dir is not None else None)
+
+
+@dataclass
+class _World:
+    """What :meth:`Simulation._make_world` builds: the simulated side of one run."""
+
+    plant: Any
+    pose_source: Any
+    scored: _ScoredPose | None          #: the pose source when it is scored against the truth
+    sim_arms: Any
+    operator: Any
+    subject_name: str
+    n_arms: int                         #: datagrams per cycle (one per arm of the controller)
+
+
+class _Barriers:
+    """Barriers A, B and C of the module docstring, and how often one timed out (``timeouts``)."""
+
+    def __init__(self, hw: Any, clock: SimClock, node_ids: tuple[int, ...]) -> None:
+        self.hw = hw
+        self.clock = clock
+        self.node_ids = node_ids
+        self.tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
+        self.emcy_ids = [_EMCY_BASE + n for n in node_ids]
+        self.counter = _FrameCounter(hw.drives.network, self.tpdo_ids + self.emcy_ids)
+        self.timeouts = 0
+        self._consecutive = 0
+        self._t0 = 0.0
+        self._sync_seen = 0
+        self._tpdo_target: dict[int, int] = {}
+
+    def arm(self, t0: float) -> None:
+        """At the priming exchange: the SYNCs sent and TPDOs received so far are the baseline."""
+        self._t0 = t0
+        self._sync_seen = self.hw.bus.sent(_SYNC_ID)
+        self._tpdo_target = {c: self.counter.counts[c] for c in self.tpdo_ids}
+
+    def wait_arms(self, link: Any, received0: int, n_arms: int, t: float) -> None:
+        """A: poll the arm link (at ``t``) until this cycle's ``n_arms`` datagrams are in."""
+        deadline = time.monotonic() + _BARRIER_TIMEOUT_S
+        while link.stats.received - received0 < n_arms:
+            link.poll(t)
+            if link.stats.received - received0 >= n_arms:
+                break
+            if time.monotonic() > deadline:
+                self.timeouts += 1
+                break
+            time.sleep(0)
+
+    def wait_drives(self) -> None:
+        """B: one TPDO per drive per SYNC sent, and every EMCY sent, dispatched by the master."""
+        counter, tpdo_target = self.counter, self._tpdo_target
+        targets = {c: self.hw.mock_bus.sent(c) for c in self.emcy_ids}
+        sync_now = self.hw.bus.sent(_SYNC_ID)
+        n_sync = sync_now - self._sync_seen
+        self._sync_seen = sync_now
+        for c in self.tpdo_ids:
+            tpdo_target[c] += n_sync
+        targets.update(tpdo_target)
+        if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
+            self.timeouts += 1
+            self._consecutive += 1
+            log.warning("simulation: CAN barrier timed out at t = %.3f s", self.clock() - self._t0)
+            if self._consecutive >= _MAX_CONSECUTIVE_TIMEOUTS:
+                raise HardwareError(f"simulation: the mock drives stopped answering (no TPDO for "
+                                    f"{self._consecutive} cycles in a row at t = {self.clock() - self._t0:.3f} s)")
+            for c in self.tpdo_ids:            # resynchronize on what arrived
+                tpdo_target[c] = counter.counts[c]
+        else:
+            self._consecutive = 0
+
+    def wait_emcy(self) -> None:
+        """C: every EMCY the mock drives sent (in their step) dispatched by the master."""
+        targets = {c: self.hw.mock_bus.sent(c) for c in self.emcy_ids}
+        if not self.counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
+            self.timeouts += 1
+
+
+class _Scores:
+    """Step 4 of a cycle: deviation of the TRUE position, pose errors, 15 Hz samples and trace rows, faults,
+    and when the run arrived / ended (module docstring, "Scores")."""
+
+    def __init__(self, path: Any, world: _World, arms: tuple[str, ...], rate_hz: float, recorder: Any,
+                 progress: Callable[[float, float, str], None] | None) -> None:
+        from iiwa_comanip.runtime.controller import ControllerState
+
+        self.path = path
+        self.world = world
+        self.arms = arms
+        self.rate_hz = rate_hz
+        self.recorder = recorder
+        self.progress = progress
+        self.state = ControllerState.IDLE
+        self.max_dev = 0.0
+        self.devs: list[float] = []
+        self.samples: list[tuple[float, float, float, float, float, str]] = []
+        self.faults: list[dict[str, Any]] = []
+        self._fault_keys: set[tuple[str, str]] = set()
+        self.max_pose_err = self.max_yaw_err = self.max_odom = self.odom_drift = self.max_pose_err_tau = 0.0
+        self.arrived_tau: float | None = None
+        self.end_tau: float | None = None
+        self._next_sample = 0
+
+    def note_fault(self, fault: Any, t: float, t0: float, start_offset_s: float) -> None:
+        """Each distinct fault once, its time since Start (``start_offset_s``: Start's cycle time after ``t0``)."""
+        if fault is None:
+            return
+        key = (fault.code.value, fault.message)
+        if key not in self._fault_keys:
+            self._fault_keys.add(key)
+            fd = dict(fault.as_dict())
+            fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - start_offset_s, 3)   # since Start
+            self.faults.append(fd)
+
+    def update(self, tau: float, out: Any) -> None:
+        """One cycle ``tau`` [s] after Start, with the controller's outputs ``out``."""
+        from iiwa_comanip.runtime.controller import ControllerState
+        from iiwa_comanip.runtime.recorder import TraceRow
+
+        plant = self.world.plant
+        x, y, yaw = plant.true_pose
+        dev = self.path.distance_to(x, y)
+        if dev > self.max_dev:
+            self.max_dev = dev
+        self._pose_errors(tau, x, y, yaw)
+        state = self.state
+        if self.arrived_tau is None and tau * self.rate_hz >= self._next_sample - 1e-9:
+            self._next_sample = int(tau * self.rate_hz + 1e-9) + 1
+            pct = 100.0 * out.progress
+            self.devs.append(dev)
+            self.samples.append((tau, pct, dev, x, y, state.value))
+            if self.recorder is not None:
+                forces = tuple(out.forces_n.get(a, (math.nan,) * 3) for a in self.arms)
+                self.recorder.offer(tau, TraceRow(tau, (x, y, yaw), pct, dev, tuple(out.V), tuple(out.V_f),
+                                                  tuple(out.V_p), forces, state.value))
+            if self.progress is not None:
+                self.progress(tau, pct, state.value)
+        if state is ControllerState.ARRIVED and self.arrived_tau is None:
+            self.arrived_tau = tau
+        if self.end_tau is None and state in (ControllerState.ARRIVED, ControllerState.FAULT,
+                                              ControllerState.CANCELLED):
+            self.end_tau = tau
+
+    def _pose_errors(self, tau: float, x: float, y: float, yaw: float) -> None:
+        """The pose the controller saw and odometry alone against the true pose ``(x, y, yaw)``."""
+        scored, plant = self.world.scored, self.world.plant
+        if scored is not None:
+            est, od = scored.last, scored.last_odometry
+            e = math.hypot(est.x - x, est.y - y)
+            if not e <= self.max_pose_err:       # NaN (no pose yet) counts
+                self.max_pose_err = e
+                self.max_pose_err_tau = tau
+            ey = abs(math.remainder(est.yaw - yaw, math.tau))
+            if not ey <= self.max_yaw_err:
+                self.max_yaw_err = ey
+            self.odom_drift = math.hypot(od.x - x, od.y - y)
+            if self.odom_drift > self.max_odom:
+                self.max_odom = self.odom_drift
+        else:
+            mx, my, myaw = plant.measured_pose()
+            e = math.hypot(mx - x, my - y)
+            if e > self.max_pose_err:
+                self.max_pose_err = e
+                self.max_pose_err_tau = tau
+            self.max_yaw_err = max(self.max_yaw_err, abs(math.remainder(myaw - yaw, math.tau)))
+            ox, oy, _ = plant.odometry_pose()
+            self.odom_drift = math.hypot(ox - x, oy - y)
+            self.max_odom = max(self.max_odom, self.odom_drift)
 
 
 def simulate(config: Any, options: SimOptions, out_dir: str | FsPath | None = None, *,
