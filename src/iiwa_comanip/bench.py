@@ -46,11 +46,17 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from iiwa_comanip.errors import BenchError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.hw.busload import BusLoad
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +107,7 @@ class StepResult:
         return self.step_median_us / self.pinocchio_median_us if self.pinocchio_median_us > 0 else math.inf
 
 
-def raw_model_calls(model: Any) -> Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], list[tuple[Any, ...]]]:
+def raw_model_calls(model: RobotModel) -> Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], list[tuple[Any, ...]]]:
     """A function doing exactly the library calls of :meth:`ArmModel.compute` for every arm, nothing else.
 
     Per arm: ``computeGeneralizedGravity`` and the residual ``g - tau``, ``computeJointJacobians``,
@@ -146,7 +152,7 @@ def _discard(msg: Any, timeout: float | None = None) -> None:
     """A bus ``send`` that does nothing (the step benchmark times the encoding, not the bus)."""
 
 
-def bench_step(config: Any, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: int = 2000, blocks: int = 10,
+def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: int = 2000, blocks: int = 10,
                ring: int = 64, seed: int = 0) -> StepResult:
     """Time the full step (controller + RPDO encoding) and the raw model calls; see the module docstring.
 
@@ -293,11 +299,11 @@ class LoopResult:
         return dataclasses.asdict(self)
 
 
-def _with_rate(config: Any, rate_hz: float) -> Any:
+def _with_rate(config: Config, rate_hz: float) -> Config:
     return dataclasses.replace(config, loop=dataclasses.replace(config.loop, rate_hz=float(rate_hz)))
 
 
-def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool | None = None,
+def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: bool | None = None,
                operator_seed: int = 1, baseline_s: float = 0.0) -> LoopResult:
     """Run the daemon's cycle with ``--hw mock`` at ``rate_hz`` for ``duration_s`` and report the loop stats.
 
@@ -398,7 +404,7 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
                       bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault)
 
 
-def _idle_loop(cfg: Any, duration_s: float) -> dict[str, Any]:
+def _idle_loop(cfg: Config, duration_s: float) -> dict[str, Any]:
     """The configured :class:`RateLoop` for ``duration_s`` with no work: the machine's own wake-up jitter."""
     from iiwa_comanip.runtime.loop import RateLoop
 
@@ -443,7 +449,7 @@ def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.P
 
 
 # --------------------------------------------------------------------------- bus load, machine
-def bus_load_of(config: Any) -> Any:
+def bus_load_of(config: Config) -> BusLoad:
     """Worst-case :class:`~iiwa_comanip.hw.busload.BusLoad` of the configured drive cycle (rate, bitrate)."""
     from iiwa_comanip.hw.busload import bus_load
     from iiwa_comanip.runtime.hardware import drive_config

@@ -20,12 +20,16 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from iiwa_comanip.calib.tool import GRAVITY_M_S2, Sample
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.hw.armlink import ArmLinkReceiver
 
 __all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench"]
 
@@ -53,7 +57,7 @@ class SimulatedToolArm:
         max_speed_rad_s: peak joint speed of the moves.
     """
 
-    def __init__(self, model: Any, arm: str, mass_kg: float, com_m: Sequence[float], *, rate_hz: float = 200.0,
+    def __init__(self, model: RobotModel, arm: str, mass_kg: float, com_m: Sequence[float], *, rate_hz: float = 200.0,
                  torque_noise_nm: float = 0.5, offsets_nm: Sequence[float] | None = None,
                  max_offset_nm: float = 1.0, rng: np.random.Generator | None = None,
                  q0: Sequence[float] | None = None, max_speed_rad_s: float = 0.8,
@@ -131,7 +135,7 @@ class ArmLinkSource:
     ``timeout_s``.
     """
 
-    def __init__(self, receiver: Any, arm: str, *, poll_period_s: float = 0.001, timeout_s: float = 1.0,
+    def __init__(self, receiver: ArmLinkReceiver, arm: str, *, poll_period_s: float = 0.001, timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         self.receiver = receiver
         self.arm = arm

@@ -76,11 +76,14 @@ import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from iiwa_comanip.errors import CalibrationError, ModelError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel
 
 __all__ = [
     "GRAVITY_M_S2", "PARAM_NAMES", "PlanLimits", "PosePlan", "PoseMeasurement", "ToolEstimate", "Sample",
@@ -101,13 +104,15 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ regressor
-def gravity_in_tcp(model: Any, arm: str, q: Sequence[float], gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+def gravity_in_tcp(model: RobotModel, arm: str, q: Sequence[float],
+                   gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(3,) gravity ``base_R_tcpᵀ [0, 0, −g]`` in the TCP frame [m/s²]."""
     R = np.asarray(model.tcp_rotation(arm, q), dtype=float)
     return R.T @ np.array((0.0, 0.0, -gravity_m_s2))
 
 
-def gravity_regressor(model: Any, arm: str, q: Sequence[float], gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+def gravity_regressor(model: RobotModel, arm: str, q: Sequence[float],
+                      gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(n, 4) ``A(q)`` with ``tau − g(q) = A(q) θ``, ``θ = (m, m c_x, m c_y, m c_z)`` [kg, kg·m].
 
     Column 0: ``−J_vᵀ g_tcp`` [Nm/kg]; columns 1-3: ``J_wᵀ [g_tcp]ₓ`` [Nm/(kg·m)] (module docstring).
@@ -145,7 +150,7 @@ class PlanLimits:
     max_abs_a2_rad: float = math.radians(80.0)     # [rad] elbow above the shoulder
     min_separation_rad: float = math.radians(20.0)  # [rad] between planned gravity directions (TCP frame)
 
-    def check(self, model: Any, arm: str, q: np.ndarray, side: float) -> str | None:
+    def check(self, model: RobotModel, arm: str, q: np.ndarray, side: float) -> str | None:
         """None if ``q`` is acceptable, else the first rule it breaks (text).
 
         ``side``: +1 / -1 for an arm on the +y / -y side of the platform, 0: no side rule.
@@ -194,7 +199,7 @@ class PosePlan:
         return float(np.degrees(np.arccos(d.max())))
 
 
-def _side(model: Any, arm: str) -> float:
+def _side(model: RobotModel, arm: str) -> float:
     try:
         y = float(np.asarray(model.base_H_tcp(arm, model.hold_q(arm)))[1, 3])
     except ModelError:  # a model without hold_q: no side rule
@@ -202,7 +207,7 @@ def _side(model: Any, arm: str) -> float:
     return 1.0 if y >= 0 else -1.0
 
 
-def _candidates(model: Any, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
+def _candidates(model: RobotModel, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
                 gravity_m_s2: float) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = model.q_limits(arm)
     lo_m, hi_m = lo + limits.joint_margin_rad, hi - limits.joint_margin_rad
@@ -313,7 +318,7 @@ def _exchange(As: np.ndarray, picked: list[int], offsets: bool, lever_m: float =
     return cur
 
 
-def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offsets: bool = True,
+def plan_poses(model: RobotModel, arm: str, n_poses: int = 12, *, seed: int = 0, offsets: bool = True,
                limits: PlanLimits | None = None, n_candidates: int = 1500,
                gravity_m_s2: float = GRAVITY_M_S2) -> PosePlan:
     """A plan of ``n_poses`` static poses for ``arm`` (module docstring); deterministic for a ``seed``."""
@@ -346,7 +351,7 @@ def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offset
     return PosePlan(arm, q_sel, g, A_sel, float(logdet) if sign > 0 else -math.inf, offsets)
 
 
-def suggest_pose(model: Any, arm: str, q_existing: Sequence[Sequence[float]], *, seed: int = 1,
+def suggest_pose(model: RobotModel, arm: str, q_existing: Sequence[Sequence[float]], *, seed: int = 1,
                  offsets: bool = True, limits: PlanLimits | None = None, n_candidates: int = 600,
                  gravity_m_s2: float = GRAVITY_M_S2) -> tuple[np.ndarray, np.ndarray]:
     """The candidate pose that most increases the load information if added: ``(q, g_tcp unit)``."""
@@ -541,7 +546,7 @@ def _describe_direction(v: np.ndarray, names: Sequence[str]) -> str:
     return " ".join(parts)
 
 
-def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement], *, estimate_offsets: bool = True,
+def estimate_tool(model: RobotModel, arm: str, measurements: Sequence[PoseMeasurement], *, estimate_offsets: bool = True,
                   gravity_m_s2: float = GRAVITY_M_S2, rank_tol: float = 1e-8, max_condition: float = 200.0,
                   max_com_std_m: float = 0.005, max_anisotropy: float = 3.0, sigma_floor_nm: float = 1e-4,
                   suggest: bool = True) -> ToolEstimate:

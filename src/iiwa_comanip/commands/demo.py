@@ -20,7 +20,11 @@ import socket
 import sys
 import time
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    from iiwa_comanip.layers.path import Path as RoutePath
+    from iiwa_comanip.runtime.daemon import Runtime
 
 HELP = ("the main job: the daemon with mock drives, simulated arms and a simulated operator carrying the "
         "part along the first shipped path, the UI on localhost, a live status line and a summary")
@@ -57,7 +61,7 @@ class StatusLine:
     a cancel.
     """
 
-    def __init__(self, path: Any, stream: TextIO = sys.stdout, settle_s: float = 1.0) -> None:
+    def __init__(self, path: RoutePath, stream: TextIO = sys.stdout, settle_s: float = 1.0) -> None:
         self.path = path
         self.stream = stream
         self.tty = stream.isatty()
@@ -75,8 +79,9 @@ class StatusLine:
         self.ui_url_shown = False
         self.width = 0
 
-    def __call__(self, runtime: Any, t: float) -> None:
+    def __call__(self, runtime: Runtime, t: float) -> None:
         from iiwa_comanip.runtime.controller import ControllerState
+        from iiwa_comanip.sim.mock_hardware import MockWorld
 
         ctl = runtime.controller
         out = runtime.last
@@ -90,7 +95,7 @@ class StatusLine:
         if state is ControllerState.COMANIPULATING and self.t_start is None:
             self.t_start = t
         dev = math.nan
-        if world is not None:
+        if isinstance(world, MockWorld):
             x, y, _ = world.plant.true_pose
             dev = self.path.distance_to(x, y)
             if self.t_start is not None and self.t_end is None:
@@ -125,7 +130,7 @@ class StatusLine:
             self.stream.write(text + "\n")
         self.stream.flush()
 
-    def done(self, runtime: Any, t: float) -> bool:
+    def done(self, runtime: Runtime, t: float) -> bool:
         """The daemon's ``stop_when``: true once the run is over (and shown for a second)."""
         return self.stop_requested
 

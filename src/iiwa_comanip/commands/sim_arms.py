@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Any
 
 HELP = ("stream simulated arm samples (holding pose, the config's tools, optional constant push) to the "
         "daemon's UDP arm link until SIGTERM: bring-up and HIL tests of 'iiwa-comanip run' without the arms")
@@ -91,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("<command line>", "--port", port, "1..65535")
     rate_hz = float(args.rate or config.loop.rate_hz)
 
-    model: Any = RobotModel.from_config(config.robot)   # the daemon's model and holding poses
+    model = RobotModel.from_config(config.robot)   # the daemon's model and holding poses
     arms = SimulatedArms(model, config.tools, PartParams(), torque_noise_nm=args.noise_nm,
                          rng=np.random.default_rng(args.seed) if args.noise_nm > 0 else None)
     names = tuple(config.robot.arms)                    # the receiver's arm ids: index in this order

@@ -43,7 +43,14 @@ import sys
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    from iiwa_comanip.layers.force import ForceProfile
+    from iiwa_comanip.layers.path import Path
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.daemon import Daemon, Runtime
+    from iiwa_comanip.sim.operator import NominalOperator
 
 HELP = ("record a path by guiding the robot (force control without a lane, positioning profile) and "
         "write a path file; --hw real (default) or mock run the daemon, sim is a fast simulation")
@@ -103,8 +110,8 @@ class Recording:
     faults: list[str] = field(default_factory=list)
 
 
-def teacher_operator(reference: Any, profile: Any, seed: int = 0,
-                     grip_offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
+def teacher_operator(reference: Path, profile: ForceProfile, seed: int = 0,
+                     grip_offset_m: tuple[float, float] = (0.0, 0.0)) -> NominalOperator:
     """A careful simulated teacher following ``reference`` (a ``layers.path.Path``): slow (0.9 of
     the profile's top speed), little wander, small corner cutting; it lets go at the end."""
     from iiwa_comanip.sim.operator import NominalOperator, Subject
@@ -118,7 +125,7 @@ def teacher_operator(reference: Any, profile: Any, seed: int = 0,
     return NominalOperator(subject, reference, 0.1, admittance_m_s_per_n=admittance, grip_offset_m=grip_offset_m)
 
 
-def teach_sim(reference: Any, *, profile: Any, seed: int = 0, slip: float = 0.05, record_hz: float = 20.0,
+def teach_sim(reference: Path, *, profile: ForceProfile, seed: int = 0, slip: float = 0.05, record_hz: float = 20.0,
               dt: float = 0.005, t_max_s: float = 200.0, loc_rate_hz: float = 20.0,
               loc_latency_s: float = 0.1, loc_sigma_xy_m: float = 0.02,
               loc_sigma_yaw_rad: float = math.radians(1.0)) -> Recording:
@@ -208,7 +215,7 @@ class TeachSession:
     """
 
     def __init__(self, profile: str | None, record_hz: float, *, end_request: threading.Event | None = None,
-                 operator: Any = None) -> None:
+                 operator: NominalOperator | None = None) -> None:
         if not (math.isfinite(record_hz) and 0.0 < record_hz <= 1000.0):
             from iiwa_comanip.errors import ConfigError
 
@@ -229,7 +236,7 @@ class TeachSession:
         self._t0 = 0.0
         self._next_t = 0.0
 
-    def on_cycle(self, runtime: Any, t: float) -> None:
+    def on_cycle(self, runtime: Runtime, t: float) -> None:
         from iiwa_comanip.errors import StartRefused
         from iiwa_comanip.runtime.controller import ControllerState
 
@@ -273,7 +280,9 @@ class TeachSession:
                 self._next_t = t + self.period_s
             self._record(runtime, t)
 
-    def _record(self, runtime: Any, t: float) -> None:
+    def _record(self, runtime: Runtime, t: float) -> None:
+        from iiwa_comanip.sim.mock_hardware import MockWorld
+
         # the pose the controller used in this cycle
         x, y, yaw = (float(v) for v in runtime.controller.pose)
         if not (math.isfinite(x) and math.isfinite(y)):
@@ -282,19 +291,21 @@ class TeachSession:
         if samples:
             self.distance_m += math.hypot(x - samples[-1][1], y - samples[-1][2])
         samples.append((t - self._t0, x, y, yaw))
-        world = getattr(runtime.hw, "world", None)
-        if world is not None:
-            self.rec.truth.append(tuple(world.plant.true_pose))
+        world = runtime.hw.world
+        if isinstance(world, MockWorld):
+            self.rec.truth.append(world.plant.true_pose)
 
     @staticmethod
-    def _mock_still(runtime: Any) -> bool:
-        world = getattr(runtime.hw, "world", None)
-        if world is None:
+    def _mock_still(runtime: Runtime) -> bool:
+        from iiwa_comanip.sim.mock_hardware import MockWorld
+
+        world = runtime.hw.world
+        if not isinstance(world, MockWorld):
             return True
         vx, vy, _ = world.plant.true_twist
         return math.hypot(vx, vy) < 1e-3
 
-    def stop_when(self, runtime: Any, t: float) -> bool:
+    def stop_when(self, runtime: Runtime, t: float) -> bool:
         """The daemon's ``stop_when``: true once the teach-in has ended."""
         return self.ended is not None
 
@@ -345,10 +356,10 @@ class ProgressPrinter:
         self._thread.join(timeout=1.0)
 
 
-def teach_daemon(config: Any, hw: str, *, profile: str | None = "positioning", record_hz: float = 20.0,
-                 operator: Any = None, end_request: threading.Event | None = None,
+def teach_daemon(config: Config, hw: str, *, profile: str | None = "positioning", record_hz: float = 20.0,
+                 operator: NominalOperator | None = None, end_request: threading.Event | None = None,
                  max_time_s: float | None = None, ui: bool | None = None, realtime: bool | None = None,
-                 run_dir: FsPath | None = None, progress: TextIO | None = None) -> tuple[TeachSession, Any]:
+                 run_dir: FsPath | None = None, progress: TextIO | None = None) -> tuple[TeachSession, Daemon]:
     """``--hw real|mock``: run the daemon with the controller in TEACHING until the teach-in ends.
 
     Returns the session (recording, how it ended) and the daemon (``exit_reason``, ``summary``).
@@ -405,7 +416,7 @@ def show(poses: list[tuple[float, float, float]], max_dev_m: float, n_samples: i
     return "\n".join(lines)
 
 
-def pose_source_warning(config: Any) -> str | None:
+def pose_source_warning(config: Config) -> str | None:
     """What to tell the integrator about the recorded pose of ``config``'s ``[pose] source``."""
     if config.pose.source == "odometry":
         return (f"[pose] source = \"odometry\" in {config.file}: the recording is wheel odometry and drifts "
@@ -414,7 +425,7 @@ def pose_source_warning(config: Any) -> str | None:
     return None
 
 
-def _mock_config(config: Any, name: str, reference: Any) -> Any:
+def _mock_config(config: Config, name: str, reference: Path) -> Config:
     """``config`` with ``reference`` as its only path: the daemon's mock platform starts at its first pose."""
     import dataclasses
     import types

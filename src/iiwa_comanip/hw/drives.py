@@ -45,7 +45,8 @@ import threading
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Final, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Final
 
 import can
 import canopen
@@ -56,6 +57,9 @@ from iiwa_comanip.hw import cia402
 from iiwa_comanip.hw.busload import check_bus_load
 from iiwa_comanip.hw.cia402 import Goal, State, Timeouts
 from iiwa_comanip.hw.emcy import describe as describe_emcy
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.config import CanSection
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +219,7 @@ class DriveConfig:
             raise ConfigError(source, "drives", dict(data), "valid drive settings", str(exc)) from exc
 
     @classmethod
-    def from_can_section(cls, can_section: Any, cycle_hz: float, source: str = "config") -> DriveConfig:
+    def from_can_section(cls, can_section: CanSection, cycle_hz: float, source: str = "config") -> DriveConfig:
         """From ``runtime.config``'s ``[can]`` section (duck-typed) and the loop rate [Hz].
 
         One heartbeat period for master and drives; ``consumer_timeout_ms`` is both the drives'

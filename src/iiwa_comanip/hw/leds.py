@@ -27,10 +27,19 @@ LIGHTS = ("front", "rear", "left", "right")
 
 
 class LedStateLike(Protocol):
-    front: bool
-    rear: bool
-    left: bool
-    right: bool
+    """Any object with the four lights' on/off (``layers.feedback.LedState``, :class:`LedLights`)."""
+
+    @property
+    def front(self) -> bool: ...
+
+    @property
+    def rear(self) -> bool: ...
+
+    @property
+    def left(self) -> bool: ...
+
+    @property
+    def right(self) -> bool: ...
 
 
 class LedLights(NamedTuple):

@@ -29,7 +29,8 @@ import logging
 import math
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Mapping, Protocol, Sequence
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -42,6 +43,10 @@ from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.path import Braking, Lane, Path
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
 from iiwa_comanip.runtime.supervisor import ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor
+
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +158,7 @@ class _Mission:
 class Controller:
     """Composes the layers for one cycle and owns the co-manipulation state machine."""
 
-    def __init__(self, model: Any, tools: Mapping[str, ToolParams], profiles: Mapping[str, ForceProfile],
+    def __init__(self, model: RobotModel, tools: Mapping[str, ToolParams], profiles: Mapping[str, ForceProfile],
                  paths: Mapping[str, Path], params: ControllerParams, default_profile: str | None = None) -> None:
         if not profiles:
             raise ValueError("at least one force profile is needed")
@@ -509,7 +514,7 @@ class Controller:
                        ahead_tolerance_m=p.brake_ahead_tolerance_m or 0.0)
 
 
-def build_controller(config: Any, model: Any | None = None) -> Controller:
+def build_controller(config: Config, model: RobotModel | None = None) -> Controller:
     """A :class:`Controller` from a loaded :class:`~iiwa_comanip.runtime.config.Config`."""
     from iiwa_comanip.model import RobotModel
 

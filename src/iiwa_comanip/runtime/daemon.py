@@ -46,8 +46,12 @@ from iiwa_comanip.runtime.interfaces import Hardware, HardwareFactory
 from iiwa_comanip.runtime.supervisor import FaultCode
 
 if TYPE_CHECKING:
-    from iiwa_comanip.runtime.loop import RateLoop
-    from iiwa_comanip.runtime.pose import PoseSource
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.loop import RateLoop, Tick
+    from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
+    from iiwa_comanip.runtime.pose import Pose, PoseSource
+    from iiwa_comanip.runtime.recorder import Recorder, Summary, TraceRow
+    from iiwa_comanip.ui.bridge import UiBridge
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +82,9 @@ class LoopInfo:
 class Runtime:
     """One cycle of I/O around the controller; the same for the daemon and the simulator."""
 
-    def __init__(self, config: Any, controller: Controller, hw: Hardware, pose_source: Any, *,
-                 recorder: Any = None, ui: Any = None, watchdog: Any = None, notifier: Any = None) -> None:
+    def __init__(self, config: Config, controller: Controller, hw: Hardware, pose_source: PoseSource, *,
+                 recorder: Recorder | None = None, ui: UiBridge | None = None, watchdog: WatchdogPinger | None = None,
+                 notifier: Notifier | None = None) -> None:
         self.config = config
         self.controller = controller
         self.hw = hw
@@ -216,7 +221,7 @@ class Runtime:
         self.last = out
         return out
 
-    def loop_cycle(self, tick: Any, loop: Any) -> CycleOutputs:
+    def loop_cycle(self, tick: Tick, loop: RateLoop) -> CycleOutputs:
         """One iteration of a :class:`~iiwa_comanip.runtime.loop.RateLoop` (the daemon's and the bench's):
         the loop's figures into the status (percentiles ~0.3 ms: once a second), the mock world's
         tick, then :meth:`cycle` at the time read after that tick (the arm link compares receive times
@@ -233,12 +238,12 @@ class Runtime:
         return self.cycle(time.monotonic())
 
     # ------------------------------------------------------------------ reporting
-    def trace_row(self, t_s: float, pose: Any, out: CycleOutputs) -> Any:
+    def trace_row(self, t_s: float, pose: Pose, out: CycleOutputs) -> TraceRow:
         from iiwa_comanip.runtime.recorder import TraceRow
 
         forces = tuple(out.forces_n.get(a, (math.nan,) * 3) for a in self.arms)
-        return TraceRow(t_s, tuple(pose), 100.0 * out.progress, out.deviation_m, tuple(out.V), tuple(out.V_f),
-                        tuple(out.V_p), forces, out.state.value)
+        return TraceRow(t_s, (pose[0], pose[1], pose[2]), 100.0 * out.progress, out.deviation_m, out.V, out.V_f,
+                        out.V_p, forces, out.state.value)
 
     def status(self, t_s: float) -> dict[str, Any]:
         st = self.controller.status()
@@ -324,16 +329,16 @@ class Daemon:
     what was opened, whichever phase failed.
     """
 
-    def __init__(self, config: Any, options: DaemonOptions) -> None:
+    def __init__(self, config: Config, options: DaemonOptions) -> None:
         self.config = config
         self.options = options
         self.runtime: Runtime | None = None
-        self.summary: Any = None
+        self.summary: Summary | None = None
         self.exit_reason = ""
         self.hw: Hardware | None = None
-        self.ui: Any = None
-        self.recorder: Any = None
-        self.notifier: Any = None
+        self.ui: UiBridge | None = None
+        self.recorder: Recorder | None = None
+        self.notifier: Notifier | None = None     #: created by :meth:`run`
 
     def run(self) -> int:
         """Start up, run the loop until a stop is asked, stop the platform; 0 after a controlled stop.
@@ -364,8 +369,14 @@ class Daemon:
             if listener is not None:
                 listener.stop()
 
+    @property
+    def _notify(self) -> Notifier:
+        if self.notifier is None:
+            raise RuntimeError("Daemon: the notifier is created by run()")
+        return self.notifier
+
     # ------------------------------------------------------------------ start-up phases, in order
-    def _open(self, cfg: Any) -> tuple[Controller, Hardware]:
+    def _open(self, cfg: Config) -> tuple[Controller, Hardware]:
         """Model and controller, the devices (drives opened, not started), the mock world, arm samples."""
         from iiwa_comanip.runtime.controller import build_controller
         from iiwa_comanip.runtime.hardware import wait_for_arm_samples
@@ -375,13 +386,13 @@ class Daemon:
         hw = self.hw = opt.hardware.open(cfg, controller)
         if hw.world is not None:
             hw.world.start()
-        self.notifier.status("waiting for arm samples")
+        self._notify.status("waiting for arm samples")
         if not wait_for_arm_samples(hw.arm_link, controller.arms, opt.arm_wait_s):
             raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on UDP "
                                 f"{cfg.arm_link.bind_host}:{hw.arm_link.port} within {opt.arm_wait_s:g} s")
         return controller, hw
 
-    def _start_ui(self, cfg: Any, controller: Controller) -> None:
+    def _start_ui(self, cfg: Config, controller: Controller) -> None:
         """The operator interface's server process (blocks until it listens), if enabled."""
         opt = self.options
         if not (cfg.ui.enabled if opt.ui is None else opt.ui):
@@ -401,7 +412,7 @@ class Daemon:
             log.warning("the operator interface could not start (%s); continuing without it", exc)
             self.ui = None
 
-    def _start_recorder(self, cfg: Any, controller: Controller) -> None:
+    def _start_recorder(self, cfg: Config, controller: Controller) -> None:
         """The trace recorder (its writer thread), if enabled."""
         from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
 
@@ -410,25 +421,25 @@ class Daemon:
             self.recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
             log.info("recording to %s", run_dir)
 
-    def _start_runtime(self, cfg: Any, controller: Controller, hw: Hardware) -> Runtime:
+    def _start_runtime(self, cfg: Config, controller: Controller, hw: Hardware) -> Runtime:
         """The pose source (warmed up on the localization stream) and the cycle's :class:`Runtime`."""
         from iiwa_comanip.runtime.hardware import initial_pose
         from iiwa_comanip.runtime.notify import WatchdogPinger
         from iiwa_comanip.runtime.pose import make_pose_source
 
-        pinger = WatchdogPinger(self.notifier)
+        pinger = WatchdogPinger(self._notify)
         pose0 = hw.world.start_pose if hw.world is not None else initial_pose(cfg)
         pose_source = make_pose_source(cfg.pose, controller.params.geometry, hw.pose_receiver)
         pose_source.reset(pose0)
         if hw.pose_receiver is not None:
-            self.notifier.status("waiting for the localization stream")
+            self._notify.status("waiting for the localization stream")
             self._warm_up_pose(pose_source, hw, cfg.loop.rate_hz)
         runtime = Runtime(cfg, controller, hw, pose_source, recorder=self.recorder, ui=self.ui, watchdog=pinger,
-                          notifier=self.notifier)
+                          notifier=self._notify)
         self.runtime = runtime
         return runtime
 
-    def _setup_realtime(self, cfg: Any) -> None:
+    def _setup_realtime(self, cfg: Config) -> None:
         """SCHED_FIFO, affinity, mlockall, ... for this (the loop's) thread, if enabled."""
         from iiwa_comanip.runtime.rt import setup_realtime
 
@@ -439,14 +450,14 @@ class Daemon:
                                     freeze_gc=rt.freeze_gc)
             log.info("real-time setup: %s", report.as_dict())
 
-    def _enable_drives(self, cfg: Any, runtime: Runtime) -> RateLoop:
+    def _enable_drives(self, cfg: Config, runtime: Runtime) -> RateLoop:
         """The loop's schedule, the drives booted and enabled (last), ``READY=1``, the demo's Start."""
         from iiwa_comanip.runtime.loop import RateLoop
 
         loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
-        self.notifier.status("enabling the wheel drives")
+        self._notify.status("enabling the wheel drives")
         runtime.hw.drives.start()
-        self.notifier.ready(f"ready: {runtime.status_line()}")
+        self._notify.ready(f"ready: {runtime.status_line()}")
         log.info("ready: drives enabled, arm samples arriving, loop at %g Hz", cfg.loop.rate_hz)
         if self.options.auto_start:
             runtime.apply_command("start", self.options.auto_start)
@@ -455,9 +466,9 @@ class Daemon:
     # ------------------------------------------------------------------ teardown
     def _teardown(self) -> None:
         """``STOPPING=1``, the recorder's summary, the UI stopped, the devices closed (drives disabled first)."""
-        self.notifier.stopping(f"stopping: {self.exit_reason}")
+        self._notify.stopping(f"stopping: {self.exit_reason}")
         if self.recorder is not None:
-            extra = {}
+            extra: dict[str, Any] = {}
             if self.runtime is not None:
                 ctl = self.runtime.controller
                 extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,

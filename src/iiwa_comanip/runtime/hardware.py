@@ -15,7 +15,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import can
 
@@ -26,6 +26,10 @@ from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
 from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
 from iiwa_comanip.runtime.interfaces import ArmLink, World
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.controller import Controller
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +58,7 @@ def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
-def drive_config(config: Any, **overrides: Any) -> DriveConfig:
+def drive_config(config: Config, **overrides: Any) -> DriveConfig:
     """The master's :class:`DriveConfig` from the ``[can]`` and ``[loop]`` sections."""
     c = config.can
     hb = c.heartbeat_period_ms / 1000.0
@@ -73,7 +77,7 @@ def drive_config(config: Any, **overrides: Any) -> DriveConfig:
     return DriveConfig(**kwargs)
 
 
-def initial_pose(config: Any) -> tuple[float, float, float]:
+def initial_pose(config: Config) -> tuple[float, float, float]:
     """The configured start pose ``[pose] initial_*`` as ``(x [m], y [m], yaw [rad])``, map frame."""
     p = config.pose
     return (p.initial_x_m, p.initial_y_m, math.radians(p.initial_yaw_deg))
@@ -116,7 +120,7 @@ class Devices:
         return steps
 
 
-def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
+def open_devices(config: Config, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
                  arm_port: int) -> tuple[WheelDrives, ArmLinkReceiver, LedBackend, AudioBackend]:
     """The master on ``bus``, the arm link receiver, and the LEDs and audio (the configured backends
     in ``mode`` ``"real"``, recording ones otherwise). The caller owns ``bus`` if this raises."""
@@ -136,14 +140,14 @@ def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm
     return drives, arm_link, leds, audio
 
 
-def open_pose_receiver(config: Any, host: str, port: int) -> PoseStreamReceiver | None:
+def open_pose_receiver(config: Config, host: str, port: int) -> PoseStreamReceiver | None:
     """The localization stream's receiver when ``[pose] source`` needs one, else None."""
     if config.pose.source == "odometry":
         return None
     return PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
 
 
-def open_real_hardware(config: Any, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
+def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
     """Open the robot's devices (``--hw real``); the drives are not started yet."""
     overrides = blocking_timeout_overrides()
     overrides.update(drive_overrides or {})
@@ -173,10 +177,10 @@ class RealHardware:
 
     mode: str = "real"
 
-    def configure(self, config: Any) -> Any:
+    def configure(self, config: Config) -> Config:
         return config
 
-    def open(self, config: Any, controller: Any) -> Devices:
+    def open(self, config: Config, controller: Controller) -> Devices:
         return open_real_hardware(config)
 
 

@@ -65,11 +65,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from iiwa_comanip.kinematics.mecanum import MecanumGeometry, fk, integrate_odometry
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.config import PoseSection
+    from iiwa_comanip.runtime.interfaces import PoseReceiver, PoseSampleView
 
 __all__ = [
     "POSE_STALE", "POSE_JUMP", "POSE_NAN",
@@ -105,7 +110,7 @@ class ExternalMeasurement:
     quality: float = 1.0
 
     @classmethod
-    def from_sample(cls, sample: Any) -> ExternalMeasurement:
+    def from_sample(cls, sample: PoseSampleView) -> ExternalMeasurement:
         """From a :class:`~iiwa_comanip.hw.pose_stream.PoseSample` (its receiver-clock ``t_s``)."""
         return cls(sample.t_s, sample.x, sample.y, sample.yaw, tuple(sample.cov), sample.quality)
 
@@ -184,7 +189,7 @@ class FusionParams:
                 raise ValueError(f"FusionParams.{name} = {v!r}: a finite number > 0")
 
     @classmethod
-    def from_config(cls, section: Any, **overrides: Any) -> FusionParams:
+    def from_config(cls, section: PoseSection, **overrides: Any) -> FusionParams:
         """From a :class:`~iiwa_comanip.runtime.config.PoseSection`."""
         kw: dict[str, Any] = dict(
             max_age_s=section.external_max_age_s, required=section.external_required,
@@ -252,7 +257,7 @@ class OdometryPose:
 class ExternalPose:
     """The external localization alone (see the module docstring)."""
 
-    def __init__(self, params: FusionParams | None = None, receiver: Any = None) -> None:
+    def __init__(self, params: FusionParams | None = None, receiver: PoseReceiver | None = None) -> None:
         self.params = params or FusionParams()
         self.receiver = receiver
         self._pose: Pose | None = None
@@ -301,7 +306,7 @@ class FusedPose:
     """Odometry at loop rate corrected by delayed external poses (EKF, see the module docstring)."""
 
     def __init__(self, geom: MecanumGeometry, params: FusionParams | None = None,
-                 pose: Sequence[float] | None = None, receiver: Any = None) -> None:
+                 pose: Sequence[float] | None = None, receiver: PoseReceiver | None = None) -> None:
         self.params = p = params or FusionParams()
         self.receiver = receiver
         self._wheels = _Wheels(geom)
@@ -524,7 +529,7 @@ class FusedPose:
                             tuple(faults), age, math.hypot(o[0], o[1]))
 
 
-def make_pose_source(section: Any, geom: MecanumGeometry, receiver: Any = None,
+def make_pose_source(section: PoseSection, geom: MecanumGeometry, receiver: PoseReceiver | None = None,
                      **overrides: Any) -> OdometryPose | ExternalPose | FusedPose:
     """The source named by ``[pose] source`` of the config (a ``PoseSection``), at its initial pose.
 

@@ -49,11 +49,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from iiwa_comanip.errors import ConfigError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.layers.force import ToolParams
+    from iiwa_comanip.model import RobotModel
 
 __all__ = ["PartParams", "SimulatedArms", "GRAVITY_M_S2"]
 
@@ -105,7 +110,8 @@ class SimulatedArms:
         q_by_arm: holding poses; default ``model.hold_q(arm)``.
     """
 
-    def __init__(self, model: Any, tools: Mapping[str, Any] | None = None, part: PartParams | None = None, *,
+    def __init__(self, model: RobotModel, tools: Mapping[str, ToolParams] | None = None,
+                 part: PartParams | None = None, *,
                  torque_noise_nm: float = 0.0, torque_bias_nm: float = 0.0,
                  rng: np.random.Generator | None = None,
                  q_by_arm: Mapping[str, Sequence[float]] | None = None,

@@ -20,7 +20,11 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path as FsPath
-from typing import Any, Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.config import Config
 
 __all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "GroupStats", "group_stats", "table1", "table2", "write_tables",
            "markdown_report", "run_experiment", "ROUTE_LABELS"]
@@ -152,7 +156,7 @@ def markdown_report(t1: dict[tuple[float, str], GroupStats], t2: dict[float, Gro
     return "\n".join(lines) + "\n"
 
 
-def run_experiment(config: Any, out_dir: str | FsPath, *, path: str = "paper_route", seed: int = 0,
+def run_experiment(config: Config, out_dir: str | FsPath, *, path: str = "paper_route", seed: int = 0,
                    n_subjects: int = 5, widths: Sequence[float] = (0.25, 0.5),
                    routes: Sequence[str] = ("forward", "reverse"), max_time_s: float = 180.0,
                    on_run: Callable[[int, int, Any], None] | None = None, keep_runs: bool = True) -> list[Any]:

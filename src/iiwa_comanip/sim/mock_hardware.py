@@ -17,7 +17,8 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -26,6 +27,18 @@ from iiwa_comanip.hw.armlink import ArmLinkSender
 from iiwa_comanip.hw.drives import DriveConfig
 from iiwa_comanip.runtime.hardware import (Devices, blocking_timeout_overrides, drive_config, initial_pose,
                                            open_devices, open_pose_receiver)
+
+if TYPE_CHECKING:
+    from iiwa_comanip.hw.mock_drives import MockDrives
+    from iiwa_comanip.hw.pose_stream import PoseStreamSender
+    from iiwa_comanip.kinematics.mecanum import MecanumGeometry
+    from iiwa_comanip.layers.force import ToolParams
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.controller import Controller
+    from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.runtime.interfaces import Hardware
+    from iiwa_comanip.sim.operator import Operator
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +60,7 @@ MOCK_ARM_SAMPLE_MAX_AGE_S = 0.25
 MOCK_OVERRUN_STREAK = 40
 
 
-def relax_for_mock(config: Any) -> Any:
+def relax_for_mock(config: Config) -> Config:
     """The config with the timing limits of ``--hw mock`` (see :data:`MOCK_TIMING`)."""
     s = config.safety
     safety = dataclasses.replace(s, arm_sample_max_age_s=max(s.arm_sample_max_age_s, MOCK_ARM_SAMPLE_MAX_AGE_S),
@@ -74,9 +87,9 @@ class MockWorld:
     are computed by Pinocchio and sent on the UDP arm link exactly as the robot's arms would.
     """
 
-    def __init__(self, model: Any, tools: Any, mock_drives: Any, drive_cfg: DriveConfig, geometry: Any,
-                 arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None,
-                 pose_port: int | None = None) -> None:
+    def __init__(self, model: RobotModel, tools: Mapping[str, ToolParams], mock_drives: MockDrives,
+                 drive_cfg: DriveConfig, geometry: MecanumGeometry, arm_port: int, rate_hz: float,
+                 params: MockWorldParams, operator: Operator | None = None, pose_port: int | None = None) -> None:
         import numpy as np
 
         from iiwa_comanip.sim.arms import PartParams, SimulatedArms
@@ -92,7 +105,7 @@ class MockWorld:
         self.operator = operator
         self.period_s = 1.0 / rate_hz
         #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one
-        self.pose_sender = None
+        self.pose_sender: PoseStreamSender | None = None
         if pose_port is not None:
             from iiwa_comanip.hw.pose_stream import PoseStreamSender
 
@@ -142,7 +155,7 @@ class MockDevices(Devices):
     """:class:`~iiwa_comanip.runtime.hardware.Devices` plus the emulated drives, their bus and the world."""
 
     mock_bus: can.BusABC | None = None
-    mock_drives: Any = None
+    mock_drives: MockDrives | None = None
     world: MockWorld | None = None
 
     def _close_steps(self) -> list[tuple[str, Callable[[], Any]]]:
@@ -159,9 +172,9 @@ class MockDevices(Devices):
         return steps
 
 
-def open_mock_hardware(config: Any, *, model: Any = None, tools: Any = None, geometry: Any = None,
-                       world: MockWorldParams | None = None, operator: Any = None,
-                       drive_overrides: dict[str, Any] | None = None) -> MockDevices:
+def open_mock_hardware(config: Config, *, model: RobotModel, tools: Mapping[str, ToolParams],
+                       geometry: MecanumGeometry, world: MockWorldParams | None = None,
+                       operator: Operator | None = None, drive_overrides: dict[str, Any] | None = None) -> MockDevices:
     """Open the ``--hw mock`` devices: the drives are not started yet, the world is not started."""
     overrides = dict(MOCK_TIMING)
     overrides.update(blocking_timeout_overrides())
@@ -202,13 +215,13 @@ class MockHardware:
     nobody pushes) carry the part.
     """
 
-    operator: Any = None
+    operator: Operator | None = None
     mode: str = "mock"
 
-    def configure(self, config: Any) -> Any:
+    def configure(self, config: Config) -> Config:
         return relax_for_mock(config)
 
-    def open(self, config: Any, controller: Any) -> MockDevices:
+    def open(self, config: Config, controller: Controller) -> MockDevices:
         pose0 = initial_pose(config)
         if controller.paths:
             # the simulated platform starts at the first pose of the first shipped path
@@ -222,7 +235,7 @@ class MockHardware:
 INJECTIONS = ("arm-link-cut", "arm-link-garbage", "drive-fault", "drive-silent", "push")
 
 
-def inject(hw: Any, kind: str) -> None:
+def inject(hw: Hardware, kind: str) -> None:
     """Apply one mock fault injection now (see :data:`INJECTIONS`)."""
     if not isinstance(hw, MockDevices) or hw.world is None or hw.mock_drives is None:
         raise HardwareError(f"--inject {kind}: only with --hw mock")
@@ -249,6 +262,6 @@ class Injector:
     def __init__(self, injections: tuple[tuple[str, float], ...]) -> None:
         self.pending = sorted(injections, key=lambda kv: kv[1])
 
-    def __call__(self, runtime: Any, t: float) -> None:
+    def __call__(self, runtime: Runtime, t: float) -> None:
         while self.pending and t >= self.pending[0][1]:
             inject(runtime.hw, self.pending.pop(0)[0])

@@ -52,13 +52,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from iiwa_comanip.errors import ConfigError
 
 __all__ = [
+    "Operator",
     "Subject",
     "draw_subjects",
     "NominalOperator",
@@ -69,6 +70,13 @@ __all__ = [
 
 Pose = tuple[float, float, float]
 Wrench = tuple[float, float, float]
+
+
+class Operator(Protocol):
+    """A simulated person holding the part: the wrench they apply at time ``t_s`` [s] given the TRUE
+    platform pose ``(x, y, yaw)`` and twist ``(vx, vy, wz)`` (base frame), as ``(fx [N], fy [N], tz [Nm])``."""
+
+    def wrench(self, t_s: float, true_pose: Pose, true_twist: tuple[float, float, float]) -> Wrench: ...
 
 
 def min_jerk(tau: float) -> float:

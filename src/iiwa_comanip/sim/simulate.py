@@ -82,13 +82,32 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
-from typing import Any, Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import can
 from can.interfaces.virtual import VirtualBus
 
 from iiwa_comanip.errors import ConfigError, HardwareError
 from iiwa_comanip.runtime.pose import PoseEstimate
+
+if TYPE_CHECKING:
+    from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
+    from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
+    from iiwa_comanip.hw.mock_drives import MockDrives
+    from iiwa_comanip.kinematics.mecanum import MecanumGeometry
+    from iiwa_comanip.layers.path import Path
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.controller import Controller, CycleOutputs
+    from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.runtime.pose import ExternalMeasurement, PoseSource
+    from iiwa_comanip.runtime.recorder import Recorder
+    from iiwa_comanip.runtime.supervisor import Fault
+    from iiwa_comanip.sim.arms import SimulatedArms
+    from iiwa_comanip.sim.mock_hardware import MockDevices
+    from iiwa_comanip.sim.operator import Operator, Subject
+    from iiwa_comanip.sim.plant import PlatformPlant
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +186,7 @@ class CountingVirtualBus(VirtualBus):
 class _FrameCounter:
     """Counts frames the master's canopen network has dispatched (subscribed after its handlers)."""
 
-    def __init__(self, network: Any, cob_ids: list[int]) -> None:
+    def __init__(self, network: Any, cob_ids: list[int]) -> None:     # a canopen.Network
         self.cond = threading.Condition()
         self.counts = {c: 0 for c in cob_ids}
         for c in cob_ids:
@@ -187,16 +206,22 @@ class _FrameCounter:
 class _PlantPose:
     """``pose_source`` for :class:`Runtime`: the plant's localization (``measured_pose``)."""
 
-    def __init__(self, plant: Any) -> None:
+    def __init__(self, plant: PlatformPlant) -> None:
         self.plant = plant
 
     @property
     def pose(self) -> tuple[float, float, float]:
         return self.plant.measured_pose()
 
-    def update(self, t_s: float, wheel_rad_s: Any) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
         x, y, yaw = self.plant.measured_pose()
         return PoseEstimate(x, y, yaw)
+
+    def add_measurement(self, m: ExternalMeasurement) -> None:
+        """Nothing to fuse: the plant's localization is the pose."""
+
+    def reset(self, pose: Sequence[float]) -> None:
+        """Nothing to reset: the plant's localization is the pose."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,7 +245,7 @@ class SimLocalization:
     ``cov`` = (var_xx, var_xy, var_yy, var_yaw) [m², m², m², rad²] sent with every pose.
     """
 
-    def __init__(self, plant: Any, rate_hz: float, latency_s: float,
+    def __init__(self, plant: PlatformPlant, rate_hz: float, latency_s: float,
                  cov: tuple[float, float, float, float]) -> None:
         self.plant = plant
         self.period_s = 1.0 / float(rate_hz)
@@ -253,21 +278,21 @@ class _ScoredPose:
     scoring against the truth.
     """
 
-    def __init__(self, source: Any, odometry: Any) -> None:
+    def __init__(self, source: PoseSource, odometry: PoseSource) -> None:
         self.source = source
         self.odometry = odometry
         self.last: PoseEstimate | None = None
         self.last_odometry: PoseEstimate | None = None
 
-    def update(self, t_s: float, wheel_rad_s: Any) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
         self.last_odometry = self.odometry.update(t_s, wheel_rad_s)
         self.last = est = self.source.update(t_s, wheel_rad_s)
         return est
 
-    def add_measurement(self, m: Any) -> None:
+    def add_measurement(self, m: ExternalMeasurement) -> None:
         self.source.add_measurement(m)
 
-    def reset(self, pose: Any) -> None:
+    def reset(self, pose: Sequence[float]) -> None:
         self.source.reset(pose)
         self.odometry.reset(pose)
 
@@ -296,7 +321,7 @@ class SimOptions:
     max_time_s: float = 180.0
     realtime: bool = False
     profile: str | None = None
-    subject: Any = None
+    subject: Subject | None = None
     settle_s: float = 1.0
     torque_noise_nm: float = 0.2
     torque_bias_nm: float = 0.05
@@ -397,7 +422,7 @@ class SimResult:
         }
 
 
-def _resolve_path(config: Any, spec: str | FsPath) -> tuple[str, Any]:
+def _resolve_path(config: Config, spec: str | FsPath) -> tuple[str, Path]:
     """``(name, layers.path.Path)`` from a path file or a configured path name."""
     from iiwa_comanip.pathfile import load_path
 
@@ -409,10 +434,24 @@ def _resolve_path(config: Any, spec: str | FsPath) -> tuple[str, Any]:
     return pf.name, pf.path
 
 
+@dataclass(frozen=True)
+class _Rig:
+    """The simulator's devices (:class:`~iiwa_comanip.sim.mock_hardware.MockDevices`, no mock world: the
+    run is the world) and typed handles on its parts: the counting buses, the master, the mock drives."""
+
+    hw: MockDevices
+    dcfg: DriveConfig
+    bus: CountingVirtualBus
+    mock_bus: CountingVirtualBus
+    drives: WheelDrives
+    mock: MockDrives
+    link: ArmLinkReceiver
+
+
 class Simulation:
     """One lock-step run (see the module docstring); use :func:`simulate`."""
 
-    def __init__(self, config: Any, options: SimOptions, *, controller: Any = None) -> None:
+    def __init__(self, config: Config, options: SimOptions, *, controller: Controller | None = None) -> None:
         options.validate()
         self.config = config
         self.options = options
@@ -422,7 +461,7 @@ class Simulation:
         self._controller = controller
 
     # ------------------------------------------------------------------ hardware
-    def _open(self, clock: SimClock, model: Any, arms: tuple[str, ...]) -> Any:
+    def _open(self, clock: SimClock, model: RobotModel, arms: tuple[str, ...]) -> _Rig:
         from iiwa_comanip.hw.armlink import ArmLinkReceiver
         from iiwa_comanip.hw.audio import RecordingAudioBackend
         from iiwa_comanip.hw.drives import WheelDrives
@@ -436,7 +475,9 @@ class Simulation:
         channel = f"iiwa-comanip-sim-{id(self):x}-{time.monotonic_ns()}"
         bus = CountingVirtualBus(channel)
         mock_bus = CountingVirtualBus(channel)
-        mock = drives = link = None
+        mock: MockDrives | None = None
+        drives: WheelDrives | None = None
+        link: ArmLinkReceiver | None = None
         try:
             mock = MockDrives(mock_bus, dcfg, clock=clock, tick_s=None).start()
             drives = WheelDrives(bus, dcfg, clock=clock)
@@ -450,30 +491,32 @@ class Simulation:
                     except Exception:  # noqa: BLE001 - best effort while failing
                         pass
             raise
-        return MockDevices(bus, drives, link, RecordingLedBackend(clock=clock), RecordingAudioBackend(clock=clock),
-                           "sim", mock_bus=mock_bus, mock_drives=mock), dcfg
+        hw = MockDevices(bus, drives, link, RecordingLedBackend(clock=clock), RecordingAudioBackend(clock=clock),
+                         "sim", mock_bus=mock_bus, mock_drives=mock)
+        return _Rig(hw, dcfg, bus, mock_bus, drives, mock, link)
 
     @staticmethod
-    def _start_drives(hw: Any) -> None:
+    def _start_drives(rig: _Rig) -> None:
         """The blocking bring-up, with a helper thread stepping the mock drives on the free clock."""
         stop = threading.Event()
 
         def tick() -> None:
             while not stop.wait(0.002):
                 try:
-                    hw.mock_drives.step()
+                    rig.mock.step()
                 except Exception:  # noqa: BLE001 - logged, bring-up reports the consequence
                     log.exception("mock drives: step during start-up failed")
 
         th = threading.Thread(target=tick, name="sim-mock-startup", daemon=True)
         th.start()
         try:
-            hw.drives.start()
+            rig.drives.start()
         finally:
             stop.set()
             th.join(2.0)
 
-    def _pose_source(self, cfg: Any, geom: Any, plant: Any, start_pose: tuple[float, ...]) -> Any:
+    def _pose_source(self, cfg: Config, geom: MecanumGeometry, plant: PlatformPlant,
+                     start_pose: tuple[float, ...]) -> _PlantPose | _ScoredPose:
         """What ``Runtime`` asks the pose from (module docstring, "Pose")."""
         import dataclasses
 
@@ -501,7 +544,6 @@ class Simulation:
         from iiwa_comanip.runtime.daemon import Runtime
         from iiwa_comanip.runtime.recorder import Recorder
 
-        opt = self.options
         cfg = self.config
         wall0 = time.monotonic()
         controller = self._controller if self._controller is not None else build_controller(cfg)
@@ -509,33 +551,33 @@ class Simulation:
         arms = controller.arms
         world = self._make_world(controller)
         clock = SimClock()
-        hw, dcfg = self._open(clock, controller.model, arms)
-        sender = ArmLinkSender("127.0.0.1", hw.arm_link.port, arms=arms)
+        rig = self._open(clock, controller.model, arms)
+        sender = ArmLinkSender("127.0.0.1", rig.link.port, arms=arms)
         recorder = None
         result: SimResult | None = None
         try:
-            node_ids = tuple(dcfg.node_ids)
-            barriers = _Barriers(hw, clock, node_ids)   # subscribed before the bring-up: EMCYs counted from it
-            hw.mock_drives.set_rpdo_monitoring(False)     # wall-clock bring-up (module docstring)
-            self._start_drives(hw)
+            node_ids = tuple(rig.dcfg.node_ids)
+            barriers = _Barriers(rig, clock, node_ids)   # subscribed before the bring-up: EMCYs counted from it
+            rig.mock.set_rpdo_monitoring(False)           # wall-clock bring-up (module docstring)
+            self._start_drives(rig)
             if clock() >= LOCKSTEP_T0_S - 1.0:
                 log.warning("start-up took %.1f s: lock-step begins late, the run may not be reproducible", clock())
                 t0 = math.ceil(clock()) + 1.0
             else:
                 t0 = LOCKSTEP_T0_S
-            runtime = Runtime(cfg, controller, hw, world.pose_source)
+            runtime = Runtime(cfg, controller, rig.hw, world.pose_source)
             if out_dir is not None:
                 recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
-            self._prime(hw, clock, barriers, world, t0, controller.params.dt_s)
+            self._prime(rig, clock, barriers, world, t0, controller.params.dt_s)
             scores = _Scores(self.path, world, arms, cfg.recorder.rate_hz, recorder, progress)
-            k, start_k = self._lockstep(controller, runtime, hw, clock, barriers, world, sender, scores, t0)
+            k, start_k = self._lockstep(controller, runtime, rig, clock, barriers, world, sender, scores, t0)
             result = self._result(scores, world, barriers, k, start_k, controller.params.dt_s, out_dir)
         finally:
             clock.release()
             try:
                 sender.close()
             finally:
-                hw.close()
+                rig.hw.close()
                 if recorder is not None and result is None:
                     recorder.close(completed=False, end_state="error")
         result.wall_time_s = time.monotonic() - wall0
@@ -543,7 +585,7 @@ class Simulation:
             recorder.close(**result.summary_fields())
         return result
 
-    def _make_world(self, controller: Any) -> _World:
+    def _make_world(self, controller: Controller) -> _World:
         """Plant, pose source, simulated arms and operator, all seeded from ``options.seed``."""
         import numpy as np
 
@@ -574,7 +616,7 @@ class Simulation:
             subject_name = subject.name
             # the robot's admittance as the person feels it: eq. 8-9 on the mean of the two arms
             admittance = profile.max_speed_m_s / (2.0 * profile.max_force_n)
-            operator: Any = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
+            operator: Operator = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
                                             grip_offset_m=tuple(float(v) for v in sim_arms.grip_offset_m[:2]))
         else:
             s = self.config.safety
@@ -585,17 +627,17 @@ class Simulation:
         scored = pose_source if isinstance(pose_source, _ScoredPose) else None
         return _World(plant, pose_source, scored, sim_arms, operator, subject_name, len(controller.arms))
 
-    def _prime(self, hw: Any, clock: SimClock, barriers: _Barriers, world: _World, t0: float, dt: float) -> None:
+    def _prime(self, rig: _Rig, clock: SimClock, barriers: _Barriers, world: _World, t0: float, dt: float) -> None:
         """The priming exchange at ``T0`` (fresh TPDOs on the simulated clock before the first cycle), then
         the pose source's pre-roll: it runs alone, the platform standing, until it has accepted an
         external pose, so the controller's first cycle is not stale (module docstring)."""
         opt = self.options
         clock.set(t0)
-        hw.mock_drives.set_rpdo_monitoring(True)
+        rig.mock.set_rpdo_monitoring(True)
         barriers.arm(t0)
-        hw.drives.send((0.0,) * len(barriers.node_ids))
+        rig.drives.send((0.0,) * len(barriers.node_ids))
         barriers.wait_drives()
-        hw.mock_drives.step(t0)
+        rig.mock.step(t0)
         barriers.wait_emcy()
         if world.scored is not None:
             n_pre = int(math.ceil((opt.localization_latency_s + 1.0 / opt.localization_rate_hz) / dt)) + 1
@@ -604,8 +646,9 @@ class Simulation:
                 world.plant.step(dt, still)
                 world.scored.update(t0 - (n_pre - 1 - j) * dt, still)
 
-    def _lockstep(self, controller: Any, runtime: Any, hw: Any, clock: SimClock, barriers: _Barriers,
-                  world: _World, sender: Any, scores: _Scores, t0: float) -> tuple[int, int | None]:
+    def _lockstep(self, controller: Controller, runtime: Runtime, rig: _Rig, clock: SimClock,
+                  barriers: _Barriers, world: _World, sender: ArmLinkSender, scores: _Scores,
+                  t0: float) -> tuple[int, int | None]:
         """The cycles ``k = 1, 2, ...`` of the module docstring until the time limit or ``settle_s`` after
         the end; returns ``(k, start_k)`` (the last cycle, the cycle of the Start or None)."""
         from iiwa_comanip.runtime.controller import ControllerState
@@ -626,7 +669,7 @@ class Simulation:
             t = t0 + k * dt
             clock.set(t)
             # 1. the world (seq = k)
-            self._step_world(world, hw, barriers, sender, k, t, dt, (k - start_k) * dt if start_k is not None else None)
+            self._step_world(world, rig, barriers, sender, k, t, dt, (k - start_k) * dt if start_k is not None else None)
             # 2. the controller cycle
             out = runtime.cycle(t)
             if start_k is None and k > warmup_k:   # Start once the controller has seen the pose
@@ -634,7 +677,7 @@ class Simulation:
                 start_k = k
             # 3. the drives
             barriers.wait_drives()
-            hw.mock_drives.step(t)
+            rig.mock.step(t)
             barriers.wait_emcy()
             # 4. scores
             scores.state = controller.state
@@ -653,19 +696,20 @@ class Simulation:
         return k, start_k
 
     @staticmethod
-    def _step_world(world: _World, hw: Any, barriers: _Barriers, sender: Any, seq: int, t: float, dt: float,
+    def _step_world(world: _World, rig: _Rig, barriers: _Barriers, sender: ArmLinkSender, seq: int, t: float,
+                    dt: float,
                     tau: float | None) -> None:
         """Step 1 of a cycle: the plant on the mock drives' wheel velocities, the operator's wrench
         (``tau`` [s] since Start; None before it: nobody pushes), the arm samples over UDP, barrier A."""
         plant = world.plant
-        plant.step(dt, tuple(hw.mock_drives.velocity_rad_s(n) for n in barriers.node_ids))
+        plant.step(dt, tuple(rig.mock.velocity_rad_s(n) for n in barriers.node_ids))
         wrench = (0.0, 0.0, 0.0)
         if tau is not None:
             wrench = world.operator.wrench(tau, plant.true_pose, plant.true_twist)
-        received0 = hw.arm_link.stats.received
+        received0 = rig.link.stats.received
         for arm, (q, torques) in world.sim_arms.sample(wrench).items():
             sender.send(arm, seq, t, q, torques)
-        barriers.wait_arms(hw.arm_link, received0, world.n_arms, t)
+        barriers.wait_arms(rig.link, received0, world.n_arms, t)
 
     def _result(self, scores: _Scores, world: _World, barriers: _Barriers, k: int, start_k: int | None,
                 dt: float, out_dir: str | FsPath | None) -> SimResult:
@@ -694,11 +738,11 @@ class Simulation:
 class _World:
     """What :meth:`Simulation._make_world` builds: the simulated side of one run."""
 
-    plant: Any
-    pose_source: Any
+    plant: PlatformPlant
+    pose_source: _PlantPose | _ScoredPose
     scored: _ScoredPose | None          #: the pose source when it is scored against the truth
-    sim_arms: Any
-    operator: Any
+    sim_arms: SimulatedArms
+    operator: Operator
     subject_name: str
     n_arms: int                         #: datagrams per cycle (one per arm of the controller)
 
@@ -706,13 +750,13 @@ class _World:
 class _Barriers:
     """Barriers A, B and C of the module docstring, and how often one timed out (``timeouts``)."""
 
-    def __init__(self, hw: Any, clock: SimClock, node_ids: tuple[int, ...]) -> None:
-        self.hw = hw
+    def __init__(self, rig: _Rig, clock: SimClock, node_ids: tuple[int, ...]) -> None:
+        self.rig = rig
         self.clock = clock
         self.node_ids = node_ids
         self.tpdo_ids = [_TPDO1_BASE + n for n in node_ids]
         self.emcy_ids = [_EMCY_BASE + n for n in node_ids]
-        self.counter = _FrameCounter(hw.drives.network, self.tpdo_ids + self.emcy_ids)
+        self.counter = _FrameCounter(rig.drives.network, self.tpdo_ids + self.emcy_ids)
         self.timeouts = 0
         self._consecutive = 0
         self._t0 = 0.0
@@ -722,10 +766,10 @@ class _Barriers:
     def arm(self, t0: float) -> None:
         """At the priming exchange: the SYNCs sent and TPDOs received so far are the baseline."""
         self._t0 = t0
-        self._sync_seen = self.hw.bus.sent(_SYNC_ID)
+        self._sync_seen = self.rig.bus.sent(_SYNC_ID)
         self._tpdo_target = {c: self.counter.counts[c] for c in self.tpdo_ids}
 
-    def wait_arms(self, link: Any, received0: int, n_arms: int, t: float) -> None:
+    def wait_arms(self, link: ArmLinkReceiver, received0: int, n_arms: int, t: float) -> None:
         """A: poll the arm link (at ``t``) until this cycle's ``n_arms`` datagrams are in."""
         deadline = time.monotonic() + _BARRIER_TIMEOUT_S
         while link.stats.received - received0 < n_arms:
@@ -740,8 +784,8 @@ class _Barriers:
     def wait_drives(self) -> None:
         """B: one TPDO per drive per SYNC sent, and every EMCY sent, dispatched by the master."""
         counter, tpdo_target = self.counter, self._tpdo_target
-        targets = {c: self.hw.mock_bus.sent(c) for c in self.emcy_ids}
-        sync_now = self.hw.bus.sent(_SYNC_ID)
+        targets = {c: self.rig.mock_bus.sent(c) for c in self.emcy_ids}
+        sync_now = self.rig.bus.sent(_SYNC_ID)
         n_sync = sync_now - self._sync_seen
         self._sync_seen = sync_now
         for c in self.tpdo_ids:
@@ -761,7 +805,7 @@ class _Barriers:
 
     def wait_emcy(self) -> None:
         """C: every EMCY the mock drives sent (in their step) dispatched by the master."""
-        targets = {c: self.hw.mock_bus.sent(c) for c in self.emcy_ids}
+        targets = {c: self.rig.mock_bus.sent(c) for c in self.emcy_ids}
         if not self.counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
             self.timeouts += 1
 
@@ -770,7 +814,7 @@ class _Scores:
     """Step 4 of a cycle: deviation of the TRUE position, pose errors, 15 Hz samples and trace rows, faults,
     and when the run arrived / ended (module docstring, "Scores")."""
 
-    def __init__(self, path: Any, world: _World, arms: tuple[str, ...], rate_hz: float, recorder: Any,
+    def __init__(self, path: Path, world: _World, arms: tuple[str, ...], rate_hz: float, recorder: Recorder | None,
                  progress: Callable[[float, float, str], None] | None) -> None:
         from iiwa_comanip.runtime.controller import ControllerState
 
@@ -791,7 +835,7 @@ class _Scores:
         self.end_tau: float | None = None
         self._next_sample = 0
 
-    def note_fault(self, fault: Any, t: float, t0: float, start_offset_s: float) -> None:
+    def note_fault(self, fault: Fault | None, t: float, t0: float, start_offset_s: float) -> None:
         """Each distinct fault once, its time since Start (``start_offset_s``: Start's cycle time after ``t0``)."""
         if fault is None:
             return
@@ -802,7 +846,7 @@ class _Scores:
             fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - start_offset_s, 3)   # since Start
             self.faults.append(fd)
 
-    def update(self, tau: float, out: Any) -> None:
+    def update(self, tau: float, out: CycleOutputs) -> None:
         """One cycle ``tau`` [s] after Start, with the controller's outputs ``out``."""
         from iiwa_comanip.runtime.controller import ControllerState
         from iiwa_comanip.runtime.recorder import TraceRow
@@ -858,8 +902,9 @@ class _Scores:
             self.max_odom = max(self.max_odom, self.odom_drift)
 
 
-def simulate(config: Any, options: SimOptions, out_dir: str | FsPath | None = None, *,
-             progress: Callable[[float, float, str], None] | None = None, controller: Any = None) -> SimResult:
+def simulate(config: Config, options: SimOptions, out_dir: str | FsPath | None = None, *,
+             progress: Callable[[float, float, str], None] | None = None,
+             controller: Controller | None = None) -> SimResult:
     """Run one simulated co-manipulation (module docstring); writes ``summary.json`` and ``trace.csv``
     to ``out_dir`` if given. Raises :class:`ConfigError` / :class:`PathError` / :class:`StartRefused`
     for bad input, :class:`HardwareError` if the simulated drives do not come up."""
