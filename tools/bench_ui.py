@@ -26,7 +26,7 @@ from iiwa_comanip.ui.fake import DEMO_PATHS, DEMO_PROFILES, FakeController
 from iiwa_comanip.ui.server import _drop_realtime
 
 
-def clients_main(url: str, n: int, seconds: float, out: "mp.Queue[list[int]]") -> None:
+def clients_main(url: str, n: int, seconds: float, out: mp.Queue[list[int]]) -> None:
     """N WebSocket readers for ``seconds``; puts the message count of each on ``out``."""
     from websockets.sync.client import connect
 

@@ -6,7 +6,7 @@ import argparse
 import importlib
 import logging
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from iiwa_comanip import __version__
 from iiwa_comanip.errors import ComanipError

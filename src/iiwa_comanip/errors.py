@@ -113,7 +113,8 @@ class BusLoadError(HardwareError):
         self.load_fraction = load_fraction
         self.limit_fraction = limit_fraction
         super().__init__(
-            f"CAN bus load {load_fraction:.1%} exceeds the limit {limit_fraction:.0%}" + (f": {detail}" if detail else ""))
+            f"CAN bus load {load_fraction:.1%} exceeds the limit {limit_fraction:.0%}"
+            + (f": {detail}" if detail else ""))
 
 
 class ArmLinkError(HardwareError):

@@ -33,7 +33,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
 
@@ -184,7 +185,8 @@ def stopping_distance_m(speed_m_s: float, decel_m_s2: float, jerk_m_s3: float, l
 
 
 def max_speed_for_distance(distance_m: float, decel_m_s2: float, jerk_m_s3: float, latency_s: float = 0.0) -> float:
-    """Largest speed [m/s] whose :func:`stopping_distance_m` is ``<= distance_m`` (0 for ``distance_m <= 0``, inf for inf)."""
+    """Largest speed [m/s] whose :func:`stopping_distance_m` is ``<= distance_m``
+    (0 for ``distance_m <= 0``, inf for inf)."""
     _check_brake(decel_m_s2, jerk_m_s3, latency_s)
     if not distance_m > 0.0:
         return 0.0

@@ -1,4 +1,5 @@
-"""Hardware-in-the-loop tests (test_frames.py first: it proves the harness): separate processes talking over SocketCAN ``vcan0``.
+"""Hardware-in-the-loop tests (test_frames.py first: it proves the harness): separate processes talking
+over SocketCAN ``vcan0``.
 
 They need a ``vcan0`` interface: run them with ``tools/vcan-run .venv/bin/python -m pytest tests/hil``
 (it boots a small VM where the kernel has no CAN), or on a machine with native vcan (see the README).

@@ -94,7 +94,8 @@ def test_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_bad_path_file_names_the_pose(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text('name = "bad"\n[[pose]]\nx = 0.0\ny = 0.0\nyaw_deg = 0.0\n[[pose]]\nx = "far"\ny = 0.0\nyaw_deg = 0.0\n')
+    bad.write_text('name = "bad"\n[[pose]]\nx = 0.0\ny = 0.0\nyaw_deg = 0.0\n'
+                   '[[pose]]\nx = "far"\ny = 0.0\nyaw_deg = 0.0\n')
     assert main(["simulate", "--path", str(bad), "--lane-half-width", "0.25", "--out", str(tmp_path / "x")]) == 1
     err = capsys.readouterr().err
     assert str(bad) in err and "pose 1" in err

@@ -65,7 +65,8 @@ def test_status_round_trip_and_environment_token_wins(bridge: UiBridge) -> None:
                    headers={"Authorization": f"Bearer {ENV_TOKEN}"})
     assert r.status_code == 202
     cmds = wait_for(bridge.poll_commands)
-    assert [(c.kind, c.args["path"], c.args["route"], c.id) for c in cmds] == [("start", "hall-a", "reverse", r.json()["id"])]
+    assert ([(c.kind, c.args["path"], c.args["route"], c.id) for c in cmds]
+            == [("start", "hall-a", "reverse", r.json()["id"])])
 
 
 def test_token_is_not_in_the_server_process_argv_or_environment(bridge: UiBridge) -> None:

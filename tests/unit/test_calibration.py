@@ -250,15 +250,15 @@ def test_collect_pose_restarts_after_a_bump_and_waits_for_the_target() -> None:
     elsewhere = target + 0.2
     rows = []
     t = 0.0
-    for i in range(300):                         # still, but not at the planned pose: not used
+    for _i in range(300):                         # still, but not at the planned pose: not used
         t += dt
         rows.append((t, elsewhere, np.full(7, 9.0)))
-    for i in range(150):                         # at the pose, still for 0.75 s (shorter than 0.25 + 1.0)
+    for _i in range(150):                         # at the pose, still for 0.75 s (shorter than 0.25 + 1.0)
         t += dt
         rows.append((t, target, np.full(7, 1.0)))
     t += dt
     rows.append((t, target + 0.01, np.full(7, 30.0)))   # a bump: 2 rad/s
-    for i in range(400):
+    for _i in range(400):
         t += dt
         rows.append((t, target, np.full(7, 2.0)))
     m = cal.collect_pose(iter(rows), target_q=target, window_s=1.0, settle_s=0.25)

@@ -30,7 +30,8 @@ def polylines(draw: st.DrawFn) -> Path:
     for _ in range(n - 1):
         length = draw(st.one_of(st.floats(0.01, 0.05), st.floats(0.05, 3.0)))
         poses.append((poses[-1][0] + length * math.cos(heading), poses[-1][1] + length * math.sin(heading), heading))
-        turn = draw(st.one_of(st.floats(-3.1, 3.1), st.sampled_from([math.radians(a) for a in (-178, 178, 120, -110, 90)])))
+        sharp = st.sampled_from([math.radians(a) for a in (-178, 178, 120, -110, 90)])
+        turn = draw(st.one_of(st.floats(-3.1, 3.1), sharp))
         heading += turn
     return Path.from_poses(poses)
 
@@ -41,7 +42,8 @@ def point_in_lane(path: Path, d: float, s_frac: float, off_r: float, off_a: floa
     return px + r * math.cos(off_a), py + r * math.sin(off_a)
 
 
-def advance(pose: tuple[float, float, float], twist: tuple[float, float, float], dt: float) -> tuple[float, float, float]:
+def advance(pose: tuple[float, float, float], twist: tuple[float, float, float],
+            dt: float) -> tuple[float, float, float]:
     """p + map_R_base (vx, vy) dt, yaw + wz dt."""
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from iiwa_comanip.runtime.recorder import Recorder, TraceRow, make_run_dir, trace_columns
+from datetime import UTC
 
 
 def row(t: float, dev: float = 0.0, progress: float = 0.0, state: str = "COMANIPULATING") -> TraceRow:
@@ -125,8 +126,8 @@ def test_empty_run_summary(tmp_path: Path) -> None:
 
 
 def test_make_run_dir_is_unique(tmp_path: Path) -> None:
-    from datetime import datetime, timezone
-    now = datetime(2024, 5, 1, 12, 0, 0, tzinfo=timezone.utc)
+    from datetime import datetime
+    now = datetime(2024, 5, 1, 12, 0, 0, tzinfo=UTC)
     a = make_run_dir(tmp_path, "demo", now=now)
     assert a.name == "20240501T120000Z-demo"
     a.mkdir()

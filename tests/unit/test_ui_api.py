@@ -288,7 +288,7 @@ def test_publish_never_raises_and_counts_drops() -> None:
     circular: dict = {}
     circular["self"] = circular
     bad.append(circular)
-    for i, status in enumerate(bad):
+    for _i, status in enumerate(bad):
         clock.t += 1.0
         assert bridge.publish(status) is False
     assert bridge.dropped == 3 and bridge.published == 0

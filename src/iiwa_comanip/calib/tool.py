@@ -546,8 +546,9 @@ def _describe_direction(v: np.ndarray, names: Sequence[str]) -> str:
     return " ".join(parts)
 
 
-def estimate_tool(model: RobotModel, arm: str, measurements: Sequence[PoseMeasurement], *, estimate_offsets: bool = True,
-                  gravity_m_s2: float = GRAVITY_M_S2, rank_tol: float = 1e-8, max_condition: float = 200.0,
+def estimate_tool(model: RobotModel, arm: str, measurements: Sequence[PoseMeasurement], *,
+                  estimate_offsets: bool = True, gravity_m_s2: float = GRAVITY_M_S2, rank_tol: float = 1e-8,
+                  max_condition: float = 200.0,
                   max_com_std_m: float = 0.005, max_anisotropy: float = 3.0, sigma_floor_nm: float = 1e-4,
                   suggest: bool = True) -> ToolEstimate:
     """Weighted least squares for ``(m, m c)`` (+ joint offsets) from the poses (module docstring).

@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
               f"{np.linalg.norm(dc) * mass * 1e3:.2f} mm*kg")
     if args.out is not None:
         source_text = (f"calibrate-tool, {est.n_poses} poses, "
-                       + ("simulated arm (seed %d)" % args.seed if truth is not None else "arm torque sensors")
+                       + (f"simulated arm (seed {args.seed:d})" if truth is not None else "arm torque sensors")
                        + (", joint offsets estimated" if offsets else ""))
         path = cal.write_tool_file(args.out, est, arm, force=args.force, source=source_text,
                                    max_com_radius_m=args.max_com_radius)

@@ -21,7 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-ui", action="store_true", help="do not start the operator interface")
     p.add_argument("--no-realtime", action="store_true", help="skip the real-time setup (SCHED_FIFO, mlockall)")
     p.add_argument("--run-dir", type=Path, default=None,
-                   help="write the trace and summary here (default: a new directory under recorder.directory, else $STATE_DIRECTORY/runs under systemd, else ./runs)")
+                   help="write the trace and summary here (default: a new directory under recorder.directory, "
+                        "else $STATE_DIRECTORY/runs under systemd, else ./runs)")
     p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
                    help="stop by itself after this long (controlled stop, exit 0)")
     p.add_argument("--inject", action="append", default=[], metavar="KIND@SECONDS",

@@ -17,7 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--operator", default="nominal", metavar="KIND",
                    help="nominal (a simulated subject walking the path) or adversarial (random pushes at the "
                         "limits in any direction); default nominal")
-    p.add_argument("--seed", type=int, default=0, help="seed of the subject / adversary and the sensor noise (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the subject / adversary and the sensor noise (default 0)")
     p.add_argument("--route", choices=("forward", "reverse"), default="forward", help="direction along the path")
     p.add_argument("--max-time", type=float, default=180.0, metavar="SECONDS",
                    help="bound on the simulated time after Start [s]; reaching it ends with completed: false "
@@ -31,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slip", type=float, default=0.0, metavar="FRACTION",
                    help="wheel slip: fraction of the platform twist lost, in [0, 1) (odometry does not see it); "
                         "default 0")
-    p.add_argument("--localization", type=_localization, default=(0.0, None, 0.0), metavar="SIGMA_M,SIGMA_DEG,LATENCY_S",
+    p.add_argument("--localization", type=_localization, default=(0.0, None, 0.0),
+                   metavar="SIGMA_M,SIGMA_DEG,LATENCY_S",
                    help="localization noise std [m], yaw noise std [deg] and latency [s], e.g. 0.02,1,0.1 "
                         "(external poses at 20 Hz); default no noise, no latency")
     p.add_argument("--warmup", type=float, default=0.0, metavar="SECONDS",
@@ -104,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
           f"{result.sim_time_s:.1f} s simulated in {result.wall_time_s:.1f} s")
     if result.pose_source != "plant" or args.slip or args.localization[0] or args.localization[2]:
         print(f"pose ({result.pose_source}): max error {result.max_pose_error_m:.4f} m / "
-              f"{result.max_pose_yaw_error_deg:.2f} deg; odometry alone: max drift {result.max_odometry_drift_m:.4f} m, "
+              f"{result.max_pose_yaw_error_deg:.2f} deg; odometry alone: max drift "
+              f"{result.max_odometry_drift_m:.4f} m, "
               f"final {result.final_odometry_drift_m:.4f} m")
     print(f"results in {out}/ (summary.json, trace.csv{'' if args.no_figure else ', figure.png'})")
     return 0

@@ -28,10 +28,10 @@ platform stands still (or at ``--max-time``, or with Enter on a terminal). The m
 at the reference's first pose and has no slip and no localization noise: this exercises the
 command's wiring (daemon, TEACHING, recording, end, writing), not the pose's accuracy.
 
-``--hw sim``: no daemon; the layers composed in lock-step with simulated time, faster than real time, on a platform with drive ramps, ``--slip`` and a
-noisy, delayed localization fused by :class:`~iiwa_comanip.runtime.pose.FusedPose`. This exercises
-the recording's accuracy: the must-hold test (the taught paper route, replayed, keeps the platform
-inside its lane) runs on it.
+``--hw sim``: no daemon; the layers composed in lock-step with simulated time, faster than real
+time, on a platform with drive ramps, ``--slip`` and a noisy, delayed localization fused by
+:class:`~iiwa_comanip.runtime.pose.FusedPose`. This exercises the recording's accuracy: the
+must-hold test (the taught paper route, replayed, keeps the platform inside its lane) runs on it.
 """
 
 from __future__ import annotations
@@ -412,7 +412,8 @@ def show(poses: list[tuple[float, float, float]], max_dev_m: float, n_samples: i
         if k:
             length += math.hypot(x - poses[k - 1][0], y - poses[k - 1][1])
         lines.append(f"{k:3d}  {x:10.3f}{y:10.3f}{math.degrees(yaw):12.1f}{turn:13.1f}")
-    lines.append(f"length {length:.2f} m, start-end {math.hypot(poses[-1][0] - poses[0][0], poses[-1][1] - poses[0][1]):.2f} m")
+    start_end_m = math.hypot(poses[-1][0] - poses[0][0], poses[-1][1] - poses[0][1])
+    lines.append(f"length {length:.2f} m, start-end {start_end_m:.2f} m")
     return "\n".join(lines)
 
 

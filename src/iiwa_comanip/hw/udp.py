@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import math
 import socket
-from typing import Callable, Self
+from typing import Self
+from collections.abc import Callable
 
 from iiwa_comanip.errors import HardwareError
 

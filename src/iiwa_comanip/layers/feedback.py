@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Sequence
+from collections.abc import Sequence
 
 
 # --------------------------------------------------------------------------- eq. 28
@@ -61,8 +61,8 @@ class LedState:
     right: bool = False
 
 
-_LED_STATES = {(f, b, l, r): LedState(f, b, l, r)
-               for f in (False, True) for b in (False, True) for l in (False, True) for r in (False, True)}
+_LED_STATES = {(f, b, left, r): LedState(f, b, left, r)
+               for f in (False, True) for b in (False, True) for left in (False, True) for r in (False, True)}
 LEDS_OFF = _LED_STATES[(False, False, False, False)]
 
 
@@ -104,7 +104,7 @@ class LedPattern:
 
 
 # --------------------------------------------------------------------------- events
-class FeedbackEvent(str, Enum):
+class FeedbackEvent(str, Enum):  # noqa: UP042 - str() stays "FeedbackEvent.X" in logs (StrEnum: "X")
     """Cues for audio and UI (sec. 3.4: start and destination reached; fault and cancel are ours)."""
 
     START = "start"

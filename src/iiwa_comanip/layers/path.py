@@ -53,7 +53,8 @@ drives' deceleration (the limiter lags behind ``V_p``, so the twist actually sen
 
 Invariants (tested with hypothesis): ``dist(p + map_R_base V_p dt, P) <= max(d, dist(p, P))``, at bends
 too; ``|V_p| <= |V_f|``; a platform that follows the guarded command with a finite deceleration
-and a lag known to the braking model stays within ``d + eps`` (tests/unit/test_path_ahead.py) (the layer never adds motion the operator did not ask for); ``wz`` unchanged.
+and a lag known to the braking model stays within ``d + eps`` (tests/unit/test_path_ahead.py) (the
+layer never adds motion the operator did not ask for); ``wz`` unchanged.
 A platform already outside the lane (e.g. after a localisation jump) may only move so that its
 distance to the path does not grow.
 
@@ -559,8 +560,8 @@ class Lane:
                     # non-convex corner: project onto the convex capsule of p's segment instead
                     qx, qy = self._project_capsule(k0, px, py, r)
         if braking is not None and braking.ahead_tolerance_m is not None:
-            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r, self._ahead_radius(dev, braking.ahead_tolerance_m),
-                                               k0, braking)
+            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r,
+                                               self._ahead_radius(dev, braking.ahead_tolerance_m), k0, braking)
             limited = limited or slowed
         if not limited:
             return vx, vy, False

@@ -34,7 +34,8 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
+from collections.abc import Mapping
 
 from iiwa_comanip import resources
 from iiwa_comanip.errors import ConfigError, FieldError

@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 ZERO3 = (0.0, 0.0, 0.0)
 
 
-class ControllerState(str, Enum):
+class ControllerState(str, Enum):  # noqa: UP042 - str() stays "ControllerState.X" in logs (StrEnum: "X")
     IDLE = "IDLE"
     COMANIPULATING = "COMANIPULATING"
     ARRIVED = "ARRIVED"

@@ -32,7 +32,8 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
 
 # RateLoop.stats() (np.percentile -> np.unique) imports numpy.ma on its first call, which _loop makes on
 # tick 0 with the drives already enabled: ~10 ms here, 1.2 s in the HIL VM (> the drives' RPDO timeout).

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
-from typing import Mapping
+from collections.abc import Mapping
 
 __all__ = ["Notifier", "WatchdogPinger", "watchdog_period_s"]
 

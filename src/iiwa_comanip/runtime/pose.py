@@ -283,7 +283,8 @@ class ExternalPose:
             if d > p.max_jump_m or dyaw > p.max_jump_rad:
                 self.refused += 1
                 self._pending_fault = (f"{POSE_JUMP}: external pose {d:.3f} m / {math.degrees(dyaw):.1f} deg from "
-                                       f"the last one (max {p.max_jump_m:.3f} m / {math.degrees(p.max_jump_rad):.1f} deg)")
+                                       f"the last one (max {p.max_jump_m:.3f} m / "
+                                       f"{math.degrees(p.max_jump_rad):.1f} deg)")
                 return
         self._pose = (m.x, m.y, _wrap(m.yaw))
         self._t_m = m.t_s

@@ -11,8 +11,8 @@ standard deviation of the deviation (Tables 1-2). :class:`Recorder` does that fo
 Decimation is on the caller's clock (``t_s`` passed to :meth:`Recorder.offer`, which is simulated time in
 the simulator), so the same run gives the same trace: row ``n`` is the first offer with
 ``t_s >= t_first + n / rate_hz``; after a gap the next offer is kept once and the grid stays anchored
-at ``t_first`` (no burst of rows). The deviation statistics use every kept row, dropped or not; the standard deviation is
-the population one (``ddof = 0``).
+at ``t_first`` (no burst of rows). The deviation statistics use every kept row, dropped or not; the
+standard deviation is the population one (``ddof = 0``).
 
 Hot path: :meth:`Recorder.offer` is O(1) and never blocks nor raises: a kept row goes into a bounded
 deque (``deque.append`` is atomic in CPython, no lock is taken); when the deque is full the row is dropped
@@ -30,9 +30,10 @@ import os
 import threading
 from collections import deque
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 __all__ = ["Recorder", "Summary", "TraceRow", "make_run_dir", "trace_columns"]
 
@@ -123,7 +124,7 @@ def default_runs_dir() -> Path:
 
 def make_run_dir(base_dir: str | Path, label: str = "run", now: datetime | None = None) -> Path:
     """A fresh run directory path ``base_dir/<UTC date-time>-<label>[-n]`` (not created; the recorder does)."""
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     base = Path(base_dir)
     stem = f"{now.strftime('%Y%m%dT%H%M%SZ')}-{label}"
     candidate = base / stem
@@ -160,7 +161,7 @@ class Recorder:
         self._queue: deque[TraceRow] = deque()
         self._queue_size = int(queue_size)
         self._flush_interval_s = float(flush_interval_s)
-        self._started_utc = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        self._started_utc = datetime.now(UTC).isoformat(timespec="seconds")
         # decimation and statistics (loop thread only)
         self._t_first: float | None = None
         self._t_last = 0.0

@@ -27,7 +27,7 @@ import logging
 import os
 import platform
 from dataclasses import dataclass, field
-from typing import Iterable
+from collections.abc import Iterable
 
 __all__ = ["RtReport", "RtStep", "collect_garbage", "demote_current_thread", "restore_gc", "setup_realtime"]
 

@@ -31,10 +31,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 
-class FaultCode(str, Enum):
+class FaultCode(str, Enum):  # noqa: UP042 - str() stays "FaultCode.X" in logs (StrEnum: "X")
     """Why the supervisor stopped the platform."""
 
     ARM_STALE = "ARM_STALE"

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import math
 from pathlib import Path as FsPath
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 __all__ = ["run_figure", "figure8", "lane_outline"]
 

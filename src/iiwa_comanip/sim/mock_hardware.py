@@ -82,9 +82,10 @@ class MockWorld:
     """Simulated platform + arms (+ optional operator), ticked by the loop before each cycle.
 
     Ticking from the loop thread (not a thread of its own) keeps the simulated arms' stream as
-    regular as the loop itself on a loaded machine. Each tick: the platform integrates the mock drives' actual wheel velocities (their CiA 402
-    ramps are the drive dynamics), the operator (if any) pushes the part, the arms' joint torques
-    are computed by Pinocchio and sent on the UDP arm link exactly as the robot's arms would.
+    regular as the loop itself on a loaded machine. Each tick: the platform integrates the mock
+    drives' actual wheel velocities (their CiA 402 ramps are the drive dynamics), the operator (if
+    any) pushes the part, the arms' joint torques are computed by Pinocchio and sent on the UDP arm
+    link exactly as the robot's arms would.
     """
 
     def __init__(self, model: RobotModel, tools: Mapping[str, ToolParams], mock_drives: MockDrives,

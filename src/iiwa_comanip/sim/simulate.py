@@ -40,7 +40,8 @@ Design choices (determinism):
   machine a thread descheduled for 50 ms would otherwise fault the drives before the run begins; the
   timeout is re-armed at ``T0`` and holds in simulated time from there); lock-step then begins at
   the fixed ``T0 =`` :data:`LOCKSTEP_T0_S` (so every run does the same floating-point arithmetic),
-  after one priming exchange that gives the master fresh TPDOs at ``T0``. At the end the clock follows the wall clock again for the shutdown.
+  after one priming exchange that gives the master fresh TPDOs at ``T0``. At the end the clock
+  follows the wall clock again for the shutdown.
 * **Pose** (``SimOptions.pose_source``): ``"plant"`` (default) gives the controller the plant's
   ``measured_pose()`` directly (no noise by default; optional localization noise and latency, seeded).
   ``"odometry"`` / ``"external"`` / ``"fused"`` give it the daemon's own source
@@ -65,8 +66,8 @@ Design choices (determinism):
   the simulated arms and the localization noise all derive from ``seed``.
 
 Pose scores (from Start to the end of the run, every cycle): ``max_pose_error_m`` distance of the
-pose the controller saw to the true position (``max_pose_error_t_s`` when, since Start); ``max_odometry_drift_m`` / ``final_odometry_drift_m``
-the same for odometry alone; ``max_pose_yaw_error_deg``.
+pose the controller saw to the true position (``max_pose_error_t_s`` when, since Start);
+``max_odometry_drift_m`` / ``final_odometry_drift_m`` the same for odometry alone; ``max_pose_yaw_error_deg``.
 
 Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
 the 15 Hz samples from Start to ARRIVED (``mean``, population ``std``); ``max_deviation_m`` is the
@@ -669,7 +670,8 @@ class Simulation:
             t = t0 + k * dt
             clock.set(t)
             # 1. the world (seq = k)
-            self._step_world(world, rig, barriers, sender, k, t, dt, (k - start_k) * dt if start_k is not None else None)
+            tau = (k - start_k) * dt if start_k is not None else None
+            self._step_world(world, rig, barriers, sender, k, t, dt, tau)
             # 2. the controller cycle
             out = runtime.cycle(t)
             if start_k is None and k > warmup_k:   # Start once the controller has seen the pose

@@ -33,7 +33,8 @@ import queue
 import struct
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Literal, Mapping, TypedDict
+from typing import Any, Literal, TypedDict
+from collections.abc import Callable, Mapping
 
 from iiwa_comanip.errors import ConfigError, UiError
 

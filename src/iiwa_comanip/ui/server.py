@@ -209,7 +209,7 @@ class StatusCache:
             return True
         try:
             await asyncio.wait_for(self._event().wait(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return False
         return True
 
