@@ -692,7 +692,9 @@ class WheelDrives:
                 if state is not last_state[i]:
                     last_state[i] = state
                     changed_t[i] = now
-                elif now - changed_t[i] > t.transition_s or now - start > overall:
+                elif state is not State.OPERATION_ENABLED and (now - changed_t[i] > t.transition_s
+                                                               or now - start > overall):
+                    # (a drive already enabled waits for the others: it is never the one to blame)
                     raise self._stuck_error(i, state, t.transition_s)
 
     def _stuck_error(self, i: int, state: State, limit_s: float) -> DriveError:
