@@ -214,7 +214,7 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
     raw_calls = raw_model_calls(model)
     try:
         drives.start()
-        master_bus.send = _discard          # instance attribute: WheelDrives.send looks it up each cycle
+        master_bus.send = _discard  # type: ignore[method-assign]  # instance attribute: WheelDrives.send looks it up each cycle
         step, send = ctl.step, drives.send
         clock = time.perf_counter_ns
         for k in range(warmup):
@@ -346,7 +346,8 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
     if controller.paths:
         path_name = sorted(controller.paths)[0]
         path = controller.paths[path_name]
-        pose0 = tuple(path.poses[0])
+        p0 = path.poses[0]
+        pose0 = (p0[0], p0[1], p0[2])
         d = cfg.paths.lane_half_width_m
         operator = NominalOperator(draw_subjects(operator_seed, 1)[0], path, d)
         start_args = {"path": path_name, "route": "forward", "lane_half_width_m": d}

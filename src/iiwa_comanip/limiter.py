@@ -33,12 +33,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from collections.abc import Sequence
 
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
 
 from iiwa_comanip.errors import FieldError, LimiterError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 Twist = tuple[float, float, float]
 
@@ -134,7 +137,7 @@ class MotionLimiter:
         self._inp.current_acceleration = [0.0, 0.0, 0.0]
         self.last_result = Result.Finished
 
-    def step(self, target_twist: Sequence[float], emergency: bool = False) -> Twist:
+    def step(self, target_twist: Sequence[float] | np.ndarray, emergency: bool = False) -> Twist:
         """One cycle: the next twist toward ``target_twist`` (toward zero with e-stop limits if ``emergency``).
 
         Raises :class:`~iiwa_comanip.errors.LimiterError` for a non-finite target (the state is

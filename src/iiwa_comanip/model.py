@@ -362,7 +362,8 @@ class RobotModel:
             shipped = SHIPPED_ARMS.get(name)
             same = (shipped_urdf and shipped is not None and tuple(a.joints) == shipped.joint_names
                     and a.mount is None)
-            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
+            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame,
+                                 hold_q=shipped.hold_q if same and shipped is not None else None)
         mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
         return cls.from_urdf(robot.urdf, arms=arms, mounts=mounts or None)
 

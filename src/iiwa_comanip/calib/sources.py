@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 __all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench"]
 
 
-def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: Sequence[float],
+def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: Sequence[float] | np.ndarray,
                 gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(6,) ``[F; T]`` the tool's weight applies at the TCP, TCP frame [N, Nm]."""
     g_t = np.asarray(base_R_tcp, dtype=float).T @ np.array((0.0, 0.0, -gravity_m_s2))
@@ -74,14 +74,15 @@ class SimulatedToolArm:
         self.rng = rng or np.random.default_rng(0)
         q_start = np.asarray(q0 if q0 is not None else model.hold_q(arm), dtype=float)
         self.n = q_start.shape[0]
-        self.offsets_nm = (np.asarray(offsets_nm, dtype=float) if offsets_nm is not None
-                           else self.rng.uniform(-max_offset_nm, max_offset_nm, self.n))
+        self.offsets_nm: np.ndarray = np.asarray(offsets_nm if offsets_nm is not None
+                                                 else self.rng.uniform(-max_offset_nm, max_offset_nm, self.n),
+                                                 dtype=float)
         self.q = q_start
         self.t_s = 0.0
         self.max_speed_rad_s = float(max_speed_rad_s)
         self.gravity_m_s2 = gravity_m_s2
 
-    def static_torque(self, q: Sequence[float]) -> np.ndarray:
+    def static_torque(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
         """(n,) noise-free torque at rest at ``q``, offsets included [Nm]."""
         R = self.model.tcp_rotation(self.arm, q)
         W = tool_wrench(R, self.mass_kg, self.com_m, self.gravity_m_s2)

@@ -104,14 +104,14 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ regressor
-def gravity_in_tcp(model: RobotModel, arm: str, q: Sequence[float],
+def gravity_in_tcp(model: RobotModel, arm: str, q: Sequence[float] | np.ndarray,
                    gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(3,) gravity ``base_R_tcpᵀ [0, 0, −g]`` in the TCP frame [m/s²]."""
     R = np.asarray(model.tcp_rotation(arm, q), dtype=float)
     return R.T @ np.array((0.0, 0.0, -gravity_m_s2))
 
 
-def gravity_regressor(model: RobotModel, arm: str, q: Sequence[float],
+def gravity_regressor(model: RobotModel, arm: str, q: Sequence[float] | np.ndarray,
                       gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(n, 4) ``A(q)`` with ``tau − g(q) = A(q) θ``, ``θ = (m, m c_x, m c_y, m c_z)`` [kg, kg·m].
 
@@ -212,7 +212,8 @@ def _candidates(model: RobotModel, arm: str, n_candidates: int, rng: np.random.G
     lo, hi = model.q_limits(arm)
     lo_m, hi_m = lo + limits.joint_margin_rad, hi - limits.joint_margin_rad
     side = _side(model, arm)
-    qs, As = [], []
+    qs: list[np.ndarray] = []
+    As: list[np.ndarray] = []
     tries = 0
     while len(qs) < n_candidates and tries < 50 * n_candidates:
         tries += 1
@@ -351,8 +352,8 @@ def plan_poses(model: RobotModel, arm: str, n_poses: int = 12, *, seed: int = 0,
     return PosePlan(arm, q_sel, g, A_sel, float(logdet) if sign > 0 else -math.inf, offsets)
 
 
-def suggest_pose(model: RobotModel, arm: str, q_existing: Sequence[Sequence[float]], *, seed: int = 1,
-                 offsets: bool = True, limits: PlanLimits | None = None, n_candidates: int = 600,
+def suggest_pose(model: RobotModel, arm: str, q_existing: Sequence[Sequence[float] | np.ndarray], *,
+                 seed: int = 1, offsets: bool = True, limits: PlanLimits | None = None, n_candidates: int = 600,
                  gravity_m_s2: float = GRAVITY_M_S2) -> tuple[np.ndarray, np.ndarray]:
     """The candidate pose that most increases the load information if added: ``(q, g_tcp unit)``."""
     limits = limits or PlanLimits()

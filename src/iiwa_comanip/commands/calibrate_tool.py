@@ -197,12 +197,12 @@ def run(args: argparse.Namespace) -> int:
     est = cal.estimate_tool(model, arm, measurements, estimate_offsets=offsets)
     print(est.summary())
     if truth is not None:
-        mass, com = truth
-        dm = est.mass_kg - mass
-        dc = est.com_m - com
-        print(f"error: mass {dm * 1e3:+.2f} g ({abs(dm) / mass * 100:.3f} %, {abs(dm) / est.mass_std_kg:.1f} sigma), "
-              f"com [" + ", ".join(f"{v * 1e3:+.2f}" for v in dc) + f"] mm, |com error|*mass "
-              f"{np.linalg.norm(dc) * mass * 1e3:.2f} mm*kg")
+        mass_true, com_true = truth
+        dm = est.mass_kg - mass_true
+        dc = est.com_m - com_true
+        print(f"error: mass {dm * 1e3:+.2f} g ({abs(dm) / mass_true * 100:.3f} %, {abs(dm) / est.mass_std_kg:.1f} "
+              f"sigma), com [" + ", ".join(f"{v * 1e3:+.2f}" for v in dc) + f"] mm, |com error|*mass "
+              f"{np.linalg.norm(dc) * mass_true * 1e3:.2f} mm*kg")
     if args.out is not None:
         source_text = (f"calibrate-tool, {est.n_poses} poses, "
                        + (f"simulated arm (seed {args.seed:d})" if truth is not None else "arm torque sensors")

@@ -89,7 +89,7 @@ class StatusLine:
         state = ctl.state
         if not self.ui_url_shown:
             self.ui_url_shown = True
-            if runtime.ui is not None and getattr(runtime.ui, "url", ""):
+            if runtime.ui is not None and runtime.ui.url:
                 self._line(f"operator interface: {runtime.ui.url}/  (projector: {runtime.ui.url}/projector.html)",
                            final=True)
         if state is ControllerState.COMANIPULATING and self.t_start is None:

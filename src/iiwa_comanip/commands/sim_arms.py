@@ -52,7 +52,7 @@ def parse_push(text: str) -> tuple[float, float, float]:
         raise ConfigError("<command line>", "--push", text, allowed) from None
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise ConfigError("<command line>", "--push", text, allowed)
-    return values  # type: ignore[return-value]
+    return values[0], values[1], values[2]
 
 
 def _positive(name: str, value: float | None) -> None:

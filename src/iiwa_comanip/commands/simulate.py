@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 HELP = ("simulate one co-manipulation run (the daemon's controller, mock CAN drives, simulated arms, "
         "platform and operator), faster than real time; writes summary.json, trace.csv, figure.png")
@@ -57,7 +59,7 @@ def _localization(text: str) -> tuple[float, float, float]:
     return a, b, c
 
 
-def progress_bar(total_label: str, quiet: bool) -> tuple[object, object]:
+def progress_bar(total_label: str, quiet: bool) -> tuple[Any, Callable[[float, float, str], None]]:
     """A tqdm bar on stderr (disabled when not a TTY or quiet) and its update callback."""
     from tqdm import tqdm
 
@@ -92,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = simulate(config, options, out, progress=update)
     finally:
-        bar.close()  # type: ignore[attr-defined]
+        bar.close()
     if not args.no_figure:
         from iiwa_comanip.sim.figures import run_figure
 

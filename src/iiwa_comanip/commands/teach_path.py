@@ -156,7 +156,8 @@ def teach_sim(reference: Path, *, profile: ForceProfile, seed: int = 0, slip: fl
     tools = {"left": ToolParams(2.0, (0.0, 0.01, 0.08)), "right": ToolParams(2.0, (0.0, -0.01, 0.08))}
     model = RobotModel.from_urdf()
     arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=0.3, torque_bias_nm=0.1, rng=rng)
-    op = teacher_operator(reference, profile, seed, grip_offset_m=tuple(arms.grip_offset_m[:2]))
+    grip = arms.grip_offset_m
+    op = teacher_operator(reference, profile, seed, grip_offset_m=(grip[0], grip[1]))
     force = ForceLayer(tools, profile)
     filt = MovingAverage(profile.filter_size)
     limiter = MotionLimiter(dt, MotionLimits.from_profile(profile))
@@ -438,7 +439,7 @@ def _mock_config(config: Config, name: str, reference: Path) -> Config:
 def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.errors import ConfigError, TeachInError
     from iiwa_comanip.layers.path import Path
-    from iiwa_comanip.pathfile import load_path, save_path
+    from iiwa_comanip.pathfile import PathFile, load_path, save_path
     from iiwa_comanip.resources import config_dir
     from iiwa_comanip.runtime.config import load_config
 
@@ -459,14 +460,15 @@ def run(args: argparse.Namespace) -> int:
     if args.profile not in profiles:
         raise ConfigError(str(config.profiles.file), "--profile", args.profile, f"one of {', '.join(sorted(profiles))}")
     profile = profiles[args.profile]
-    reference = None
+    ref: PathFile | None = None
     if args.hw != "real":
         ref_file = args.reference or (config_dir() / "paths" / "paper_route.toml")
         ref = load_path(ref_file)
-        reference = ref.path
         print(f"teach-path: simulated operator guiding along the hidden route {ref_file} ({args.profile} profile)")
     if args.hw == "sim":
-        rec = teach_sim(reference, profile=profile, seed=args.seed, slip=args.slip, record_hz=args.record_hz,
+        if ref is None or max_time is None:         # both set for --hw sim above
+            raise AssertionError("teach-path --hw sim: reference and time limit")
+        rec = teach_sim(ref.path, profile=profile, seed=args.seed, slip=args.slip, record_hz=args.record_hz,
                         t_max_s=max_time)
         if not rec.finished:
             print(f"teach-path: warning: the operator had not finished after {max_time:g} s")
@@ -476,9 +478,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"teach-path: warning: {warning}")
         enter = threading.Event()
         operator = None
-        if args.hw == "mock":
-            operator = teacher_operator(reference, profile, args.seed)
-            config = _mock_config(config, ref.name, reference)
+        if args.hw == "mock" and ref is not None:
+            operator = teacher_operator(ref.path, profile, args.seed)
+            config = _mock_config(config, ref.name, ref.path)
         ends = []
         if args.hw == "real" or sys.stdin.isatty():
             watch_enter(sys.stdin, enter)

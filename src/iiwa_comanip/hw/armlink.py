@@ -106,7 +106,8 @@ class ArmLinkStats:
         return self.malformed + self.reordered + self.stale
 
 
-def encode_sample(arm_id: int, seq: int, stamp_s: float, q: Sequence[float], tau: Sequence[float]) -> bytes:
+def encode_sample(arm_id: int, seq: int, stamp_s: float, q: Sequence[float] | np.ndarray,
+                  tau: Sequence[float] | np.ndarray) -> bytes:
     """One datagram for arm ``arm_id``; ``seq`` is taken modulo 2**32. Pure function."""
     if not 0 <= arm_id <= 255:
         raise ArmPacketError("arm_id", f"arm id {arm_id} not in 0..255")
@@ -293,7 +294,8 @@ class ArmLinkSender(DatagramSender):
         self._index = {a: i for i, a in enumerate(self.arms)}
         super().__init__(host, port, "arm link", ArmLinkError)
 
-    def send(self, arm: str | int, seq: int, stamp_s: float, q: Sequence[float], tau: Sequence[float]) -> bool:
+    def send(self, arm: str | int, seq: int, stamp_s: float, q: Sequence[float] | np.ndarray,
+             tau: Sequence[float] | np.ndarray) -> bool:
         """Send one sample; ``arm`` is a name in ``arms`` or an arm id."""
         arm_id = arm if isinstance(arm, int) else self._index.get(arm)
         if arm_id is None:

@@ -402,7 +402,7 @@ class WheelDrives:
         n = len(cfg.node_ids)
         self._n = n
         self._network = canopen.Network(bus)
-        self._network.listeners.append(_BusListener(self))
+        self._network.listeners.append(_BusListener(self))  # type: ignore[arg-type]  # any can.Listener works
         eds = str(cfg.resolved_eds_path())
         self._nodes: list[canopen.RemoteNode] = []
         for i, node_id in enumerate(cfg.node_ids):
@@ -624,7 +624,7 @@ class WheelDrives:
             deadline = self._clock() + t.bootup_s
             for i, node in enumerate(self._nodes):
                 if not self._bootup[i].wait(max(0.0, deadline - self._clock())):
-                    raise DriveError(node.id, str(FaultCode.NO_BOOTUP),
+                    raise DriveError(node_id_of(node), str(FaultCode.NO_BOOTUP),
                                      f"no boot-up message within {t.bootup_s:g} s after NMT reset "
                                      f"communication (powered? wired? node id {node.id}?)")
             for node in self._nodes:
@@ -739,7 +739,7 @@ class WheelDrives:
             try:
                 self._nmt(node, NMT_STOP)
             except can.CanError as exc:
-                self._record(node.id, FaultCode.CAN_SEND, f"sending NMT stop: {exc}")
+                self._record(node_id_of(node), FaultCode.CAN_SEND, f"sending NMT stop: {exc}")
         return self.read()
 
     def close(self) -> None:
@@ -787,7 +787,7 @@ class WheelDrives:
         if self._heartbeat_task is None:
             cfg = self.config
             self._heartbeat_task = self._network.send_periodic(
-                HEARTBEAT_COB_BASE + cfg.master_node_id, [NMT_STATE_OPERATIONAL], cfg.master_heartbeat_period_s)
+                HEARTBEAT_COB_BASE + cfg.master_node_id, bytes([NMT_STATE_OPERATIONAL]), cfg.master_heartbeat_period_s)
 
     def _stop_master_heartbeat(self) -> None:
         if self._heartbeat_task is not None:
@@ -835,23 +835,37 @@ class WheelDrives:
             try:
                 step()
             except (SdoError, KeyError, ValueError) as exc:
-                raise DriveError(node.id, str(FaultCode.SDO), f"writing {what}: {exc}") from exc
+                raise DriveError(node_id_of(node), str(FaultCode.SDO), f"writing {what}: {exc}") from exc
 
     def _configure_rpdo(self, node: canopen.RemoteNode) -> None:
-        _map_pdo1(node.rpdo, RPDO1_COB_BASE + node.id, (0x6040, 0x60FF),
+        _map_pdo1(node.rpdo, RPDO1_COB_BASE + node_id_of(node), (0x6040, 0x60FF),
                   event_timer_ms=int(round(self.config.rpdo_timeout_s * 1000)))
 
     def _configure_tpdo(self, i: int, node: canopen.RemoteNode) -> None:
-        tpdo = _map_pdo1(node.tpdo, TPDO1_COB_BASE + node.id, (0x6041, 0x606C))   # save() subscribes it
+        tpdo = _map_pdo1(node.tpdo, TPDO1_COB_BASE + node_id_of(node), (0x6041, 0x606C))   # save() subscribes it
         if not tpdo.callbacks:
             tpdo.add_callback(functools.partial(self._on_tpdo, i))
+
+
+def node_id_of(node: canopen.RemoteNode) -> int:
+    """The node id of a node the master (or the mock drives) created with one."""
+    if node.id is None:
+        raise DriveError(0, str(FaultCode.SDO), "CANopen node without a node id")
+    return node.id
+
+
+def pdo_maps(pdo: canopen.pdo.PdoBase) -> canopen.pdo.PdoMaps:
+    """The PDO maps of a node's ``rpdo`` / ``tpdo`` (canopen creates them with the node)."""
+    if pdo.map is None:
+        raise DriveError(0, str(FaultCode.SDO), "CANopen PDO object without maps")
+    return pdo.map
 
 
 def _map_pdo1(maps: canopen.pdo.PdoBase, cob_id: int, objects: tuple[int, ...], *,
               event_timer_ms: int | None = None) -> canopen.pdo.PdoMap:
     """PDO 1 of ``maps`` (a node's ``rpdo`` or ``tpdo``) = ``objects``, on SYNC, at ``cob_id``;
     every other PDO of ``maps`` disabled. Written to the drive by SDO (``save``)."""
-    for number, pdo_map in maps.map.items():
+    for number, pdo_map in pdo_maps(maps).items():
         if number != 1:
             _disable_pdo(pdo_map)
     pdo = maps[1]
@@ -869,7 +883,7 @@ def _map_pdo1(maps: canopen.pdo.PdoBase, cob_id: int, objects: tuple[int, ...], 
 
 def _disable_pdo(pdo_map: canopen.pdo.PdoMap) -> None:
     if pdo_map.cob_id is None:
-        pdo_map.cob_id = pdo_map.predefined_cob_id or (pdo_map.com_record[1].od.default & 0x7FF)
+        pdo_map.cob_id = pdo_map.predefined_cob_id or (int(pdo_map.com_record[1].od.default or 0) & 0x7FF)
     pdo_map.enabled = False
     pdo_map.clear()
     pdo_map.save()

@@ -28,6 +28,7 @@ thread and a test calls :meth:`MockDrives.step` with its own clock.
 
 from __future__ import annotations
 
+import functools
 import logging
 import struct
 import threading
@@ -44,6 +45,7 @@ from iiwa_comanip.hw import cia402
 from iiwa_comanip.hw.cia402 import Command, State
 from iiwa_comanip.hw.drives import (
     HEARTBEAT_COB_BASE, NMT_COB_ID, NOTIFIER_CYCLE_S, NMT_RESET_COMMUNICATION, NMT_RESET_NODE, SYNC_COB_ID, DriveConfig,
+    pdo_maps,
 )
 from iiwa_comanip.hw.emcy import error_register_for
 
@@ -127,7 +129,7 @@ class MockDrives:
             self._drives[node_id] = drive
             node.add_read_callback(lambda index, subindex, od, d=drive: self._on_sdo_read(d, index, subindex))
             node.add_write_callback(lambda index, subindex, od, data, d=drive: self._on_sdo_write(d, index, data))
-            node.rpdo.map[1].add_callback(lambda m, d=drive: self._on_rpdo(d, m))
+            pdo_maps(node.rpdo)[1].add_callback(functools.partial(self._on_rpdo, drive))
         net.subscribe(NMT_COB_ID, self._on_nmt)    # after the NMT slaves: they update the state first
         net.subscribe(SYNC_COB_ID, self._on_sync)
         net.subscribe(HEARTBEAT_COB_BASE + self.config.master_node_id, self._on_master_heartbeat)
@@ -189,8 +191,8 @@ class MockDrives:
     def nmt_state(self, node_id: int) -> str:
         return self._drives[node_id].node.nmt.state
 
-    def object_value(self, node_id: int, index: int, subindex: int = 0) -> int:
-        """Value of an object as the SDO server would upload it (decoded)."""
+    def object_value(self, node_id: int, index: int, subindex: int = 0) -> int | float | str | bytes | bytearray:
+        """Value of an object as the SDO server would upload it (decoded: an int for integer objects)."""
         node = self._drives[node_id].node
         obj = node.object_dictionary[index]
         if not isinstance(obj, ODVariable):
@@ -443,13 +445,13 @@ class MockDrives:
     def _start_pdos(self, drive: MockDrive) -> None:
         """NMT start: take the PDO configuration the master wrote (canopen reads it back)."""
         node = drive.node
-        for pdo_map in list(node.rpdo.map.values()) + list(node.tpdo.map.values()):
+        for pdo_map in list(pdo_maps(node.rpdo).values()) + list(pdo_maps(node.tpdo).values()):
             if pdo_map.enabled and pdo_map.cob_id is not None:
                 subs = self._network.subscribers.get(pdo_map.cob_id, [])
                 if pdo_map.on_message in subs:
                     self._network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)
             pdo_map.read()
-        for pdo_map in node.tpdo.map.values():                       # our TPDOs are sent, not received
+        for pdo_map in pdo_maps(node.tpdo).values():                 # our TPDOs are sent, not received
             if pdo_map.enabled and pdo_map.on_message in self._network.subscribers.get(pdo_map.cob_id, []):
                 self._network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)
         self._log(drive, "OPERATIONAL")
@@ -490,7 +492,7 @@ class MockDrives:
                     self._apply_controlword(drive, controlword)
                 self._advance(drive, now)
                 drive.sync_count += 1
-                for pdo_map in drive.node.tpdo.map.values():
+                for pdo_map in pdo_maps(drive.node.tpdo).values():
                     if not pdo_map.enabled or pdo_map.trans_type is None or pdo_map.trans_type > 240:
                         continue
                     if pdo_map.trans_type and drive.sync_count % pdo_map.trans_type:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-_add_reduce = np.add.reduce   # (array, axis, dtype, out)
+_add_reduce = np.add.reduce   # (array, axis=, out=): the sum into a preallocated array
 
 
 class MovingAverage:
@@ -53,7 +53,7 @@ class MovingAverage:
             self._count += 1
             if self._count < self.size:
                 # only the first `count` slots hold samples (they were filled from slot 0)
-                _add_reduce(self._ring[:self._count], 0, None, self._sum)
+                _add_reduce(self._ring[:self._count], axis=0, out=self._sum)
                 return self._sum / self._count
-        _add_reduce(self._ring, 0, None, self._sum)
+        _add_reduce(self._ring, axis=0, out=self._sum)
         return self._sum / self.size

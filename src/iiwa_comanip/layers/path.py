@@ -80,10 +80,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from iiwa_comanip.errors import PathError, StartRefused
 from iiwa_comanip.limiter import max_speed_for_distance, stopping_distance_m
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "MIN_SEGMENT_M",
@@ -179,7 +182,7 @@ class Path:
                 raise PathError(f"same position as pose {i - 1} ({values[0]!r}, {values[1]!r}): "
                                 f"consecutive poses must be at least {MIN_SEGMENT_M} m apart",
                                 pose_index=i)
-            out.append(values)  # type: ignore[arg-type]
+            out.append((values[0], values[1], values[2]))
         if len(out) < 2:
             raise PathError(f"a path needs at least 2 poses, got {len(out)}")
         return cls(tuple(out))
@@ -466,7 +469,7 @@ class Lane:
 
     # -- the cycle ------------------------------------------------------------------------------
 
-    def step(self, map_pose: Sequence[float], V_f: Sequence[float], dt_s: float) -> PathStep:
+    def step(self, map_pose: Sequence[float], V_f: Sequence[float] | np.ndarray, dt_s: float) -> PathStep:
         """One cycle: ``V_p`` (eq. 27) from the pose ``(x, y, yaw)`` in the map frame, ``V_f = (vx, vy, wz)``
         in the base frame and the period ``dt_s`` [s].
 

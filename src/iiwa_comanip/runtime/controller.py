@@ -40,7 +40,7 @@ from iiwa_comanip.layers import feedback
 from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState
 from iiwa_comanip.layers.filter import MovingAverage
 from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
-from iiwa_comanip.layers.path import Braking, Lane, Path
+from iiwa_comanip.layers.path import Braking, Lane, LaneMode, Path, PathStep
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
 from iiwa_comanip.runtime.supervisor import ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor
 
@@ -51,6 +51,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 ZERO3 = (0.0, 0.0, 0.0)
+
+
+def _vec3(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+    """A twist ``(vx, vy, wz)`` as a tuple (from a tuple or a (3,) array, elements unchanged)."""
+    return (v[0], v[1], v[2])
 
 
 class ControllerState(str, Enum):  # noqa: UP042 - str() stays "ControllerState.X" in logs (StrEnum: "X")
@@ -79,7 +84,7 @@ class ControllerParams:
     dt_s: float
     geometry: mecanum.MecanumGeometry
     safety: SafetyLimits = SafetyLimits()
-    lane_mode: str = "projection"
+    lane_mode: LaneMode = "projection"
     arrival_radius_m: float = 0.15
     #: taken off the operator's d before the lane is enforced [m]: the lane lives on the *estimated*
     #: pose, so a localization error e lets the true platform reach d + e; a margin >= e keeps it in d
@@ -347,11 +352,14 @@ class Controller:
             finite = bool(np.isfinite(est.tcp_wrench).all())
             rotations[arm] = est.base_R_tcp
             wrenches[arm] = est.tcp_wrench
-            positions[arm] = est.base_p_tcp
+            if est.base_p_tcp is not None:
+                positions[arm] = est.base_p_tcp
             arm_checks[arm] = ArmCheck(age_s=age, finite=finite, sigma_min=float(est.sigma_min))
             all_finite = all_finite and finite
 
-        V = V_f = V_p = ZERO3
+        V: Sequence[float] = ZERO3              # (vx, vy, wz): tuples or (3,) arrays
+        V_f: Sequence[float] | np.ndarray = ZERO3
+        V_p: Sequence[float] | np.ndarray = ZERO3
         forces: dict[str, tuple[float, float, float]] = {}
         if all_finite:
             # TCP positions only matter for the profile option torque_about_midpoint (force layer docs)
@@ -371,6 +379,7 @@ class Controller:
         comanip = self.state is ControllerState.COMANIPULATING
         if self.state is ControllerState.TEACHING and pose_finite:
             V_f = V_p = self.filter.update(V)             # teach-in: no lane (the path does not exist yet)
+        ps: PathStep | None = None
         if mission is not None and pose_finite:
             if comanip:
                 V_f = self.filter.update(V)
@@ -419,7 +428,7 @@ class Controller:
         leds = self.leds.update(cmd, inp.t_s)
         events, self._events = self._events, []
         out = CycleOutputs(wheel_rad_s=wheel_t, twist_cmd=cmd, quick_stop=emergency, leds=leds, events=events,
-                           state=self.state, V=tuple(V), V_f=tuple(V_f), V_p=tuple(V_p), forces_n=forces,
+                           state=self.state, V=_vec3(V), V_f=_vec3(V_f), V_p=_vec3(V_p), forces_n=forces,
                            progress=progress, deviation_m=deviation, arrow=arrow, next_index=next_index)
         self.last_output = out
         return out

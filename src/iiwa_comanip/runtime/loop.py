@@ -112,7 +112,7 @@ class RateLoop:
     """
 
     def __init__(self, rate_hz: float, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep, busy_wait_s: float = 0.0002,
+                 sleep: Callable[[float], object] = time.sleep, busy_wait_s: float = 0.0002,
                  window: int = 10_000) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0.0):
             raise ValueError(f"rate_hz must be a finite number > 0, got {rate_hz!r}")

@@ -83,7 +83,7 @@ class Notifier:
 
     def send(self, *assignments: str) -> bool:
         """Send ``KEY=VALUE`` assignments in one datagram; returns whether it was sent. Never raises."""
-        if self._sock is None:
+        if self._sock is None or self._address is None:
             return False
         try:
             self._sock.sendto("\n".join(assignments).encode("utf-8", "replace"), self._address)

@@ -112,11 +112,20 @@ class ExternalMeasurement:
     @classmethod
     def from_sample(cls, sample: PoseSampleView) -> ExternalMeasurement:
         """From a :class:`~iiwa_comanip.hw.pose_stream.PoseSample` (its receiver-clock ``t_s``)."""
-        return cls(sample.t_s, sample.x, sample.y, sample.yaw, tuple(sample.cov), sample.quality)
+        c = sample.cov
+        return cls(sample.t_s, sample.x, sample.y, sample.yaw, (c[0], c[1], c[2], c[3]), sample.quality)
 
     @property
     def finite(self) -> bool:
         return all(math.isfinite(v) for v in (self.t_s, self.x, self.y, self.yaw, *self.cov))
+
+
+def _poll(receiver: PoseReceiver | None, t_s: float) -> ExternalMeasurement | None:
+    """The external pose ``receiver`` accepted in this poll at ``t_s``, if any."""
+    if receiver is None or not receiver.poll(t_s) or not receiver.new:
+        return None
+    sample = receiver.latest()
+    return ExternalMeasurement.from_sample(sample) if sample is not None else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,7 +153,7 @@ class PoseEstimate:
 class PoseSource(Protocol):
     """The interface the controller and the daemon use (see the module docstring)."""
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate: ...
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate: ...
 
     def add_measurement(self, m: ExternalMeasurement) -> None: ...
 
@@ -210,7 +219,7 @@ class _Wheels:
         self.last: tuple[float, float, float, float] | None = None
         self.fault = ""
 
-    def twist(self, wheel_rad_s: Sequence[float] | None) -> tuple[float, float, float]:
+    def twist(self, wheel_rad_s: Sequence[float] | np.ndarray | None) -> tuple[float, float, float]:
         """Mean odometric twist over the step that ends with ``wheel_rad_s``."""
         self.fault = ""
         if wheel_rad_s is None:
@@ -243,7 +252,7 @@ class OdometryPose:
     def add_measurement(self, m: ExternalMeasurement) -> None:
         """Ignored: odometry uses no external pose."""
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate:
         twist = self._wheels.twist(wheel_rad_s)
         dt = 0.0 if self._t is None else t_s - self._t
         self._t = t_s
@@ -289,9 +298,10 @@ class ExternalPose:
         self._pose = (m.x, m.y, _wrap(m.yaw))
         self._t_m = m.t_s
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None = None) -> PoseEstimate:
-        if self.receiver is not None and self.receiver.poll(t_s) and self.receiver.new:
-            self.add_measurement(ExternalMeasurement.from_sample(self.receiver.latest()))
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None = None) -> PoseEstimate:
+        m = _poll(self.receiver, t_s)
+        if m is not None:
+            self.add_measurement(m)
         age = t_s - self._t_m
         faults: list[str] = []
         if self._pending_fault:
@@ -491,7 +501,7 @@ class FusedPose:
         self.accepted += 1
 
     # ---- cycle -------------------------------------------------------------------------------
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate:
         p = self.params
         twist = self._wheels.twist(wheel_rad_s)
         faults: list[str] = []
@@ -503,8 +513,9 @@ class FusedPose:
                 self._predict(twist, dt)
             self._t = t_s
             self._push(t_s, twist)
-        if self.receiver is not None and self.receiver.poll(t_s) and self.receiver.new:
-            self.add_measurement(ExternalMeasurement.from_sample(self.receiver.latest()))
+        m = _poll(self.receiver, t_s)
+        if m is not None:
+            self.add_measurement(m)
         # rate-limited release of the correction
         o = self._offset
         if dt > 0.0:

@@ -239,7 +239,7 @@ class SimulatedArms:
         out = {}
         for arm in self.arm_names:
             tau = self._tau0[arm] + self._tau_of_part[arm] @ w_c + self.bias[arm]
-            if self.torque_noise_nm > 0.0:
+            if self.torque_noise_nm > 0.0 and self._rng is not None:    # rng required with noise (__init__)
                 tau = tau + self._rng.normal(0.0, self.torque_noise_nm, tau.shape[0])
             out[arm] = (self.q[arm].copy(), tau)
         return out

@@ -226,7 +226,8 @@ class MockHardware:
         pose0 = initial_pose(config)
         if controller.paths:
             # the simulated platform starts at the first pose of the first shipped path
-            pose0 = tuple(controller.paths[sorted(controller.paths)[0]].poses[0])
+            p0 = controller.paths[sorted(controller.paths)[0]].poses[0]
+            pose0 = (p0[0], p0[1], p0[2])
         return open_mock_hardware(config, model=controller.model, tools=controller.tools,
                                   geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
                                   operator=self.operator)

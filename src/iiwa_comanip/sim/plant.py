@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -281,7 +282,7 @@ class PlatformPlant:
         """Target wheel velocities [rad/s] for the internal ramp model (used by ``step(dt)``)."""
         self._target[:] = wheel_rad_s
 
-    def step(self, dt: float, wheel_rad_s: np.ndarray | None = None) -> tuple[float, float, float]:
+    def step(self, dt: float, wheel_rad_s: Sequence[float] | np.ndarray | None = None) -> tuple[float, float, float]:
         """Advance ``dt`` [s]; returns the new true pose.
 
         With ``wheel_rad_s`` (true velocities, e.g. from mock drives) the wheels take those for the

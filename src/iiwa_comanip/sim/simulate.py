@@ -84,9 +84,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import can
+import numpy as np
 from can.interfaces.virtual import VirtualBus
 
 from iiwa_comanip.errors import ConfigError, HardwareError
@@ -117,7 +118,8 @@ __all__ = ["SimClock", "CountingVirtualBus", "SimLocalization", "SimOptions", "S
 
 OPERATORS = ("nominal", "adversarial")
 #: what the controller's pose comes from (see the module docstring)
-POSE_SOURCES = ("plant", "odometry", "external", "fused")
+PoseSourceName = Literal["plant", "odometry", "external", "fused"]
+POSE_SOURCES: tuple[PoseSourceName, ...] = ("plant", "odometry", "external", "fused")
 #: the must-hold: the true position never leaves the lane by more than this [m]
 LANE_TOLERANCE_M = 0.01
 #: simulated time at which lock-step begins [s] (start-up must take less wall time than this)
@@ -214,7 +216,7 @@ class _PlantPose:
     def pose(self) -> tuple[float, float, float]:
         return self.plant.measured_pose()
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate:
         x, y, yaw = self.plant.measured_pose()
         return PoseEstimate(x, y, yaw)
 
@@ -285,7 +287,7 @@ class _ScoredPose:
         self.last: PoseEstimate | None = None
         self.last_odometry: PoseEstimate | None = None
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate:
         self.last_odometry = self.odometry.update(t_s, wheel_rad_s)
         self.last = est = self.source.update(t_s, wheel_rad_s)
         return est
@@ -330,7 +332,7 @@ class SimOptions:
     localization_latency_s: float = 0.0
     localization_sigma_yaw_deg: float | None = None
     localization_rate_hz: float = 20.0
-    pose_source: str = "plant"
+    pose_source: PoseSourceName = "plant"
     slip: float = 0.0
     warmup_s: float = 0.0
 
@@ -395,7 +397,7 @@ class SimResult:
     cycles: int
     wall_time_s: float
     barrier_timeouts: int
-    pose_source: str = "plant"
+    pose_source: PoseSourceName = "plant"
     max_pose_error_m: float = 0.0
     max_pose_error_t_s: float = 0.0
     max_pose_yaw_error_deg: float = 0.0
@@ -604,7 +606,8 @@ class Simulation:
         rng_arms, rng_loc = (np.random.default_rng(s) for s in ss.spawn(2))
         loc = LocalizationParams(latency_s=opt.localization_latency_s, sigma_xy_m=opt.localization_sigma_m,
                                  sigma_yaw_rad=opt.localization_sigma_yaw_rad)
-        start_pose = tuple(float(v) for v in self.path.poses[0])
+        p0 = self.path.poses[0]
+        start_pose = (float(p0[0]), float(p0[1]), float(p0[2]))
         plant = PlatformPlant(PlatformParams.from_geometry(controller.params.geometry), start_pose,
                               slip=float(opt.slip), localization=loc, rng=rng_loc)
         pose_source = self._pose_source(self.config, controller.params.geometry, plant, start_pose)
@@ -617,8 +620,9 @@ class Simulation:
             subject_name = subject.name
             # the robot's admittance as the person feels it: eq. 8-9 on the mean of the two arms
             admittance = profile.max_speed_m_s / (2.0 * profile.max_force_n)
+            grip = sim_arms.grip_offset_m
             operator: Operator = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
-                                            grip_offset_m=tuple(float(v) for v in sim_arms.grip_offset_m[:2]))
+                                            grip_offset_m=(float(grip[0]), float(grip[1])))
         else:
             s = self.config.safety
             # up to the saturation of the force mapping on both arms, below the supervisor's limit
@@ -683,7 +687,7 @@ class Simulation:
             barriers.wait_emcy()
             # 4. scores
             scores.state = controller.state
-            scores.note_fault(controller.fault, t, t0, (start_k or k) * dt)
+            scores.note_fault(controller.fault, t0, (start_k or k) * dt)
             if start_k is None:                 # warm-up: scored from Start on
                 continue
             tau = (k - start_k) * dt
@@ -837,7 +841,7 @@ class _Scores:
         self.end_tau: float | None = None
         self._next_sample = 0
 
-    def note_fault(self, fault: Fault | None, t: float, t0: float, start_offset_s: float) -> None:
+    def note_fault(self, fault: Fault | None, t0: float, start_offset_s: float) -> None:
         """Each distinct fault once, its time since Start (``start_offset_s``: Start's cycle time after ``t0``)."""
         if fault is None:
             return
@@ -845,7 +849,7 @@ class _Scores:
         if key not in self._fault_keys:
             self._fault_keys.add(key)
             fd = dict(fault.as_dict())
-            fd["t_s"] = round(float(fd.get("t_s", t)) - t0 - start_offset_s, 3)   # since Start
+            fd["t_s"] = round(round(fault.t_s, 3) - t0 - start_offset_s, 3)   # since Start (as_dict's t_s)
             self.faults.append(fd)
 
     def update(self, tau: float, out: CycleOutputs) -> None:
@@ -867,8 +871,8 @@ class _Scores:
             self.samples.append((tau, pct, dev, x, y, state.value))
             if self.recorder is not None:
                 forces = tuple(out.forces_n.get(a, (math.nan,) * 3) for a in self.arms)
-                self.recorder.offer(tau, TraceRow(tau, (x, y, yaw), pct, dev, tuple(out.V), tuple(out.V_f),
-                                                  tuple(out.V_p), forces, state.value))
+                self.recorder.offer(tau, TraceRow(tau, (x, y, yaw), pct, dev, out.V, out.V_f, out.V_p, forces,
+                                                  state.value))
             if self.progress is not None:
                 self.progress(tau, pct, state.value)
         if state is ControllerState.ARRIVED and self.arrived_tau is None:
@@ -882,6 +886,8 @@ class _Scores:
         scored, plant = self.world.scored, self.world.plant
         if scored is not None:
             est, od = scored.last, scored.last_odometry
+            if est is None or od is None:        # not before this cycle's Runtime.cycle updated them
+                return
             e = math.hypot(est.x - x, est.y - y)
             if not e <= self.max_pose_err:       # NaN (no pose yet) counts
                 self.max_pose_err = e
