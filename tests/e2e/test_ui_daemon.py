@@ -67,23 +67,17 @@ def get_status(url: str) -> dict:
     return httpx.get(url + "/api/status").json()
 
 
-def wait_ready_or_xfail(url: str) -> dict:
-    """IDLE, after a Reset if the daemon came up faulted; xfail (with the daemon's reason) if it stays faulted."""
+def assert_idle_without_fault(url: str) -> dict:
+    """The daemon comes up IDLE with no fault and without a Reset (it starts the UI server before it
+    enables the drives, so their RPDO timeout cannot fire while the server process starts)."""
     st = get_status(url)
-    if st["state"] == "FAULT":
-        httpx.post(url + "/api/reset", headers=AUTH)
-        time.sleep(1.0)
-        st = get_status(url)
-    if st["state"] != "IDLE":
-        faults = "; ".join(f"{f['code']}: {f['message'][:120]}" for f in st.get("faults", []))
-        pytest.xfail(f"the mock daemon is not IDLE after start-up and a Reset ({st['state']}: {faults}); "
-                     "known cause: the daemon enables the drives before it starts the UI server, so the "
-                     "mock drives' RPDO timeout fires while the server process starts")
+    faults = "; ".join(f"{f['code']}: {f['message'][:120]}" for f in st.get("faults") or [])
+    assert st["state"] == "IDLE" and not st.get("faults"), f"mock daemon after start-up: {st['state']} {faults}"
     return st
 
 
 def test_tablet_start_and_cancel_against_the_daemon(daemon: str, browser) -> None:
-    wait_ready_or_xfail(daemon)
+    assert_idle_without_fault(daemon)
     paths = httpx.get(daemon + "/api/paths").json()["paths"]
     assert "paper_route" in paths
     ctx = browser.new_context(viewport={"width": 1024, "height": 768})
