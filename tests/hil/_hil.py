@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import queue
 import subprocess
 import threading
@@ -11,8 +10,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from iiwa_comanip.timescale import timeout_scale
+
 HERE = Path(__file__).resolve().parent
-TIME_SCALE = float(os.environ.get("IIWA_HIL_TIME_SCALE", "1") or 1)
+#: the machine-speed factor (iiwa_comanip.timescale; tools/vcan-run: x20 under qemu software emulation)
+TIME_SCALE = timeout_scale()
 
 
 def scaled(seconds: float) -> float:

@@ -5,8 +5,9 @@ They need a ``vcan0`` interface: run them with ``tools/vcan-run .venv/bin/python
 (it boots a small VM where the kernel has no CAN), or on a machine with native vcan (see the README).
 Without ``vcan0`` every test here is skipped.
 
-``IIWA_HIL_TIME_SCALE`` (set by ``tools/vcan-run``: 20 under qemu software emulation, else 1)
-stretches every duration: timeouts are multiplied by it, the CAN cycle rate divided by it.
+``IIWA_COMANIP_TIMEOUT_SCALE`` (``iiwa_comanip.timescale``; ``tools/vcan-run`` multiplies it by 20
+under qemu software emulation; the older ``IIWA_HIL_TIME_SCALE`` is read too) stretches every
+duration: timeouts are multiplied by it, the CAN cycle rate divided by it.
 """
 
 from __future__ import annotations

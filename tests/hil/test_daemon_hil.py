@@ -3,7 +3,7 @@
 Three processes besides the test: the mock CiA 402 drives (``iiwa-comanip mock-drives`` or
 ``peer.py drives``), the simulated arms (``iiwa-comanip sim-arms``, shared by the tests of this
 module) and the daemon with a HIL config (SocketCAN vcan0, loop rate and CAN timeouts of the
-shipped config scaled by IIWA_HIL_TIME_SCALE, UI and recorder off, a free arm-link port) and a fake
+shipped config scaled by IIWA_COMANIP_TIMEOUT_SCALE, UI and recorder off, a free arm-link port) and a fake
 ``$NOTIFY_SOCKET``. The test process also listens on vcan0 (passively) to see what the drives say.
 
 * READY arrives once the drives are enabled and the arm samples arrive; SIGTERM ends the daemon
@@ -203,7 +203,7 @@ class Daemon:
         self.log_path = tmp_path / "daemon.log"
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), WATCHDOG_USEC=str(int(watchdog_s * 1e6)),
-                   PYTHONUNBUFFERED="1", IIWA_COMANIP_CAN_TIMEOUT_SCALE=f"{max(1.0, TIME_SCALE):g}")
+                   PYTHONUNBUFFERED="1", IIWA_COMANIP_TIMEOUT_SCALE=f"{TIME_SCALE:g}")
         env.pop("WATCHDOG_PID", None)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "iiwa_comanip", "run", "--hw", "real", "--config", str(config),

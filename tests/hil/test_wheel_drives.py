@@ -2,7 +2,7 @@
 
 The master (``iiwa_comanip.hw.drives.WheelDrives``) runs in the test process or in a peer
 process; the drives (``iiwa_comanip.hw.mock_drives.MockDrives``) in a peer process or the
-``iiwa-comanip mock-drives`` subcommand. Every duration is stretched by IIWA_HIL_TIME_SCALE.
+``iiwa-comanip mock-drives`` subcommand. Every duration is stretched by IIWA_COMANIP_TIMEOUT_SCALE.
 """
 
 from __future__ import annotations

@@ -12,21 +12,21 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import can
 
-from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.errors import HardwareError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
 from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
 from iiwa_comanip.runtime.interfaces import ArmLink, World
+from iiwa_comanip.timescale import scale_source
 
 if TYPE_CHECKING:
     from iiwa_comanip.runtime.config import Config
@@ -35,27 +35,23 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
-#: Environment variable: a factor >= 1 on the master's *blocking* CAN timeouts (boot-up, SDO, state
-#: transition, stop), for slow emulated test rigs (``tests/hil`` sets it to ``IIWA_HIL_TIME_SCALE``
-#: under qemu). It never touches the drives' communication timeouts, which come from ``[can]``.
+#: The older name of :data:`iiwa_comanip.timescale.TIMEOUT_SCALE_ENV` for the CAN master alone, still read.
 CAN_TIMEOUT_SCALE_ENV = "IIWA_COMANIP_CAN_TIMEOUT_SCALE"
 _BLOCKING_TIMEOUTS = ("bootup_timeout_s", "sdo_timeout_s", "transition_timeout_s", "stop_timeout_s")
 
 
-def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
-    """``DriveConfig`` overrides from :data:`CAN_TIMEOUT_SCALE_ENV` (empty when it is unset)."""
-    text = (os.environ if environ is None else environ).get(CAN_TIMEOUT_SCALE_ENV, "")
-    if not text:
+def blocking_timeout_overrides(environ: Mapping[str, str] | None = None) -> dict[str, float]:
+    """``DriveConfig`` overrides: the master's *blocking* CAN timeouts (boot-up, SDO, state transition,
+    stop) times the machine-speed factor ``$IIWA_COMANIP_TIMEOUT_SCALE`` (:mod:`iiwa_comanip.timescale`;
+    also its older names, e.g. :data:`CAN_TIMEOUT_SCALE_ENV`), for slow test rigs (HIL under qemu).
+    Empty when no such variable is set. Never the drives' communication timeouts (from ``[can]``)."""
+    found = scale_source(environ)
+    if found is None:
         return {}
-    try:
-        scale = float(text)
-    except ValueError:
-        scale = math.nan
-    if not (math.isfinite(scale) and 1.0 <= scale <= 1000.0):
-        raise ConfigError("environment", CAN_TIMEOUT_SCALE_ENV, text, "a number in [1, 1000]")
+    name, scale = found
     base = DriveConfig()
     if scale != 1.0:
-        log.warning("%s=%g: blocking CAN timeouts stretched (test rigs only)", CAN_TIMEOUT_SCALE_ENV, scale)
+        log.warning("%s=%g: blocking CAN timeouts stretched (test rigs only)", name, scale)
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 

@@ -27,6 +27,7 @@ from iiwa_comanip.hw.armlink import ArmLinkSender
 from iiwa_comanip.hw.drives import DriveConfig
 from iiwa_comanip.runtime.hardware import (Devices, blocking_timeout_overrides, drive_config, initial_pose,
                                            open_devices, open_pose_receiver)
+from iiwa_comanip.timescale import timeout_scale
 
 if TYPE_CHECKING:
     from iiwa_comanip.hw.mock_drives import MockDrives
@@ -47,7 +48,9 @@ _virtual_ids = itertools.count(1)
 
 #: ``--hw mock`` runs on development and CI machines without real-time guarantees: the
 #: communication timeouts are relaxed there so that a loaded machine does not stop the demo.
-#: (The HIL and integration tests exercise the real timeouts with configs of their own.)
+#: (The HIL and integration tests exercise the real timeouts with configs of their own.) These
+#: limits, and the two below, are multiplied by the machine-speed factor
+#: ``$IIWA_COMANIP_TIMEOUT_SCALE`` (:mod:`iiwa_comanip.timescale`, default 1).
 MOCK_TIMING: dict[str, float] = {"rpdo_timeout_s": 0.5, "tpdo_timeout_s": 0.5,
                                  "master_heartbeat_timeout_s": 1.0, "drive_heartbeat_timeout_s": 1.0}
 
@@ -63,8 +66,9 @@ MOCK_OVERRUN_STREAK = 40
 def relax_for_mock(config: Config) -> Config:
     """The config with the timing limits of ``--hw mock`` (see :data:`MOCK_TIMING`)."""
     s = config.safety
-    safety = dataclasses.replace(s, arm_sample_max_age_s=max(s.arm_sample_max_age_s, MOCK_ARM_SAMPLE_MAX_AGE_S),
-                                 overrun_streak=max(s.overrun_streak, MOCK_OVERRUN_STREAK))
+    k = timeout_scale()
+    safety = dataclasses.replace(s, arm_sample_max_age_s=max(s.arm_sample_max_age_s, MOCK_ARM_SAMPLE_MAX_AGE_S * k),
+                                 overrun_streak=max(s.overrun_streak, int(round(MOCK_OVERRUN_STREAK * k))))
     return dataclasses.replace(config, safety=safety) if safety != s else config
 
 
@@ -177,7 +181,8 @@ def open_mock_hardware(config: Config, *, model: RobotModel, tools: Mapping[str,
                        geometry: MecanumGeometry, world: MockWorldParams | None = None,
                        operator: Operator | None = None, drive_overrides: dict[str, Any] | None = None) -> MockDevices:
     """Open the ``--hw mock`` devices: the drives are not started yet, the world is not started."""
-    overrides = dict(MOCK_TIMING)
+    k = timeout_scale()
+    overrides = {key: value * k for key, value in MOCK_TIMING.items()}
     overrides.update(blocking_timeout_overrides())
     overrides.update(drive_overrides or {})
     dcfg = drive_config(config, **overrides)
