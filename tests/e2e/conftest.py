@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from iiwa_comanip.timescale import scaled
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -38,6 +40,7 @@ def browser():
 @pytest.fixture
 def page(browser):
     ctx = browser.new_context(viewport={"width": 1024, "height": 768})
+    ctx.set_default_timeout(scaled(30_000))      # [ms], playwright's default
     pg = ctx.new_page()
     errors: list[str] = []
     pg.on("pageerror", lambda exc: errors.append(str(exc)))

@@ -16,6 +16,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from iiwa_comanip.timescale import scaled
+
 from .conftest import shot
 from .test_ui_pages import angle_diff_deg, drawn_floor_angle_deg, eq28_deg, wait_state
 
@@ -37,10 +39,10 @@ def daemon(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("daemon-run")
     proc = subprocess.Popen(
         [sys.executable, "-m", "iiwa_comanip", "run", "--hw", "mock", "--no-realtime",
-         "--ui-bind", f"127.0.0.1:{port}", "--max-time", "120", "--run-dir", str(run_dir)],
+         "--ui-bind", f"127.0.0.1:{port}", "--max-time", f"{scaled(120):g}", "--run-dir", str(run_dir)],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=open(run_dir / "stderr.log", "w"))
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + scaled(60)
     status = None
     while time.monotonic() < deadline and proc.poll() is None:
         try:
@@ -57,10 +59,10 @@ def daemon(tmp_path_factory):
     yield url
     proc.send_signal(signal.SIGTERM)
     try:
-        proc.wait(20)
+        proc.wait(scaled(20))
     except subprocess.TimeoutExpired:
         proc.kill()
-        proc.wait(5)
+        proc.wait(scaled(5))
 
 
 def get_status(url: str) -> dict:
@@ -82,6 +84,8 @@ def test_tablet_start_and_cancel_against_the_daemon(daemon: str, browser) -> Non
     assert "paper_route" in paths
     ctx = browser.new_context(viewport={"width": 1024, "height": 768})
     proj_ctx = browser.new_context(viewport={"width": 800, "height": 600})
+    for c in (ctx, proj_ctx):
+        c.set_default_timeout(scaled(30_000))     # [ms]
     try:
         page = ctx.new_page()
         page.goto(f"{daemon}/tablet#token={TOKEN}")
@@ -133,6 +137,6 @@ def test_security_cases_leave_the_daemon_unchanged(daemon: str) -> None:
         assert r.status_code == code and "error" in r.json()
     time.sleep(0.3)
     after = get_status(daemon)
-    assert after["state"] == before["state"]
+    assert after["state"] == before["state"], after.get("faults")
     assert after["last_command_result"] == before["last_command_result"]
     assert math.isclose(after["pose"]["x"], before["pose"]["x"], abs_tol=0.01)

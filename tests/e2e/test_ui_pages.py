@@ -12,6 +12,7 @@ import pytest
 
 from iiwa_comanip.ui.bridge import UiBridge, UiConfig
 from iiwa_comanip.ui.fake import FakeController, FakeLoop
+from iiwa_comanip.timescale import scaled
 
 from .conftest import shot
 
@@ -49,12 +50,12 @@ def rig():
 
 
 def wait_state(page, state: str, timeout_ms: float = 10000) -> None:
-    page.wait_for_function("s => document.body.dataset.state === s", arg=state, timeout=timeout_ms)
+    page.wait_for_function("s => document.body.dataset.state === s", arg=state, timeout=scaled(timeout_ms))
 
 
 def open_tablet(page, url: str, token: str = TOKEN, state: str = "IDLE") -> None:
     page.goto(f"{url}/tablet#token={token}")
-    page.wait_for_function("() => document.body.dataset.ready === 'true'", timeout=10000)
+    page.wait_for_function("() => document.body.dataset.ready === 'true'", timeout=scaled(10000))
     wait_state(page, state)
 
 

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from iiwa_comanip.timescale import scaled
+
 pytestmark = pytest.mark.slow
 
 
@@ -59,7 +61,7 @@ def start_daemon(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen, NotifyS
 def test_ready_watchdog_cut_and_sigterm(tmp_path: Path) -> None:
     proc, notify = start_daemon(tmp_path, "--inject", "arm-link-cut@3.0")
     try:
-        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), 90.0), notify.messages
+        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), scaled(90.0)), notify.messages
         t_ready = notify.times("READY=1")[0]
         # healthy: WATCHDOG=1 every ~100 ms (half of WATCHDOG_USEC)
         notify.drain_until(lambda m: False, 2.5)
@@ -71,13 +73,13 @@ def test_ready_watchdog_cut_and_sigterm(tmp_path: Path) -> None:
         assert after == [], f"{len(after)} watchdog pings after the arm link was cut"
         assert any(m.startswith("STATUS=FAULT") and "ARM_STALE" in m for _, m in notify.messages)
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=scaled(30))
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, out[-3000:]
-    assert notify.drain_until(lambda m: any(x == "STOPPING=1" for _, x in m), 2.0)
+    assert notify.drain_until(lambda m: any(x == "STOPPING=1" for _, x in m), scaled(2.0))
     assert "wheel drives disabled: " + ", ".join(["SWITCH ON DISABLED"] * 4) in out, out[-3000:]
     assert "controlled stop (signal SIGTERM)" in out
     assert (tmp_path / "run" / "summary.json").is_file()
@@ -86,10 +88,10 @@ def test_ready_watchdog_cut_and_sigterm(tmp_path: Path) -> None:
 def test_sigint_while_moving_stops_and_exits_zero(tmp_path: Path) -> None:
     proc, notify = start_daemon(tmp_path)
     try:
-        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), 90.0)
+        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), scaled(90.0))
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=scaled(30))
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -108,7 +110,7 @@ def test_bad_config_is_one_line_without_traceback(tmp_path: Path) -> None:
     text = text.replace('tool = "tools/', f'tool = "{config_dir()}/tools/')
     cfg.write_text(text)
     res = subprocess.run([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "mock", "--config", str(cfg)],
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=scaled(60))
     assert res.returncode == 1
     assert "Traceback" not in res.stderr
     assert "rate_hx" in res.stderr and str(cfg) in res.stderr
@@ -132,8 +134,8 @@ def test_localization_sources_come_up_without_a_pose_fault(tmp_path: Path, sourc
     cfg.write_text(text)
     proc, notify = start_daemon(tmp_path, "--config", str(cfg), "--max-time", "3")
     try:
-        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), 90.0), notify.messages
-        out, _ = proc.communicate(timeout=60)
+        assert notify.drain_until(lambda m: any(x == "READY=1" for _, x in m), scaled(90.0)), notify.messages
+        out, _ = proc.communicate(timeout=scaled(60))
     finally:
         if proc.poll() is None:
             proc.kill()

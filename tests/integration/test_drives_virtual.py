@@ -1,7 +1,8 @@
 """Master (WheelDrives) + emulated drives (MockDrives) over python-can ``virtual`` in one process.
 
 A third bus on the same channel sniffs every frame, so the tests check the bytes on the wire.
-Timeouts are generous (loaded 2-core machines); no test asserts wall-clock durations.
+Timeouts are generous (loaded 2-core machines) and scale with ``$IIWA_COMANIP_TIMEOUT_SCALE``
+(``iiwa_comanip.timescale``) where they run on the wall clock; no test asserts wall-clock durations.
 """
 
 from __future__ import annotations
@@ -17,10 +18,12 @@ from iiwa_comanip.errors import BusLoadError, DriveError
 from iiwa_comanip.hw.cia402 import Goal, State
 from iiwa_comanip.hw.drives import DriveConfig, FaultCode, WheelDrives, encode_rpdo
 from iiwa_comanip.hw.mock_drives import MockDrives
+from iiwa_comanip.timescale import scaled, timeout_scale
 
+S = timeout_scale()          # every wall-clock timeout of the rig (machine speed)
 CFG = DriveConfig(
-    drive_heartbeat_timeout_s=1.0, master_heartbeat_timeout_s=0.6, rpdo_timeout_s=0.6,
-    tpdo_timeout_s=0.8, transition_timeout_s=0.8, bootup_timeout_s=1.0, sdo_timeout_s=1.0,
+    drive_heartbeat_timeout_s=1.0 * S, master_heartbeat_timeout_s=0.6 * S, rpdo_timeout_s=0.6 * S,
+    tpdo_timeout_s=0.8 * S, transition_timeout_s=0.8 * S, bootup_timeout_s=1.0 * S, sdo_timeout_s=1.0 * S,
     profile_accel_rad_s2=200.0, profile_decel_rad_s2=200.0, quick_stop_decel_rad_s2=400.0,
 )
 NODES = CFG.node_ids
@@ -46,8 +49,8 @@ class Rig:
         return self.frames
 
     def run(self, wheels: tuple[float, ...], until: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-        """Cycle at 200 Hz (read + send) until ``until()`` or the timeout."""
-        end = time.monotonic() + timeout_s
+        """Cycle at 200 Hz (read + send) until ``until()`` or the timeout (scaled)."""
+        end = time.monotonic() + scaled(timeout_s)
         while time.monotonic() < end:
             self.drives.read()
             self.drives.send(wheels)
@@ -77,7 +80,7 @@ def started(rig: Rig) -> Rig:
 
 
 def wait_for(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
+    end = time.monotonic() + scaled(timeout_s)
     while time.monotonic() < end:
         if pred():
             return True
@@ -227,7 +230,7 @@ def test_bus_load_refused_before_any_frame() -> None:
     try:
         with pytest.raises(BusLoadError):
             r.drives.start()
-        time.sleep(0.05)
+        time.sleep(scaled(0.05))
         assert [m for m in r.sniff() if m.arbitration_id < 0x700 or m.arbitration_id == 0x77F] == []
     finally:
         r.close()
@@ -351,14 +354,14 @@ class FakeClock:
 def test_mock_heartbeat_consumer_timeout_is_exact_with_injected_clock() -> None:
     clock = FakeClock()
     cfg = DriveConfig(master_heartbeat_timeout_s=0.2, rpdo_timeout_s=0.5, drive_heartbeat_timeout_s=1.0,
-                      tpdo_timeout_s=1.0, transition_timeout_s=1.5, sdo_timeout_s=1.0)
+                      tpdo_timeout_s=1.0 * S, transition_timeout_s=1.5 * S, sdo_timeout_s=1.0 * S)
     r = Rig(cfg, mock_clock=clock, tick_s=None)
     try:
         r.drives.start()
         # the consumer is armed by the first heartbeat after the NMT reset
         assert wait_for(lambda: all(r.mock.drive(n).last_master_hb_t is not None for n in NODES))
         r.drives._stop_master_heartbeat()
-        time.sleep(0.3)                      # the last heartbeat is delivered (stamped clock.t)
+        time.sleep(scaled(0.3))              # the last heartbeat is delivered (stamped clock.t)
         t0 = clock.t
         clock.t = t0 + 0.199
         r.mock.step()
@@ -379,7 +382,7 @@ def test_mock_rpdo_timeout_can_be_suspended_and_rearms_from_now() -> None:
     the deadline counts from the moment it was switched on (not from the last RPDO)."""
     clock = FakeClock()
     cfg = DriveConfig(master_heartbeat_timeout_s=60.0, rpdo_timeout_s=0.2, drive_heartbeat_timeout_s=60.0,
-                      tpdo_timeout_s=60.0, transition_timeout_s=1.5, sdo_timeout_s=1.0)
+                      tpdo_timeout_s=60.0, transition_timeout_s=1.5 * S, sdo_timeout_s=1.0 * S)
     r = Rig(cfg, mock_clock=clock, tick_s=None)
     try:
         r.drives.start()
@@ -406,7 +409,7 @@ def test_mock_velocity_ramp_uses_sdo_written_acceleration() -> None:
     clock = FakeClock()
     cfg = DriveConfig(profile_accel_rad_s2=10.0, profile_decel_rad_s2=5.0, master_heartbeat_timeout_s=5.0,
                       rpdo_timeout_s=5.0, drive_heartbeat_timeout_s=5.0, tpdo_timeout_s=5.0,
-                      transition_timeout_s=1.5, sdo_timeout_s=1.0)
+                      transition_timeout_s=1.5 * S, sdo_timeout_s=1.0 * S)
     r = Rig(cfg, mock_clock=clock, tick_s=None)
     try:
         r.drives.start()
@@ -446,7 +449,7 @@ def test_mock_drives_subcommand_runs_until_sigterm() -> None:
         line = proc.stdout.readline()
         assert line.startswith("mock-drives: ready nodes=5,6,7,8 on virtual:"), line
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=scaled(20))
         assert proc.returncode == 0, err
         assert "mock-drives: stopped" in out
     finally:

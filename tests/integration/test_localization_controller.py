@@ -112,17 +112,17 @@ def test_a_stalled_bring_up_does_not_fault_the_run(  # type: ignore[no-untyped-d
     assert r.samples == ref.samples
 
 
-def test_cli_reports_pose_error_and_odometry_drift(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_reports_pose_error_and_odometry_drift(tmp_path: Path, run_cli) -> None:
     out = tmp_path / "run"
-    assert main(["simulate", "--path", "paper_route", "--lane-half-width", "0.5", "--seed", "2",
-                 "--pose-source", "fused", "--slip", "0.05", "--localization", "0.02,1,0.1", "--warmup", "1",
-                 "--max-time", "3", "--quiet", "--no-figure", "--out", str(out)]) == 0
+    run = run_cli("simulate", "--path", "paper_route", "--lane-half-width", "0.5", "--seed", "2",
+                  "--pose-source", "fused", "--slip", "0.05", "--localization", "0.02,1,0.1", "--warmup", "1",
+                  "--max-time", "3", "--quiet", "--no-figure", "--out", str(out))
+    assert run.rc == 0, run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pose_source"] == "fused"
     assert 0.0 < summary["max_pose_error_m"] < FUSED_MAX_ERR_M
     assert summary["max_odometry_drift_m"] > 0.0
-    text = capsys.readouterr().out
-    assert "pose (fused): max error" in text and "odometry alone: max drift" in text
+    assert "pose (fused): max error" in run.out and "odometry alone: max drift" in run.out, run
 
 
 @pytest.mark.parametrize("argv, code, message", [

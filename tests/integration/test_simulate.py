@@ -23,11 +23,11 @@ def _trace(run_dir: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def test_nominal_run_completes_inside_the_lane(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_nominal_run_completes_inside_the_lane(tmp_path: Path, run_cli) -> None:
     out = tmp_path / "run"
-    rc = main(["simulate", "--path", STRAIGHT, "--lane-half-width", "0.25", "--seed", "4", "--quiet",
-               "--out", str(out)])
-    assert rc == 0
+    run = run_cli("simulate", "--path", STRAIGHT, "--lane-half-width", "0.25", "--seed", "4", "--quiet",
+                  "--out", str(out))
+    assert run.rc == 0, run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] is True
     assert summary["end_state"] == "ARRIVED"
@@ -47,14 +47,15 @@ def test_nominal_run_completes_inside_the_lane(tmp_path: Path, capsys: pytest.Ca
     assert float(rows[-1]["progress_pct"]) > 95.0
     assert max(float(r["deviation_m"]) for r in rows) <= 0.26
     assert (out / "figure.png").stat().st_size > 10_000
-    assert "completed in" in capsys.readouterr().out
+    assert "completed in" in run.out, run
 
 
-def test_same_seed_same_trace_other_seed_other_trace(tmp_path: Path) -> None:
+def test_same_seed_same_trace_other_seed_other_trace(tmp_path: Path, run_cli) -> None:
     def run(seed: int, name: str) -> tuple[bytes, dict]:
         out = tmp_path / name
-        assert main(["simulate", "--path", "paper_route", "--lane-half-width", "0.5", "--seed", str(seed),
-                     "--max-time", "4", "--quiet", "--no-figure", "--out", str(out)]) == 0
+        res = run_cli("simulate", "--path", "paper_route", "--lane-half-width", "0.5", "--seed", str(seed),
+                      "--max-time", "4", "--quiet", "--no-figure", "--out", str(out))
+        assert res.rc == 0, res
         return (out / "trace.csv").read_bytes(), json.loads((out / "summary.json").read_text())
 
     a, sa = run(7, "a")
@@ -67,10 +68,11 @@ def test_same_seed_same_trace_other_seed_other_trace(tmp_path: Path) -> None:
     assert sa["mean_deviation_m"] != sc["mean_deviation_m"]
 
 
-def test_time_limit_ends_not_completed(tmp_path: Path) -> None:
+def test_time_limit_ends_not_completed(tmp_path: Path, run_cli) -> None:
     out = tmp_path / "short"
-    assert main(["simulate", "--path", "paper_route", "--lane-half-width", "0.25", "--max-time", "2",
-                 "--quiet", "--no-figure", "--out", str(out)]) == 0
+    run = run_cli("simulate", "--path", "paper_route", "--lane-half-width", "0.25", "--max-time", "2",
+                  "--quiet", "--no-figure", "--out", str(out))
+    assert run.rc == 0, run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] is False
     assert summary["time_s"] is None
@@ -101,11 +103,12 @@ def test_bad_path_file_names_the_pose(tmp_path: Path, capsys: pytest.CaptureFixt
     assert str(bad) in err and "pose 1" in err
 
 
-def test_adversarial_operator_keeps_the_platform_in_the_lane(tmp_path: Path) -> None:
+def test_adversarial_operator_keeps_the_platform_in_the_lane(tmp_path: Path, run_cli) -> None:
     """The must-hold under random pushes at the limits: the TRUE position stays within d + 0.01 m."""
     out = tmp_path / "adv"
-    assert main(["simulate", "--path", "paper_route", "--lane-half-width", "0.25", "--operator", "adversarial",
-                 "--seed", "3", "--max-time", "8", "--quiet", "--no-figure", "--out", str(out)]) == 0
+    run = run_cli("simulate", "--path", "paper_route", "--lane-half-width", "0.25", "--operator", "adversarial",
+                  "--seed", "3", "--max-time", "8", "--quiet", "--no-figure", "--out", str(out))
+    assert run.rc == 0, run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] is False
     assert summary["max_deviation_m"] <= 0.25 + 0.01, summary["faults"]

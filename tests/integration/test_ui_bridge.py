@@ -16,13 +16,14 @@ from websockets.sync.client import connect
 
 from iiwa_comanip.errors import UiError
 from iiwa_comanip.ui.bridge import TOKEN_ENV, UiBridge, UiConfig
+from iiwa_comanip.timescale import scaled
 
 TOKEN = "file-token-1234"
 ENV_TOKEN = "env-token-5678-secret"
 
 
 def wait_for(pred, timeout_s: float = 10.0, step_s: float = 0.02):
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while time.monotonic() < deadline:
         v = pred()
         if v:
@@ -84,7 +85,7 @@ def test_stream_delivers_successive_statuses(bridge: UiBridge) -> None:
     publish_until_seen(bridge, {"state": "IDLE", "stamp": 0.0})
     ws_url = bridge.url.replace("http://", "ws://") + "/api/stream"
     stamps = []
-    with connect(ws_url, open_timeout=5) as ws:
+    with connect(ws_url, open_timeout=scaled(5)) as ws:
         for i in range(1, 40):
             bridge.publish({"state": "COMANIPULATING", "stamp": float(i)})
             time.sleep(0.051)
@@ -122,7 +123,7 @@ def test_server_exits_when_the_daemon_is_killed() -> None:
         child = int(parent.stdout.readline())
         assert os.path.exists(f"/proc/{child}")
         parent.send_signal(signal.SIGKILL)
-        parent.wait(10)
+        parent.wait(scaled(10))
 
         def gone() -> bool:
             try:

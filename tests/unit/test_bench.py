@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from iiwa_comanip import bench
-from iiwa_comanip.cli import main
 from iiwa_comanip.errors import BenchError
 from iiwa_comanip.hw.busload import frame_bits
 from iiwa_comanip.model import RobotModel
@@ -94,11 +93,11 @@ def test_loop_child_failure_is_a_bench_error(tmp_path) -> None:
         bench.run_loop_child(200.0, 0.1, config_path=tmp_path / "missing.toml", realtime=False)
 
 
-def test_cli_json_schema(capsys) -> None:
-    rc = main(["bench", "--json", "--rates", "200", "--loop-seconds", "0.1", "--step-iterations", "40",
-               "--no-realtime"])
-    assert rc == 0
-    out = capsys.readouterr().out
+def test_cli_json_schema(run_cli) -> None:
+    run = run_cli("bench", "--json", "--rates", "200", "--loop-seconds", "0.1", "--step-iterations", "40",
+                  "--no-realtime")
+    assert run.rc == 0, run
+    out = run.out
     data = json.loads(out)                                   # stdout is exactly one JSON object
     for key in ("step_median_us", "step_p99_us", "pinocchio_median_us", "step_to_pinocchio_ratio", "loop",
                 "bus_load_fraction", "machine", "targets"):

@@ -17,6 +17,7 @@ from iiwa_comanip.calib.sources import ArmLinkSource, SimulatedToolArm, tool_wre
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
 from iiwa_comanip.model import RobotModel
 from iiwa_comanip.runtime.config import load_tool_file
+from iiwa_comanip.timescale import scaled
 
 MODEL = RobotModel.from_urdf(None)
 FLANGE_IN_TCP = np.array([0.0, 0.0, -0.1])   # shipped URDF: TCP 0.1 m along the flange z
@@ -341,13 +342,13 @@ def test_tool_file_roundtrip_overwrite_and_plausibility(plans: dict[str, cal.Pos
 
 
 # ------------------------------------------------------------------------------ command line
-def test_cli_simulated_tool_writes_a_loadable_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_simulated_tool_writes_a_loadable_file(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                   run_cli) -> None:
     out = tmp_path / "t.toml"
-    rc = cli.main(["calibrate-tool", "--arm", "right", "--simulated-tool", "mass=2.5,com=0.03,-0.02,0.08",
-                   "--seed", "4", "--out", str(out)])
-    text = capsys.readouterr().out
-    assert rc == 0
-    assert "error: mass" in text and "mm*kg" in text and f"wrote {out}" in text
+    run = run_cli("calibrate-tool", "--arm", "right", "--simulated-tool", "mass=2.5,com=0.03,-0.02,0.08",
+                  "--seed", "4", "--out", str(out))
+    assert run.rc == 0, run
+    assert "error: mass" in run.out and "mm*kg" in run.out and f"wrote {out}" in run.out, run
     tf = load_tool_file(out)
     assert tf.arm == "right" and abs(tf.mass_kg - 2.5) < 0.025
     assert np.linalg.norm(np.array(tf.com_m) - [0.03, -0.02, 0.08]) * 2.5 < 3.5e-3
@@ -365,17 +366,18 @@ def test_cli_rejects_bad_simulated_tool(spec: str, capsys: pytest.CaptureFixture
     assert "--simulated-tool" in capsys.readouterr().err
 
 
-def test_cli_print_plan_and_pose_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["calibrate-tool", "--arm", "left", "--print-plan", "--poses", "6"]) == 0
-    text = capsys.readouterr().out
+def test_cli_print_plan_and_pose_file(tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli) -> None:
+    run = run_cli("calibrate-tool", "--arm", "left", "--print-plan", "--poses", "6")
+    assert run.rc == 0, run
+    text = run.out
     pose_file = tmp_path / "poses.toml"
     pose_file.write_text(text)
     import tomllib
     rows = tomllib.loads(text)["q_deg"]
     assert len(rows) == 6 and all(len(r) == 7 for r in rows)
-    rc = cli.main(["calibrate-tool", "--arm", "left", "--pose-file", str(pose_file), "--simulated-tool",
-                   "mass=1,com=0,0,0.05"])
-    assert rc == 0 and "poses = 6" in capsys.readouterr().out
+    run = run_cli("calibrate-tool", "--arm", "left", "--pose-file", str(pose_file), "--simulated-tool",
+                  "mass=1,com=0,0,0.05")
+    assert run.rc == 0 and "poses = 6" in run.out, run
     pose_file.write_text("q_deg = [[1, 2, 3]]\n")
     assert cli.main(["calibrate-tool", "--arm", "left", "--pose-file", str(pose_file), "--out",
                      str(tmp_path / "x.toml")]) == 1
@@ -387,9 +389,13 @@ def test_cli_unknown_arm(capsys: pytest.CaptureFixture[str]) -> None:
     assert "middle" in capsys.readouterr().err
 
 
-def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, run_cli) -> None:
     """--external-motion against simulated samples streamed over the real UDP arm link (loopback):
-    the command waits for each pose, records it when the arm is still there, writes the file."""
+    the command waits for each pose, records it when the arm is still there, writes the file.
+
+    The simulated arm paces its samples on the trajectory's time but stamps each with the time it
+    sends it, as a real arm stamps its measurement: a sender that a loaded machine holds back does
+    not make its samples look delayed in transit (the receiver drops those as stale)."""
     import socket
     import threading
     import time
@@ -423,22 +429,22 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.Capture
                         delay = start + t - time.monotonic()
                         if delay > 0:
                             time.sleep(delay)
-                        tx.send("left", seq, float(t), qq, tau)
-                        tx.send("right", seq, float(t), MODEL.hold_q("right"), np.zeros(7))
+                        stamp = time.monotonic() - start
+                        tx.send("left", seq, stamp, qq, tau)
+                        tx.send("right", seq, stamp, MODEL.hold_q("right"), np.zeros(7))
                         seq += 1
 
     th = threading.Thread(target=stream, daemon=True)
     th.start()
     out = tmp_path / "left.toml"
     try:
-        rc = cli.main(["calibrate-tool", "--arm", "left", "--external-motion", "--pose-file", str(pose_file),
-                       "--arm-link-bind", "127.0.0.1", "--arm-link-port", str(port), "--window-s", "0.3",
-                       "--settle-s", "0.05", "--timeout-s", "60", "--out", str(out)])
+        run = run_cli("calibrate-tool", "--arm", "left", "--external-motion", "--pose-file", str(pose_file),
+                      "--arm-link-bind", "127.0.0.1", "--arm-link-port", str(port), "--window-s", "0.3",
+                      "--settle-s", "0.05", "--timeout-s", f"{scaled(60):g}", "--out", str(out))
     finally:
         stop.set()
-        th.join(timeout=5)
-    text = capsys.readouterr().out
-    assert rc == 0, text
-    assert text.count("recorded") == 4
+        th.join(timeout=scaled(5))
+    assert run.rc == 0, run
+    assert run.out.count("recorded") == 4, run
     tf = load_tool_file(out)
     assert tf.mass_kg == pytest.approx(1.5, rel=0.02)

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 import pytest
 
 from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger, watchdog_period_s
+from iiwa_comanip.timescale import scaled
 
 
 @pytest.fixture
@@ -18,7 +19,7 @@ def systemd(tmp_path: Path) -> Iterator[tuple[str, socket.socket]]:
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
-    sock.settimeout(1.0)
+    sock.settimeout(scaled(1.0))
     yield path, sock
     sock.close()
 
@@ -49,7 +50,7 @@ def test_abstract_namespace_address() -> None:
     name = f"iiwa-comanip-test-{os.getpid()}"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind("\0" + name)
-    sock.settimeout(1.0)
+    sock.settimeout(scaled(1.0))
     try:
         n = Notifier(env={"NOTIFY_SOCKET": "@" + name})
         assert n.watchdog()

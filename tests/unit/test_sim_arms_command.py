@@ -12,6 +12,7 @@ import pytest
 
 from iiwa_comanip import cli
 from iiwa_comanip.hw.armlink import PACKET_SIZE, decode_sample
+from iiwa_comanip.timescale import scaled
 
 ARMS = ("left", "right")
 
@@ -59,12 +60,12 @@ def _push_wrench_at_centre(model, samples_by_arm, zero_by_arm):
     return np.array((f[0], f[1], m[2]))
 
 
-def test_streams_decodable_samples_carrying_the_push(receiver, model_and_tools, capsys):
+def test_streams_decodable_samples_carrying_the_push(receiver, model_and_tools, run_cli):
     model, _tools = model_and_tools
     port = receiver.getsockname()[1]
-    rc = cli.main(["sim-arms", "--port", str(port), "--rate", "200", "--seconds", "0.2", "--push", "20,-10,5"])
-    assert rc == 0
-    out = capsys.readouterr().out
+    run = run_cli("sim-arms", "--port", str(port), "--rate", "200", "--seconds", "0.2", "--push", "20,-10,5")
+    assert run.rc == 0, run
+    out = run.out
     assert f"sim-arms: streaming left,right to 127.0.0.1:{port} at 200 Hz, push (20, -10, 5)" in out
     datagrams = _drain(receiver)
     assert datagrams, "no datagram received"
@@ -87,11 +88,12 @@ def test_streams_decodable_samples_carrying_the_push(receiver, model_and_tools, 
     np.testing.assert_allclose(_push_wrench_at_centre(model, pushed, zero), (20.0, -10.0, 5.0), atol=1e-6)
 
 
-def test_tools_of_the_config_are_in_the_torques(receiver, model_and_tools, capsys):
+def test_tools_of_the_config_are_in_the_torques(receiver, model_and_tools, run_cli):
     """Without push the torques equal gravity + tool + part weight: not the bare gravity torques."""
     model, tools = model_and_tools
     port = receiver.getsockname()[1]
-    assert cli.main(["sim-arms", "--port", str(port), "--rate", "100", "--seconds", "0.05"]) == 0
+    run = run_cli("sim-arms", "--port", str(port), "--rate", "100", "--seconds", "0.05")
+    assert run.rc == 0, run
     samples = [decode_sample(d, ARMS) for d in _drain(receiver)]
     for arm in ARMS:
         s = next(x for x in samples if x.arm == arm)
@@ -117,7 +119,7 @@ def test_sigterm_ends_it_with_exit_0(receiver):
         first = proc.stdout.readline()
         assert first.startswith("sim-arms: streaming left,right"), (first, proc.stderr.read() if proc.poll() else "")
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=scaled(20))
     finally:
         if proc.poll() is None:
             proc.kill()

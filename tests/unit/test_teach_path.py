@@ -21,6 +21,7 @@ from iiwa_comanip.layers.path import Path
 from iiwa_comanip.pathfile import load_path, save_path
 from iiwa_comanip.pathsimplify import douglas_peucker, drop_close_points, hausdorff_m, poses_from_polyline
 from iiwa_comanip.resources import config_dir
+from iiwa_comanip.timescale import scaled
 
 PAPER = config_dir() / "paths" / "paper_route.toml"
 
@@ -101,7 +102,7 @@ def test_refuses_existing_file_bad_tolerance_and_missing_directory(tmp_path, cap
 
 # --------------------------------------------------------------------------- the daemon (--hw mock)
 
-def test_mock_teach_in_through_the_daemon(tmp_path, capsys) -> None:
+def test_mock_teach_in_through_the_daemon(tmp_path, run_cli) -> None:
     """The daemon on mock hardware, the controller in TEACHING, a simulated operator along a short
     route with one bend: the written path has the bend and lies on the route."""
     ref_file = tmp_path / "short_ref.toml"
@@ -114,12 +115,11 @@ def test_mock_teach_in_through_the_daemon(tmp_path, capsys) -> None:
     assert 'source = "odometry"' in text
     robot.write_text(text.replace('source = "odometry"', 'source = "fused"', 1))
     out = tmp_path / "taught_short.toml"
-    rc = main(["teach-path", "--hw", "mock", "--config", str(robot), "--out", str(out), "--reference",
-               str(ref_file), "--no-ui", "--run-dir", str(tmp_path / "run"), "--max-time", "40"])
-    text = capsys.readouterr().out
-    assert rc == 0, text
-    assert "warning" not in text                                  # no drift warning, no pose faults
-    assert "the simulated operator let go" in text                # ended by the operator, not the time limit
+    run = run_cli("teach-path", "--hw", "mock", "--config", str(robot), "--out", str(out), "--reference",
+                  str(ref_file), "--no-ui", "--run-dir", str(tmp_path / "run"), "--max-time", f"{scaled(40):g}")
+    assert run.rc == 0, run
+    assert "warning" not in run.out, run                         # no drift warning, no pose faults
+    assert "the simulated operator let go" in run.out, run       # ended by the operator, not the time limit
     pf = load_path(out)
     assert pf.path.num_poses == 3                                 # start, bend, end
     assert hausdorff_m(pf.path.poses, ref.poses) < 0.06
@@ -230,6 +230,6 @@ def test_watch_enter_sets_on_a_line_not_on_eof() -> None:
             th = watch_enter(rs, ev)
             ws.write(data)
             ws.close()
-            th.join(timeout=5.0)
+            th.join(timeout=scaled(5.0))
             assert not th.is_alive()
             assert ev.is_set() is expected

@@ -1,0 +1,57 @@
+"""Shared by every test directory.
+
+- pytest-timeout's limit per test scales with the machine-speed factor: ``$IIWA_COMANIP_TIMEOUT_SCALE``
+  (:mod:`iiwa_comanip.timescale`) multiplies the ``timeout`` of pyproject.toml and any
+  ``@pytest.mark.timeout(...)``, as every other machine-speed timeout here;
+- the ``run_cli`` fixture runs a subcommand and keeps stdout *and* stderr for the assertion message.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pytest
+
+from iiwa_comanip.timescale import timeout_scale
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    scale = timeout_scale()
+    if scale == 1.0:
+        return
+    base = float(config.getini("timeout") or 0)
+    for item in items:
+        marker = item.get_closest_marker("timeout")
+        limit = float(marker.args[0]) if marker is not None and marker.args else base
+        if limit > 0:
+            item.add_marker(pytest.mark.timeout(limit * scale), append=False)   # found first
+
+
+@dataclass
+class CliRun:
+    """One ``iiwa-comanip`` command run in-process: its exit code and what it wrote. ``str()`` shows both
+    streams, so ``assert run.rc == 0, run`` explains a failure with the command's own error message."""
+
+    argv: tuple[str, ...]
+    rc: int
+    out: str
+    err: str
+
+    def __str__(self) -> str:
+        return (f"iiwa-comanip {' '.join(self.argv)} -> exit {self.rc}\n--- stdout ---\n{self.out[-4000:]}"
+                f"\n--- stderr ---\n{self.err[-4000:]}")
+
+
+@pytest.fixture
+def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., CliRun]:
+    """``run_cli("simulate", "--path", ...)`` runs ``iiwa_comanip.cli.main`` and returns a :class:`CliRun`."""
+    from iiwa_comanip.cli import main
+
+    def run(*argv: str) -> CliRun:
+        capsys.readouterr()                          # what came before is not this command's
+        rc = main(list(argv))
+        captured = capsys.readouterr()
+        return CliRun(tuple(argv), rc, captured.out, captured.err)
+
+    return run
