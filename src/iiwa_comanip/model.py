@@ -8,7 +8,7 @@ locked at the neutral configuration), so each arm is an n-DoF chain whose config
 exactly that arm's ``q``; frame ids and index maps are resolved once. Per cycle nothing is looked
 up by name and nothing is parsed.
 
-Conventions (``docs/architecture.md``, DESIGN.md):
+Conventions (``docs/design.md``, ``docs/architecture.md``):
 
 * ``base`` is the URDF root frame (``base_link``); gravity is ``[0, 0, -9.81]`` m/s^2 in it.
 * ``J`` is the 6 x n Jacobian of the TCP frame in the TCP (LOCAL) frame, rows ``[v; w]``:
@@ -279,7 +279,7 @@ class ArmModel:
     def compute(self, q: object, tau: object) -> ArmEstimate:
         """``base_R_tcp``, TCP wrench estimate and ``sigma_min`` in one pass (the per-cycle call).
 
-        ``tau``: measured joint torques [Nm] (Pinocchio sign, DESIGN.md). Wrench by damped
+        ``tau``: measured joint torques [Nm] (Pinocchio sign, ``docs/design.md``). Wrench by damped
         least squares, see the module docstring.
         """
         qm = self._vec(q, "q")

@@ -122,3 +122,26 @@ def test_injector_applies_each_injection_once_when_due() -> None:
     inj(runtime, 2.5)
     assert world.arm_link_enabled and world.constant_wrench == (60.0, 0.0, 0.0)
     assert inj.pending == []
+
+
+def test_the_repository_cites_its_own_docs_not_the_brief_outside_it() -> None:
+    """Docstrings and docs cite ``docs/`` (``docs/design.md``), never ``../shared`` or the design brief."""
+    repo = PACKAGE.parents[1]
+    if not (repo / "pyproject.toml").is_file():
+        pytest.skip("the package is not installed from a checkout")
+    files = [p for top in ("src", "docs", "hw", "urdf", "tools") for p in (repo / top).rglob("*")
+             if p.is_file() and p.suffix in (".py", ".md", ".toml", ".txt", ".service", "")
+             and "__pycache__" not in p.parts and ".egg-info" not in str(p)]
+    files.append(repo / "README.md")
+    bad = []
+    for f in files:
+        try:
+            text = f.read_text()
+        except (UnicodeDecodeError, OSError):
+            continue
+        for n, line in enumerate(text.splitlines(), 1):
+            if "../shared" in line or "DESIGN.md" in line or "/work/shared" in line:
+                bad.append(f"{f.relative_to(repo)}:{n}: {line.strip()[:80]}")
+    assert len(files) > 50
+    assert bad == []
+    assert (repo / "docs" / "design.md").is_file()

@@ -5,7 +5,7 @@ mass ``m`` and centre of mass ``c`` (TCP frame). This module measures them on th
 
 Model (linear in the load)
 --------------------------
-At rest (DESIGN.md sign), with ``base_R_tcp`` the TCP orientation, ``G = [0, 0, -g]`` and
+At rest (the sign of ``docs/design.md``), with ``base_R_tcp`` the TCP orientation, ``G = [0, 0, -g]`` and
 ``g_tcp = base_R_tcpᵀ G`` gravity in the TCP frame, the tool's weight applies at the TCP the
 wrench ``F = m·g_tcp``, ``T = c × F = (m c) × g_tcp = -[g_tcp]ₓ (m c)``. With the TCP Jacobian
 ``J = [J_v; J_w]`` (LOCAL frame) the measured torques are ``tau = g(q) − Jᵀ [F; T] + b + noise``,

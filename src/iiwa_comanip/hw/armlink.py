@@ -15,7 +15,7 @@ robot computer. The format is fixed, little-endian, and documented in ``hw/armli
     132    4     uint32      CRC-32 (zlib.crc32, IEEE 802.3) of bytes 0..131
     = 136 bytes; ``struct`` format ``PACKET_FORMAT = "<4sBBHId7d7dI"``
 
-Sign of tau (DESIGN.md): ``tau = g(q) - J^T W_ext`` at rest, the torque the joint applies
+Sign of tau (``docs/design.md``): ``tau = g(q) - J^T W_ext`` at rest, the torque the joint applies
 (Pinocchio's ``rnea`` sign). A sender whose controller reports the other sign negates it
 before sending; the receiver never guesses.
 

@@ -2,7 +2,7 @@
 
 Wheel order FL, FR, RR, RL (ros2_controllers' mecanum_drive_controller); REP-103 base frame
 (x forward, y left, yaw counter-clockwise); ``L = lx + ly`` with ``lx`` the half wheelbase and ``ly``
-the half track. Inverse kinematics (DESIGN.md), wheel speeds [rad/s]::
+the half track. Inverse kinematics (``docs/design.md``), wheel speeds [rad/s]::
 
     FL = (vx − vy − L ω)/r      FR = (vx + vy + L ω)/r
     RR = (vx − vy + L ω)/r      RL = (vx + vy − L ω)/r

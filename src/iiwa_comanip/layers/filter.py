@@ -1,7 +1,7 @@
 """Moving average filter layer (paper sec. 3.2, eq. 11).
 
 ``V_f = (1/K) Σ V_i`` over the last K twists. Before K samples have arrived, the mean of the
-ones received so far (DESIGN.md), so the first output equals the first input.
+ones received so far (``docs/design.md``), so the first output equals the first input.
 
 The mean is recomputed from the ring buffer on every update (``K × dim`` additions, one numpy
 call): unlike a running sum it cannot drift, and a large old sample leaves no residue after it

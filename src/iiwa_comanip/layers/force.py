@@ -8,7 +8,7 @@ TCP frame, is rotated into the robot base frame and the tool's weight is removed
 
 with ``G = [0, 0, −g]ᵀ`` and ``r`` the tool's centre of mass in the TCP frame. The arms are fused
 by their mean (eq. 5, 6) and the fused force/torque is mapped to a twist ``V = [v_x, v_y, ω_z]``
-(eq. 7-10). The thresholds act on the magnitude and the sign is kept (DESIGN.md)::
+(eq. 7-10). The thresholds act on the magnitude and the sign is kept (``docs/design.md``)::
 
     paper:       v = sign(f)·max_v·min(|f|, max_F)/max_F            if |f| ≥ min_F, else 0
     continuous:  v = sign(f)·max_v·clip((|f| − min_F)/(max_F − min_F), 0, 1)

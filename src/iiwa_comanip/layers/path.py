@@ -6,7 +6,7 @@ within distance ``d`` of the polyline, i.e. the union of the capsules around its
 
     lane = { p : dist(p, P) <= d },   dist(p, P) = min_k dist(p, [T_k, T_k+1])
 
-(DESIGN.md, "Where the paper is ambiguous"). Each cycle :meth:`Lane.step` takes the platform pose
+(``docs/design.md``, "The lane"). Each cycle :meth:`Lane.step` takes the platform pose
 ``map_H_base`` (eq. 13), the filtered twist ``V_f = (vx, vy, wz)`` in the base frame (eq. 11) and the
 period ``dt``, and returns the corrected twist ``V_p`` (eq. 27):
 
@@ -281,7 +281,7 @@ class Path:
 
 @dataclass(frozen=True, slots=True)
 class Braking:
-    """Finite braking of the drives, used for the lane's wall margin (DESIGN.md, last ambiguity).
+    """Finite braking of the drives, used for the lane's wall margin (``docs/design.md``, "Finite braking").
 
     ``decel_m_s2`` [m/s^2] > 0, ``jerk_m_s3`` [m/s^3] > 0 (``inf`` = no ramp), ``latency_s`` [s] >= 0
     between a command and the wheels following it. The stopping-distance model is the motion

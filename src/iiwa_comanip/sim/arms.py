@@ -2,7 +2,7 @@
 
 The arms hold still at their holding pose (the platform moves, the arms do not). What they
 carry over the arm link each cycle is exactly what the real arms send: ``q`` (7,) and the
-measured joint torques ``tau`` (7,), with the sign of DESIGN.md::
+measured joint torques ``tau`` (7,), with the sign of ``docs/design.md``::
 
     tau = g(q) − J(q)ᵀ W_tcp + noise + bias                         (model.joint_torques)
 

@@ -27,7 +27,7 @@ Two ways to get the true wheel velocities:
 Kinematics
 ----------
 Forward kinematics of the Mecanum base (wheel order FL, FR, RR, RL, ``L = lx + ly``),
-the pseudo-inverse of the DESIGN.md IK::
+the pseudo-inverse of the IK of ``docs/design.md``::
 
     vx = r/4   ( FL + FR + RR + RL)
     vy = r/4   (-FL + FR - RR + RL)
@@ -105,7 +105,7 @@ def wheels_to_twist(params: PlatformParams, wheel_rad_s: np.ndarray) -> tuple[fl
 
 
 def twist_to_wheels(params: PlatformParams, vx: float, vy: float, wz: float) -> np.ndarray:
-    """Inverse kinematics (DESIGN.md), for tests and the ramp-only harness: twist -> (4,) [rad/s]."""
+    """Inverse kinematics (``docs/design.md``), for tests and the ramp-only harness: twist -> (4,) [rad/s]."""
     r = params.wheel_radius_m
     big_l = params.lx_m + params.ly_m
     return np.array([(vx - vy - big_l * wz) / r, (vx + vy + big_l * wz) / r,
