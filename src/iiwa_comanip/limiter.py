@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 from collections.abc import Sequence
 
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
@@ -42,6 +42,8 @@ from iiwa_comanip.errors import FieldError, LimiterError
 
 if TYPE_CHECKING:
     import numpy as np
+
+    from iiwa_comanip.layers.force import ForceProfile
 
 Twist = tuple[float, float, float]
 
@@ -74,7 +76,7 @@ class MotionLimits:
             object.__setattr__(self, key, float(v))
 
     @classmethod
-    def from_profile(cls, profile: Any) -> MotionLimits:
+    def from_profile(cls, profile: ForceProfile) -> MotionLimits:
         """The limits of a ``ForceProfile`` (or anything with the same attribute names)."""
         return cls(**{key: getattr(profile, key) for key in _LIMIT_FIELDS})
 
