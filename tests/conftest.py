@@ -3,6 +3,8 @@
 - pytest-timeout's limit per test scales with the machine-speed factor: ``$IIWA_COMANIP_TIMEOUT_SCALE``
   (:mod:`iiwa_comanip.timescale`) multiplies the ``timeout`` of pyproject.toml and any
   ``@pytest.mark.timeout(...)``, as every other machine-speed timeout here;
+- hypothesis has no deadline (a test never asserts wall-clock time: its default 200 ms per example
+  failed on a loaded machine);
 - the ``run_cli`` fixture runs a subcommand and keeps stdout *and* stderr for the assertion message.
 """
 
@@ -12,8 +14,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import pytest
+from hypothesis import settings
 
 from iiwa_comanip.timescale import timeout_scale
+
+settings.register_profile("iiwa-comanip", deadline=None)
+settings.load_profile("iiwa-comanip")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -92,6 +92,7 @@ from can.interfaces.virtual import VirtualBus
 
 from iiwa_comanip.errors import ConfigError, HardwareError
 from iiwa_comanip.runtime.pose import PoseEstimate
+from iiwa_comanip.timescale import timeout_scale
 
 if TYPE_CHECKING:
     from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
@@ -127,6 +128,10 @@ LOCKSTEP_T0_S = 30.0
 #: drive timing overrides for lock-step runs (see the module docstring): heartbeats relaxed, the
 #: RPDO timeout as configured. 65 s is the largest 16-bit-millisecond consumer time (0x1016).
 SIM_TIMING: dict[str, float] = {"master_heartbeat_timeout_s": 65.0, "drive_heartbeat_timeout_s": 1.0e6}
+#: the blocking waits of the wall-clock bring-up (boot-up, one SDO exchange) [s], times the machine-speed
+#: factor (``iiwa_comanip.timescale``): a loaded machine stalls canopen's threads for longer than the
+#: robot's 0.5 s SDO timeout, and these waits never enter a result (lock-step begins after them)
+SIM_BRINGUP_S: dict[str, float] = {"bootup_timeout_s": 10.0, "sdo_timeout_s": 5.0}
 _BARRIER_TIMEOUT_S = 2.0
 _MAX_CONSECUTIVE_TIMEOUTS = 5
 _EMCY_BASE = 0x80
@@ -474,7 +479,8 @@ class Simulation:
         from iiwa_comanip.sim.mock_hardware import MockDevices
 
         cfg = self.config
-        dcfg = drive_config(cfg, **SIM_TIMING)
+        k = timeout_scale()
+        dcfg = drive_config(cfg, **SIM_TIMING, **{key: s * k for key, s in SIM_BRINGUP_S.items()})
         channel = f"iiwa-comanip-sim-{id(self):x}-{time.monotonic_ns()}"
         bus = CountingVirtualBus(channel)
         mock_bus = CountingVirtualBus(channel)
