@@ -6,7 +6,9 @@ import math
 
 import pytest
 
-from iiwa_comanip.runtime.supervisor import ArmCheck, FaultCode, SafetyInputs, SafetyLimits, Supervisor
+from iiwa_comanip.runtime.supervisor import (
+    FAULT_TEXTS, UNKNOWN_FAULT_TEXT, ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor,
+)
 
 LIM = SafetyLimits(arm_sample_max_age_s=0.05, max_force_n=150.0, arm_disagreement_n=80.0,
                    min_conditioning=0.02, overrun_streak=5, lane_tolerance_m=0.05)
@@ -104,3 +106,29 @@ def test_outside_lane_only_while_comanipulating() -> None:
 def test_limits_validated(field, value) -> None:
     with pytest.raises(ValueError, match=field):
         SafetyLimits(**{field: value})
+
+
+# ------------------------------------------------------------------ operator texts
+@pytest.mark.parametrize("code", list(FaultCode))
+def test_every_fault_code_has_an_operator_text(code: FaultCode) -> None:
+    """A team that adds a FaultCode adds its text to FAULT_TEXTS: the tablet shows it to the operator."""
+    assert code in FAULT_TEXTS, f"FAULT_TEXTS has no entry for {code.value}"
+    text = FAULT_TEXTS[code]
+    assert 0 < len(text.title) <= 32                        # one line on the tablet's fault card
+    for sentence in (text.what_happened, text.what_to_do):
+        assert 20 <= len(sentence) <= 120 and sentence.endswith(".")
+    words = f"{text.title} {text.what_happened} {text.what_to_do}"
+    # operator language: no code names, identifiers, hex, units of the engineers or the software's words
+    for jargon in ("_", "0x", "FRI", "CAN", "EMCY", "NaN", "sigma", "Jacobian", "RPDO", "N·m", "[", "="):
+        assert jargon not in words, f"{code.value}: {jargon!r} in the operator text {words!r}"
+    others = [t.title for c, t in FAULT_TEXTS.items() if c is not code] + [UNKNOWN_FAULT_TEXT.title]
+    assert text.title not in others                         # the operator can tell faults apart
+
+
+def test_fault_as_dict_carries_the_operator_text() -> None:
+    fault = Fault(FaultCode.FORCE_LIMIT, "left arm force 171 N exceeds the safety maximum 150 N", 12.3456)
+    d = fault.as_dict()
+    assert d == {"code": "FORCE_LIMIT", "message": "left arm force 171 N exceeds the safety maximum 150 N",
+                 "t_s": 12.346, "title": "Pushed too hard",
+                 "what_happened": "The robot stopped: the force on one arm was too high, or the part hit something.",
+                 "what_to_do": "Let go of the part and check that it is free. Press Reset, then push more gently."}

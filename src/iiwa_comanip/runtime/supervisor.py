@@ -24,6 +24,10 @@ code                  condition
 ``POSE_FAULT``        the pose source reports a fault (stale, jump, NaN)
 ``OUTSIDE_LANE``      while co-manipulating, deviation > ``d + lane_tolerance_m`` [m]
 ====================  ==========================================================================
+
+Each code has an operator's text in :data:`FAULT_TEXTS` (what happened, what to do, in the
+workshop's words); :meth:`Fault.as_dict` carries it next to the technical message, and the tablet
+shows it first, with the code and the message behind "details".
 """
 
 from __future__ import annotations
@@ -52,15 +56,92 @@ class FaultCode(str, Enum):  # noqa: UP042 - str() stays "FaultCode.X" in logs (
 
 
 @dataclass(frozen=True, slots=True)
+class OperatorText:
+    """What the operator reads about a fault on the tablet, in the workshop's words (no codes, no units
+    they do not use): a ``title`` of a few words, ``what_happened`` and ``what_to_do``."""
+
+    title: str
+    what_happened: str
+    what_to_do: str
+
+
+#: The operator's text for every :class:`FaultCode` (``tests/unit/test_supervisor.py`` checks that none
+#: is missing): a team that adds a code adds its text here. The code, the technical message and the time
+#: stay on the tablet behind "details".
+FAULT_TEXTS: dict[FaultCode, OperatorText] = {
+    FaultCode.ARM_STALE: OperatorText(
+        "Arm signal lost",
+        "The robot stopped: it no longer receives data from one of its arms.",
+        "Let go of the part. Check that both arm controllers are on and connected, then press Reset."),
+    FaultCode.ARM_MALFORMED: OperatorText(
+        "Damaged arm data",
+        "The robot stopped: it received damaged data from one of its arms.",
+        "Let go of the part and press Reset. If it happens again, call maintenance."),
+    FaultCode.NON_FINITE: OperatorText(
+        "Invalid measurement",
+        "The robot stopped: a sensor gave an impossible reading.",
+        "Let go of the part and press Reset. If it happens again, call maintenance."),
+    FaultCode.FORCE_LIMIT: OperatorText(
+        "Pushed too hard",
+        "The robot stopped: the force on one arm was too high, or the part hit something.",
+        "Let go of the part and check that it is free. Press Reset, then push more gently."),
+    FaultCode.ARM_DISAGREEMENT: OperatorText(
+        "Uneven force on the arms",
+        "The robot stopped: its two arms felt very different forces, as if the part were caught or twisted.",
+        "Let go of the part and check that it is free and held evenly, then press Reset."),
+    FaultCode.SINGULARITY: OperatorText(
+        "Arm stretched too far",
+        "The robot stopped: an arm is in a position where it cannot feel your push reliably.",
+        "Let go of the part. Call the robot specialist to bring the arm back to its carrying pose."),
+    FaultCode.DRIVE_FAULT: OperatorText(
+        "Wheel drive fault",
+        "The robot stopped: a wheel drive reported a fault.",
+        "Check that nothing blocks the wheels, then press Reset. If it does not clear, call maintenance."),
+    FaultCode.CAN_ERROR: OperatorText(
+        "No contact with the wheels",
+        "The robot stopped: it cannot talk to its wheel drives.",
+        "Press Reset. If it does not clear, call maintenance."),
+    FaultCode.LOOP_OVERRUN: OperatorText(
+        "Controller overloaded",
+        "The robot stopped: its computer fell behind.",
+        "Press Reset. If it happens again, call maintenance."),
+    FaultCode.POSE_FAULT: OperatorText(
+        "Position lost",
+        "The robot stopped: it is no longer sure where it is on the floor.",
+        "Check that nothing covers the robot's position sensors, then press Reset."),
+    FaultCode.OUTSIDE_LANE: OperatorText(
+        "Outside the lane",
+        "The robot stopped: it left the lane around the path.",
+        "Press Reset. The robot must be back inside the lane (see the map) before you press Start."),
+    FaultCode.INTERNAL: OperatorText(
+        "Software error",
+        "The robot stopped because of an error in its software.",
+        "Press Reset. If it happens again, call maintenance and show them the details."),
+}
+
+#: shown for a code without an entry in :data:`FAULT_TEXTS` (a test keeps the table complete)
+UNKNOWN_FAULT_TEXT = OperatorText("Robot stopped", "The robot stopped because of a fault.",
+                                  "Let go of the part and press Reset. If it does not clear, call maintenance.")
+
+
+@dataclass(frozen=True, slots=True)
 class Fault:
-    """A latched reason to stop: ``code`` for machines, ``message`` for people."""
+    """A latched reason to stop: ``code`` for machines, ``message`` for engineers; :attr:`text` (from
+    :data:`FAULT_TEXTS`) for the operator."""
 
     code: FaultCode
     message: str
     t_s: float = 0.0
 
+    @property
+    def text(self) -> OperatorText:
+        return FAULT_TEXTS.get(self.code, UNKNOWN_FAULT_TEXT)
+
     def as_dict(self) -> dict[str, object]:
-        return {"code": self.code.value, "message": self.message, "t_s": round(self.t_s, 3)}
+        """``code``, ``message``, ``t_s`` [s] and the operator's ``title``, ``what_happened``, ``what_to_do``."""
+        text = self.text
+        return {"code": self.code.value, "message": self.message, "t_s": round(self.t_s, 3),
+                "title": text.title, "what_happened": text.what_happened, "what_to_do": text.what_to_do}
 
 
 @dataclass(frozen=True, slots=True)
