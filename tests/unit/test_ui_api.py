@@ -6,6 +6,8 @@ import json
 import math
 import queue
 import threading
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,13 +16,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from iiwa_comanip.errors import ConfigError
+from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.ui.bridge import (
-    SLOT_HEADER, TOKEN_ENV, StatusSlot, UiBridge, UiCommand, UiConfig, apply_overrides, encode_status,
+    SLOT_HEADER, TOKEN_ENV, StatusSlot, UiBridge, UiCatalog, UiCommand, UiConfig, apply_overrides, encode_status,
     parse_bind,
 )
 from iiwa_comanip.ui.fake import eq28
 from iiwa_comanip.ui.server import ServerCore, create_app, sanitize_status
 
+REPO = Path(__file__).resolve().parents[2]
 TOKEN = "s3cret-token-for-tests"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 PATHS = ["hall-a", "hall-b"]
@@ -39,12 +43,14 @@ class FakeClock:
 class Harness:
     """Server core over an in-process slot and a bounded queue standing in for the loop."""
 
-    def __init__(self, **cfg_kw: object) -> None:
+    def __init__(self, catalog: UiCatalog | None = None, paths: list[str] = PATHS, profiles: list[str] = PROFILES,
+                 **cfg_kw: object) -> None:
         self.cfg = UiConfig(token=TOKEN, **cfg_kw)  # type: ignore[arg-type]
         self.slot = StatusSlot(bytearray(self.cfg.slot_bytes), threading.Lock())
         self.commands: queue.Queue = queue.Queue(maxsize=8)
         self.clock = FakeClock()
-        self.core = ServerCore(self.cfg, PATHS, PROFILES, self.slot.read, self.commands.put_nowait, clock=self.clock)
+        self.core = ServerCore(self.cfg, paths, profiles, self.slot.read, self.commands.put_nowait, clock=self.clock,
+                               catalog=catalog)
         self.client = TestClient(create_app(self.core))
         self.client.__enter__()  # one event loop for the whole test, lifespan (status poller) running
 
@@ -100,6 +106,53 @@ def test_pages_and_assets_are_served_locally(h: Harness) -> None:
         text = r.text.replace('xmlns="http://www.w3.org/2000/svg"', "")
         assert "http://" not in text and "https://" not in text and "//cdn" not in text, f"{url}: external resource"
     assert h.client.get("/", follow_redirects=False).headers["location"] == "/tablet"
+
+
+def test_ui_config_carries_the_daemons_defaults_from_its_config() -> None:
+    """Lane width and profile defaults, profile thresholds, footprint and force limit: the numbers of the
+    shipped config files, read here with tomllib (not through the config loader)."""
+    robot = tomllib.loads((REPO / "config/robot.toml").read_text())
+    prof = tomllib.loads((REPO / "config/profiles.toml").read_text())["profile"]
+    config = load_config(None)
+    h = Harness(catalog=UiCatalog.from_config(config), paths=sorted(config.paths.paths),
+                profiles=sorted(config.profiles.profiles), link_timeout_s=2.5)
+    try:
+        cfg = h.client.get("/api/ui-config").json()
+    finally:
+        h.close()
+    assert cfg["default_lane_half_width_m"] == robot["paths"]["lane_half_width_m"] == 0.25
+    assert cfg["default_profile"] == robot["profiles"]["default"]
+    assert cfg["link_timeout_s"] == 2.5
+    assert sorted(cfg["profile_info"]) == sorted(prof)
+    for name, info in cfg["profile_info"].items():
+        assert info == {k: prof[name][k] for k in ("min_force_n", "max_force_n", "max_speed_m_s")}
+    plat = robot["platform"]
+    assert cfg["footprint"] == {"length_m": pytest.approx(2 * (plat["lx_m"] + plat["wheel_radius_m"])),
+                                "width_m": pytest.approx(2 * (plat["ly_m"] + plat["wheel_radius_m"]))}
+    assert cfg["max_arm_force_n"] == robot.get("safety", {}).get("max_force_n", 150.0)
+
+
+def test_path_geometry_for_the_map() -> None:
+    config = load_config(None)
+    names = sorted(config.paths.paths)
+    h = Harness(catalog=UiCatalog.from_config(config), paths=names[1:])   # the first one: not offered
+    try:
+        r = h.client.get("/api/paths/" + names[1])
+        hidden = h.client.get("/api/paths/" + names[0])
+        missing = h.client.get("/api/paths/nowhere")
+    finally:
+        h.close()
+    assert r.status_code == 200
+    body = r.json()
+    docs = [tomllib.loads(f.read_text()) for f in sorted((REPO / "config/paths").glob("*.toml"))]
+    poses = next(d["pose"] for d in docs if d["name"] == names[1])
+    assert body["name"] == names[1] and len(body["poses"]) == len(poses)
+    for got, want in zip(body["poses"], poses):
+        assert got == pytest.approx([want["x"], want["y"], math.radians(want["yaw_deg"])])
+    length = sum(math.hypot(b["x"] - a["x"], b["y"] - a["y"]) for a, b in zip(poses, poses[1:]))
+    assert body["length_m"] == pytest.approx(length)
+    assert hidden.status_code == 404 and "error" in hidden.json()
+    assert missing.status_code == 404 and names[1] in missing.json()["error"]
 
 
 def test_unknown_route_is_json_404(h: Harness) -> None:
@@ -348,6 +401,16 @@ def test_config_validation_names_the_key() -> None:
         UiConfig(token="t", projector_rotation_deg=45)
     with pytest.raises(ConfigError, match="status_rate_hz"):
         UiConfig(token="t", status_rate_hz=5)
+    for bad in (0.1, 11.0, math.nan):
+        with pytest.raises(ConfigError, match="link_timeout_s"):
+            UiConfig(token="t", link_timeout_s=bad)
+
+
+def test_tablet_url_carries_the_token_in_the_fragment() -> None:
+    bridge = UiBridge()
+    assert bridge.tablet_url == ""
+    bridge._url, bridge._token = "http://127.0.0.1:8080", "a b&c#d"     # as start() leaves them
+    assert bridge.tablet_url == "http://127.0.0.1:8080/tablet#token=a%20b%26c%23d"
 
 
 def test_overrides_from_command_line_and_environment() -> None:

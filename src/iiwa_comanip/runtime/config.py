@@ -254,6 +254,9 @@ class UiSection:
     projector_rotation_deg: int = opt(0, doc="rotation of the projected arrow page", unit="deg",
                                       choices=(0, 90, 180, 270))
     projector_flip: bool = opt(False, doc="mirror the projected page (rear projection)")
+    link_timeout_s: float = opt(1.0, doc="the tablet and projector show \"no link\" and refuse every command "
+                                "when no fresh status (its stamp advancing) came for this long", unit="s",
+                                lo=0.2, hi=10.0)
     token_from_env: bool = derived(False)
 
 

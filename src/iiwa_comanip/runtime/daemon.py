@@ -398,14 +398,16 @@ class Daemon:
         opt = self.options
         if not (cfg.ui.enabled if opt.ui is None else opt.ui):
             return
-        from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
+        from iiwa_comanip.ui.bridge import UiBridge, UiCatalog, UiConfig, apply_overrides
 
         ui_cfg = apply_overrides(UiConfig(token=cfg.ui.token, bind_host=cfg.ui.bind_host, port=cfg.ui.port,
                                           projector_rotation_deg=cfg.ui.projector_rotation_deg,
-                                          projector_flip=cfg.ui.projector_flip), opt.ui_bind)
+                                          projector_flip=cfg.ui.projector_flip,
+                                          link_timeout_s=cfg.ui.link_timeout_s), opt.ui_bind)
         ui = self.ui = UiBridge()
         try:
-            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
+            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles),
+                     catalog=UiCatalog.from_config(cfg, controller.paths))
             log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
         except UiError as exc:
             if not opt.ui_optional:

@@ -33,10 +33,15 @@ import queue
 import struct
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, TypedDict
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 from collections.abc import Callable, Mapping
+from urllib.parse import quote
 
 from iiwa_comanip.errors import ConfigError, UiError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.layers.path import Path as RoutePath
+    from iiwa_comanip.runtime.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -102,10 +107,16 @@ class Leds(TypedDict):
     right: bool
 
 
-class Fault(TypedDict):
-    """A latched fault: ``code`` (stable identifier) and ``message`` (for the operator)."""
+class Fault(TypedDict, total=False):
+    """A latched fault (:meth:`iiwa_comanip.runtime.supervisor.Fault.as_dict`): ``code`` (stable
+    identifier), ``message`` (technical, for engineers), ``t_s`` [s]; the operator's ``title``,
+    ``what_happened`` and ``what_to_do`` (``supervisor.FAULT_TEXTS``)."""
     code: str
     message: str
+    t_s: float
+    title: str
+    what_happened: str
+    what_to_do: str
 
 
 class LoopStats(TypedDict):
@@ -185,6 +196,7 @@ class UiConfig:
     auth_failures_per_s: float = 2.0      #: failed-token attempts before 429 (slows guessing)
     max_lane_half_width_m: float = 3.0    #: largest lane half width a Start may ask for [m]
     slot_bytes: int = DEFAULT_SLOT_BYTES  #: status slot size; larger statuses are dropped
+    link_timeout_s: float = 1.0           #: the pages show "no link" when no fresh status came for this long [s]
 
     def __post_init__(self) -> None:
         where = "[ui]"
@@ -208,6 +220,8 @@ class UiConfig:
             raise ConfigError(where, "ui.command_burst", self.command_burst, "an integer >= 1")
         if self.slot_bytes < 4096:
             raise ConfigError(where, "ui.slot_bytes", self.slot_bytes, "an integer >= 4096")
+        if not (isinstance(self.link_timeout_s, (int, float)) and 0.2 <= self.link_timeout_s <= 10.0):
+            raise ConfigError(where, "ui.link_timeout_s", self.link_timeout_s, "a time in [0.2, 10] s")
 
     @property
     def bind(self) -> str:
@@ -235,6 +249,67 @@ def apply_overrides(cfg: UiConfig, ui_bind: str | None = None,
     if token:
         changes["token"] = token
     return replace(cfg, **changes) if changes else cfg
+
+
+# --------------------------------------------------------------------------- what the daemon offers
+PoseTuple = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ProfileInfo:
+    """What the tablet tells the operator about a force profile: the push at which the platform
+    starts to move (``min_force_n`` [N]), the push for full speed (``max_force_n`` [N]) and that
+    speed (``max_speed_m_s`` [m/s]) (``layers.force.ForceProfile``, eq. 8-10)."""
+    min_force_n: float
+    max_force_n: float
+    max_speed_m_s: float
+
+
+@dataclass(frozen=True)
+class UiCatalog:
+    """What the pages show besides the status, taken from the daemon's config.
+
+    ``paths``: name -> poses ``(x [m], y [m], yaw [rad])`` in the map frame (``GET /api/paths/{name}``,
+    for the map); ``profiles``: name -> :class:`ProfileInfo`; ``default_profile`` and
+    ``default_lane_half_width_m`` [m]: what a Start uses when the operator does not choose
+    (``profiles.default``, ``paths.lane_half_width_m``); ``footprint_length_m`` / ``footprint_width_m``
+    [m]: the platform's outline on the map, x forward / y left (the wheels' outline from
+    ``[platform]``); ``max_arm_force_n`` [N]: the supervisor's force limit on one arm
+    (``safety.max_force_n``). Every field may be empty: the pages then leave that part out.
+    """
+    paths: Mapping[str, tuple[PoseTuple, ...]] = field(default_factory=dict)
+    profiles: Mapping[str, ProfileInfo] = field(default_factory=dict)
+    default_profile: str | None = None
+    default_lane_half_width_m: float | None = None
+    footprint_length_m: float | None = None
+    footprint_width_m: float | None = None
+    max_arm_force_n: float | None = None
+
+    @classmethod
+    def from_config(cls, config: Config, paths: Mapping[str, RoutePath] | None = None) -> UiCatalog:
+        """From the daemon's config; ``paths`` (default: the configured ones) as the controller has them."""
+        routes = config.paths.paths if paths is None else paths
+        plat = config.platform
+        return cls(
+            paths={name: tuple((float(x), float(y), float(yaw)) for x, y, yaw in p.poses)
+                   for name, p in sorted(routes.items())},
+            profiles={name: ProfileInfo(float(p.min_force_n), float(p.max_force_n), float(p.max_speed_m_s))
+                      for name, p in sorted(config.profiles.profiles.items())},
+            default_profile=config.profiles.default,
+            default_lane_half_width_m=float(config.paths.lane_half_width_m),
+            footprint_length_m=2.0 * (plat.lx_m + plat.wheel_radius_m),
+            footprint_width_m=2.0 * (plat.ly_m + plat.wheel_radius_m),
+            max_arm_force_n=float(config.safety.max_force_n))
+
+    def defaults(self) -> dict[str, Any]:
+        """The JSON ``/api/ui-config`` adds: everything but the path geometry."""
+        return {"default_profile": self.default_profile,
+                "default_lane_half_width_m": self.default_lane_half_width_m,
+                "profile_info": {name: {"min_force_n": p.min_force_n, "max_force_n": p.max_force_n,
+                                        "max_speed_m_s": p.max_speed_m_s} for name, p in self.profiles.items()},
+                "footprint": ({"length_m": self.footprint_length_m, "width_m": self.footprint_width_m}
+                              if self.footprint_length_m and self.footprint_width_m else None),
+                "max_arm_force_n": self.max_arm_force_n}
 
 
 # --------------------------------------------------------------------------- commands
@@ -320,15 +395,18 @@ class UiBridge:
         self._period_s = 1.0 / 20.0
         self._next_publish_s = -math.inf
         self._url = ""
+        self._token = ""
         self.published = 0          #: statuses written to the slot
         self.dropped = 0            #: statuses dropped (slot busy, too large, not encodable)
         self.bad_commands = 0       #: queue items that were not well-formed commands
 
     # -- daemon side ------------------------------------------------------------------
     def start(self, ui_config: UiConfig, paths: list[str], profiles: list[str],
-              ready_timeout_s: float = 20.0) -> None:
+              ready_timeout_s: float = 20.0, catalog: UiCatalog | None = None) -> None:
         """Spawn the server process and wait until it listens (not called from the loop).
 
+        ``paths`` / ``profiles``: the names a command may use; ``catalog``: the path geometry and the
+        defaults the pages show (:class:`UiCatalog`; none: names only).
         Raises :class:`~iiwa_comanip.errors.UiError` if it cannot bind or does not come up.
         """
         if self._proc is not None:
@@ -343,7 +421,7 @@ class UiBridge:
         ready_rx, ready_tx = self._ctx.Pipe(duplex=False)
         self._proc = self._ctx.Process(
             target=server.child_main, name="iiwa-comanip-ui", daemon=True,
-            args=(cfg, list(paths), list(profiles), buf, lock, commands, ready_tx))
+            args=(cfg, list(paths), list(profiles), buf, lock, commands, ready_tx, catalog or UiCatalog()))
         hidden = os.environ.pop(TOKEN_ENV, None)  # the child gets the token by pipe, not environment
         try:
             self._proc.start()
@@ -368,6 +446,7 @@ class UiBridge:
         host = msg["host"]
         shown = f"[{host}]" if ":" in host else host
         self._url = f"http://{shown}:{msg['port']}"
+        self._token = cfg.token
         log.info("UI server at %s (pid %d)", self._url, self._proc.pid)
 
     def attach(self, slot: StatusSlot, commands: Any, status_rate_hz: float) -> None:
@@ -398,6 +477,12 @@ class UiBridge:
     def url(self) -> str:
         """``http://host:port`` the server listens on ("" before :meth:`start`)."""
         return self._url
+
+    @property
+    def tablet_url(self) -> str:
+        """The tablet page with the token in its fragment (``/tablet#token=...``: the page keeps it and
+        clears the address bar; a fragment never reaches the server or its logs). "" before :meth:`start`."""
+        return f"{self._url}/tablet#token={quote(self._token, safe='')}" if self._url else ""
 
     @property
     def pid(self) -> int | None:

@@ -5,8 +5,10 @@ Endpoints (every error is JSON ``{"error": "..."}``):
 ======================  ======  ===================================================================
 ``/api/status``         GET     latest status (:class:`~iiwa_comanip.ui.bridge.UiStatus`), 503 before the first
 ``/api/paths``          GET     ``{"paths": [...]}`` the names a Start may use
+``/api/paths/{name}``   GET     ``{"name", "poses": [[x, y, yaw], ...], "length_m"}`` the path for the map, 404 unknown
 ``/api/profiles``       GET     ``{"profiles": [...]}``
-``/api/ui-config``      GET     projector rotation/flip, status rate, max lane half width
+``/api/ui-config``      GET     projector rotation/flip, status rate, link timeout, max lane half width, and the
+                                daemon's defaults (:meth:`~iiwa_comanip.ui.bridge.UiCatalog.defaults`)
 ``/api/stream``         WS      the status as JSON text at up to ``status_rate_hz`` (default 20 Hz)
 ``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?}``
 ``/api/cancel``         POST    empty body or ``{}``
@@ -42,7 +44,7 @@ import queue
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from importlib import resources
 from pathlib import Path
@@ -55,7 +57,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiConfig
+from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiCatalog, UiConfig
 
 log = logging.getLogger(__name__)
 
@@ -218,16 +220,18 @@ class ServerCore:
     """Everything the app needs, injectable for tests.
 
     ``read_status(last_seq) -> (seq, payload | None)`` (a :meth:`StatusSlot.read`);
-    ``submit(item)`` puts ``(id, kind, args)`` towards the loop, raising ``queue.Full`` when full.
+    ``submit(item)`` puts ``(id, kind, args)`` towards the loop, raising ``queue.Full`` when full;
+    ``catalog``: the path geometry and defaults the pages show (:class:`~iiwa_comanip.ui.bridge.UiCatalog`).
     """
 
     def __init__(self, cfg: UiConfig, paths: list[str], profiles: list[str],
                  read_status: Callable[[int], tuple[int, bytes | None]],
                  submit: Callable[[tuple[int, str, dict[str, Any]]], None],
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, catalog: UiCatalog | None = None) -> None:
         self.cfg = cfg
         self.paths = list(paths)
         self.profiles = list(profiles)
+        self.catalog = catalog or UiCatalog()
         self.read_status = read_status
         self.submit = submit
         self.cache = StatusCache()
@@ -340,8 +344,11 @@ def _add_error_handlers(app: FastAPI) -> None:
 
 
 def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
-    """The open, read-only GET endpoints: status, paths, profiles, ui-config."""
+    """The open, read-only GET endpoints: status, paths (names and geometry), profiles, ui-config."""
     cfg = core.cfg
+    geometry = {name: json.dumps({"name": name, "poses": [list(p) for p in poses],
+                                  "length_m": _polyline_length_m(poses)}, separators=(",", ":"))
+                for name, poses in core.catalog.paths.items() if name in core.paths}
 
     @app.get("/api/status")
     async def status() -> Response:
@@ -354,6 +361,13 @@ def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
     async def paths() -> dict[str, Any]:
         return {"paths": core.paths}
 
+    @app.get("/api/paths/{name}")
+    async def path_geometry(name: str) -> Response:
+        text = geometry.get(name)
+        if text is None:
+            raise ApiError(404, f"no path {name!r}; known: {sorted(geometry)}")
+        return Response(text, media_type="application/json")
+
     @app.get("/api/profiles")
     async def profiles() -> dict[str, Any]:
         return {"profiles": core.profiles}
@@ -363,8 +377,15 @@ def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
         return {"projector_rotation_deg": cfg.projector_rotation_deg,
                 "projector_flip": cfg.projector_flip,
                 "status_rate_hz": cfg.status_rate_hz,
+                "link_timeout_s": cfg.link_timeout_s,
                 "max_lane_half_width_m": cfg.max_lane_half_width_m,
-                "routes": list(ROUTES)}
+                "routes": list(ROUTES),
+                **core.catalog.defaults()}
+
+
+def _polyline_length_m(poses: Sequence[Sequence[float]]) -> float:
+    """Arc length of the poses' positions [m]."""
+    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(poses)))
 
 
 def _add_stream_route(app: FastAPI, core: ServerCore) -> None:
@@ -502,7 +523,7 @@ def _bind(host: str, port: int) -> socket.socket:
 
 
 def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, lock: Any,
-               commands: Any, ready_tx: Any) -> None:
+               commands: Any, ready_tx: Any, catalog: UiCatalog | None = None) -> None:
     """Entry point of the server process (spawned by :class:`~iiwa_comanip.ui.bridge.UiBridge`)."""
     import multiprocessing as mp
 
@@ -516,7 +537,7 @@ def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, l
         ready_tx.close()
         return
     slot = StatusSlot(buf, lock)
-    core = ServerCore(cfg, paths, profiles, slot.read, commands.put_nowait)
+    core = ServerCore(cfg, paths, profiles, slot.read, commands.put_nowait, catalog=catalog)
     app = create_app(core)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
                             ws="websockets-sansio", ws_max_size=4096, limit_concurrency=128,
