@@ -13,6 +13,8 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--autoplay-policy=no-user-gesture-required"]
 #: screenshots for a person to look at (never committed); set IIWA_COMANIP_SHOTS to change
 SHOTS = Path(os.environ.get("IIWA_COMANIP_SHOTS", "/tmp/iiwa-comanip-e2e"))
+#: set to docs/img to refresh the screenshots the README shows (tests/e2e/test_ui_screens.py takes them)
+DOC_SHOTS = os.environ.get("IIWA_COMANIP_DOC_SHOTS", "")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -47,8 +49,12 @@ def page(browser):
     assert errors == [], f"JavaScript errors on the page: {errors}"
 
 
-def shot(page, name: str) -> Path:
+def shot(page, name: str, doc: bool = False) -> Path:
+    """A screenshot under SHOTS; with ``doc``, also under DOC_SHOTS when that is set (the README's)."""
     SHOTS.mkdir(parents=True, exist_ok=True)
     path = SHOTS / f"{name}.png"
     page.screenshot(path=str(path))
+    if doc and DOC_SHOTS:
+        Path(DOC_SHOTS).mkdir(parents=True, exist_ok=True)
+        (Path(DOC_SHOTS) / f"{name}.png").write_bytes(path.read_bytes())
     return path

@@ -18,10 +18,12 @@ import pytest
 
 from .conftest import shot
 from .test_ui_pages import angle_diff_deg, drawn_floor_angle_deg, eq28_deg, wait_state
+from .test_ui_screens import assert_no_guidance, assert_no_link_screen
 
 REPO = Path(__file__).resolve().parents[2]
 TOKEN = "daemon-e2e-token-42"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+PROCS: dict[str, subprocess.Popen] = {}     #: daemon URL -> its process (the lost-link test stops it)
 
 
 def free_port() -> int:
@@ -54,6 +56,7 @@ def daemon(tmp_path_factory):
     if status is None:
         proc.kill()
         pytest.fail(f"daemon did not serve /api/status: {(run_dir / 'stderr.log').read_text()[-2000:]}")
+    PROCS[url] = proc
     yield url
     proc.send_signal(signal.SIGTERM)
     try:
@@ -142,3 +145,51 @@ def test_security_cases_leave_the_daemon_unchanged(daemon: str) -> None:
     assert after["state"] == before["state"]
     assert after["last_command_result"] == before["last_command_result"]
     assert math.isclose(after["pose"]["x"], before["pose"]["x"], abs_tol=0.01)
+
+
+def test_lost_link_on_both_pages_when_the_daemon_stops(daemon: str, browser) -> None:
+    """SIGSTOP the daemon (its loop stops; the UI server process, its child, keeps serving the last
+    status): both pages notice within ui.link_timeout_s, a page opened meanwhile too, and both come back
+    after SIGCONT. Last in this module: the daemon may come back faulted (its inputs went stale)."""
+    robot = tomllib.loads((REPO / "config/robot.toml").read_text())
+    timeout_ms = 1000 * robot["ui"]["link_timeout_s"] + 5000
+    proc = PROCS[daemon]
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    proj_ctx = browser.new_context(viewport={"width": 800, "height": 600})
+    try:
+        tablet = ctx.new_page()
+        tablet.goto(f"{daemon}/tablet#token={TOKEN}")
+        tablet.wait_for_function("() => document.body.dataset.ready === 'true'")
+        # the lane width and profile the tablet offers are the daemon's config, not the page's own
+        assert tablet.input_value("#lane") == f"{robot['paths']['lane_half_width_m']:g}"
+        assert tablet.input_value("#profile") == robot["profiles"]["default"]
+        projector = proj_ctx.new_page()
+        projector.goto(daemon + "/projector")
+        for pg in (tablet, projector):
+            pg.wait_for_function("() => document.body.dataset.link === 'up'", timeout=30000)
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            for pg in (tablet, projector):
+                pg.wait_for_function("() => document.body.dataset.link === 'stale'", timeout=timeout_ms)
+            assert_no_link_screen(tablet, "The robot's status has stopped updating.")
+            assert_no_guidance(projector, "the robot's status is not updating")
+            late = proj_ctx.new_page()
+            late.goto(daemon + "/projector")
+            late.wait_for_timeout(timeout_ms - 4000)
+            assert late.evaluate("document.body.dataset.link") == "stale"
+            assert_no_guidance(late, "the robot's status is not updating")
+            shot(tablet, "daemon-tablet-no-link")
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        for pg in (tablet, projector, late):
+            pg.wait_for_function("() => document.body.dataset.link === 'up'", timeout=30000)
+        assert tablet.locator("#nolink").is_hidden() and tablet.locator("#cancel").is_enabled()
+        assert projector.locator("#noguide").is_hidden()
+        st = get_status(daemon)
+        if st["state"] == "FAULT":          # the operator reads what happened, not the code
+            tablet.wait_for_function("() => document.body.dataset.state === 'FAULT'")
+            assert tablet.locator("#fault-title").inner_text() == st["faults"][0]["title"]
+            httpx.post(daemon + "/api/reset", headers=AUTH)
+    finally:
+        ctx.close()
+        proj_ctx.close()

@@ -3,6 +3,7 @@ over the fake controller (iiwa_comanip.ui.fake)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -10,8 +11,9 @@ import time
 import httpx
 import pytest
 
+from iiwa_comanip.runtime.supervisor import FAULT_TEXTS, FaultCode
 from iiwa_comanip.ui.bridge import UiBridge, UiConfig
-from iiwa_comanip.ui.fake import FakeController, FakeLoop
+from iiwa_comanip.ui.fake import FakeController, FakeLoop, demo_catalog
 
 from .conftest import shot
 
@@ -21,17 +23,40 @@ PROFILES = ["normal", "slow"]
 POSE = (1.0, 2.0, 0.5)     # known platform pose (x, y, yaw) in the map frame
 
 
+LANE_DEFAULT_M = 0.35      # the rig's "daemon default" lane half width (catalog and fake controller agree)
+LINK_TIMEOUT_S = 2.0       # the rig's ui.link_timeout_s (a loaded machine may pause the fake loop for a second)
+
+
 class Rig:
     def __init__(self, **cfg) -> None:
         self.bridge = UiBridge()
-        self.bridge.start(UiConfig(token=TOKEN, port=0, **cfg), list(PATHS), PROFILES)
-        self.loop = FakeLoop(self.bridge, FakeController(PATHS, PROFILES, pose=POSE)).start()
+        self.cfg = UiConfig(token=TOKEN, **{"port": 0, "link_timeout_s": LINK_TIMEOUT_S, **cfg})
+        self.catalog = demo_catalog(PATHS, PROFILES, lane_half_width_m=LANE_DEFAULT_M)
+        self.bridge.start(self.cfg, list(PATHS), PROFILES, catalog=self.catalog)
+        self.loop = FakeLoop(self.bridge, FakeController(PATHS, PROFILES, pose=POSE,
+                                                         lane_half_width_m=LANE_DEFAULT_M)).start()
         self.url = self.bridge.url
 
     def reset(self, **kw) -> FakeController:
         with self.loop.lock:
-            self.loop.ctrl = FakeController(PATHS, PROFILES, pose=POSE, **kw)
+            self.loop.hold = None
+            kw = {"pose": POSE, "lane_half_width_m": LANE_DEFAULT_M, **kw}
+            self.loop.ctrl = FakeController(PATHS, PROFILES, **kw)
             return self.loop.ctrl
+
+    def hold(self, how: str | None) -> None:
+        """``"silent"``: the loop publishes nothing; ``"frozen"``: the same status again and again; None: run."""
+        with self.loop.lock:
+            self.loop.hold = how
+
+    def stop_server(self) -> None:
+        self.bridge.stop()
+
+    def restart_server(self) -> None:
+        """The server again on the same port (the pages reconnect by themselves)."""
+        port = int(self.url.rsplit(":", 1)[1])
+        self.bridge.start(dataclasses.replace(self.cfg, port=port), list(PATHS), PROFILES, catalog=self.catalog)
+        assert self.bridge.url == self.url
 
     def status(self) -> dict:
         return httpx.get(self.url + "/api/status").json()
@@ -99,16 +124,29 @@ def test_arrival_plays_the_destination_cue_once(rig: Rig, page) -> None:
 
 
 def test_reset_after_a_fault(rig: Rig, page) -> None:
+    """The operator reads what happened and what to do; the code and the message are under Details."""
     ctrl = rig.reset()
     with rig.loop.lock:
-        ctrl.inject_fault("ARM_LINK_LOST", "no sample from the left arm for 0.12 s")
+        ctrl.inject_fault("ARM_STALE", "left arm sample is 120 ms old (limit 50 ms)")
     open_tablet(page, rig.url, state="FAULT")
-    assert page.locator("#faults").inner_text() == "ARM_LINK_LOST: no sample from the left arm for 0.12 s"
+    text = FAULT_TEXTS[FaultCode.ARM_STALE]
+    assert page.locator("#fault-card").is_visible()
+    assert page.locator("#fault-title").inner_text() == text.title
+    assert page.locator("#fault-what").inner_text() == text.what_happened
+    assert page.locator("#fault-todo").inner_text() == text.what_to_do
+    card = page.locator("#fault-card").inner_text()
+    assert "ARM_STALE" not in card and "120 ms" not in card          # no developer detail up front
+    assert page.locator("#details").is_hidden()
+    page.click("#fault-details")
+    details = page.locator("#d-faults").inner_text()
+    assert "ARM_STALE" in details and "left arm sample is 120 ms old (limit 50 ms)" in details
+    page.click("#details-close")
     assert page.locator("#start").is_disabled() and page.locator("#reset").is_enabled()
     shot(page, "tablet-fault")
     page.click("#reset")
     wait_state(page, "IDLE")
-    assert page.locator("#faults").inner_text() == ""
+    assert page.locator("#fault-card").is_hidden()
+    assert page.locator("#d-faults").inner_text() == "none"
 
 
 def test_refused_start_is_shown(rig: Rig, page) -> None:

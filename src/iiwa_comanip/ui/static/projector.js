@@ -6,6 +6,9 @@
 // SVG rotates clockwise for positive angles (its y axis points down), hence rotate(-theta).
 // Mounting correction (config): mirror left-right if projector_flip, then rotate the picture
 // counter-clockwise by projector_rotation_deg: transform = rotate(-rot) scale(-1, 1).
+//
+// Without fresh statuses (link down, or the loop's stamp not advancing within the link timeout)
+// nothing of the guidance stays on the floor: a neutral grey "no guidance" screen instead.
 "use strict";
 
 const RAD2DEG = 180 / Math.PI;
@@ -14,12 +17,14 @@ const NEAR_M = 0.3;          // arrow turns white when the next pose is this clo
 
 const els = {
   scene: document.getElementById("scene"),
+  guide: document.getElementById("guide"),
+  noguide: document.getElementById("noguide"),
+  why: document.getElementById("noguide-why"),
   arrow: document.getElementById("arrow"),
   movement: document.getElementById("movement"),
   arrived: document.getElementById("arrived"),
   fault: document.getElementById("fault"),
   distance: document.getElementById("distance"),
-  link: document.getElementById("link"),
 };
 
 function show(el, on) { el.classList.toggle("hidden", !on); }
@@ -36,7 +41,7 @@ function render(st) {
   const state = st.state || "IDLE";
   document.body.dataset.state = state;
   const arrow = st.arrow;
-  const active = state === "COMANIPULATING" && arrow && typeof arrow.angle_rad === "number";
+  const active = state === "COMANIPULATING" && arrow && isNum(arrow.angle_rad);
   show(els.arrow, active);
   if (active) {
     const deg = arrow.angle_rad * RAD2DEG;
@@ -48,7 +53,7 @@ function render(st) {
     els.distance.textContent = "";
   }
   const mv = st.movement;
-  const moving = active && mv && typeof mv.angle_rad === "number" && mv.speed_m_s >= MIN_MOVE_M_S;
+  const moving = active && mv && isNum(mv.angle_rad) && mv.speed_m_s >= MIN_MOVE_M_S;
   show(els.movement, moving);
   if (moving) {
     const mdeg = mv.angle_rad * RAD2DEG;
@@ -59,9 +64,15 @@ function render(st) {
   show(els.fault, state === "FAULT");
 }
 
-function setLink(up) {
-  els.link.className = up ? "up" : "down";
-  if (!up) { show(els.arrow, false); show(els.movement, false); }
+function setLink(state) {
+  document.body.dataset.link = state;
+  const up = state === "up";
+  show(els.guide, up);
+  show(els.noguide, !up);
+  if (!up) {
+    document.body.dataset.state = "UNKNOWN";
+    els.why.textContent = state === "stale" ? "the robot's status is not updating" : "no link to the robot";
+  }
 }
 
 document.addEventListener("click", () => {
@@ -70,6 +81,10 @@ document.addEventListener("click", () => {
   }
 });
 
-getJson("/api/ui-config").then(applyMounting).catch(() => {}).finally(() => {
-  connectStatusStream(render, setLink);
+let timeoutMs = 1000;
+getJson("/api/ui-config").then((cfg) => {
+  applyMounting(cfg);
+  if (isNum(cfg.link_timeout_s)) timeoutMs = 1000 * cfg.link_timeout_s;
+}).catch(() => {}).finally(() => {
+  connectStatusStream((st, link) => { if (link === "up") render(st); }, setLink, timeoutMs);
 });
