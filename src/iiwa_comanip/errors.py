@@ -96,6 +96,18 @@ class CanBusError(HardwareError):
         super().__init__(f"CAN {channel}: {reason}")
 
 
+class CanOpenError(HardwareError):
+    """The CAN interface could not be opened: ``interface`` (python-can backend), ``channel``, ``reason``
+    (what it means on this machine) and ``errno`` (from the OS, None if it gave none)."""
+
+    def __init__(self, interface: str, channel: str, reason: str, errno: int | None = None) -> None:
+        self.interface = interface
+        self.channel = channel
+        self.reason = reason
+        self.errno = errno
+        super().__init__(f"cannot open CAN {interface}:{channel}: {reason}")
+
+
 class DriveError(HardwareError):
     """A wheel drive failed: EMCY, fault bit, missing heartbeat, refused transition, SDO error."""
 

@@ -14,6 +14,7 @@ Deviation in the status and the summary is the TRUE platform position's distance
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import math
 import socket
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING, TextIO
 if TYPE_CHECKING:
     from iiwa_comanip.layers.path import Path as RoutePath
     from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.ui.bridge import UiBridge
 
 HELP = ("the main job: the daemon with mock drives, simulated arms and a simulated operator carrying the "
         "part along the first shipped path, the UI on localhost, a live status line and a summary")
@@ -36,21 +38,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-time", type=float, default=90.0, metavar="SECONDS",
                    help="stop after this long in any case (default 90)")
     p.add_argument("--no-ui", action="store_true", help="do not start the operator interface")
+    p.add_argument("--ui-bind", metavar="HOST:PORT", default=None,
+                   help="serve the operator interface here (default: the config's ui.bind_host:ui.port, "
+                        "127.0.0.1:8080; 0.0.0.0:8080 to reach it from a tablet, with a real token in "
+                        "$IIWA_COMANIP_UI_TOKEN)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated operator (default 0)")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
     p.add_argument("--run-dir", type=Path, default=None,
                    help="trace and summary here (default: a new directory under the recorder directory)")
 
 
-def _port_free(host: str, port: int) -> bool:
+def port_problem(host: str, port: int) -> str | None:
+    """Why the operator interface could not listen on ``host:port`` now, or None if it can.
+
+    The probe binds the way the UI server does (``SO_REUSEADDR``), so connections an earlier run left
+    in TIME_WAIT do not count as "in use": only a program listening there, or a host / port this
+    machine cannot bind, is a problem."""
     if port == 0:
-        return True
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        return None
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
-        except OSError:
-            return False
-    return True
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return (f"another program listens on port {port} of {host} (an earlier demo or daemon still "
+                        f"running? `ss -ltnp 'sport = :{port}'` shows which)")
+            if exc.errno == errno.EACCES:
+                return f"port {port} needs privileges on this machine"
+            return f"cannot listen on {host}:{port}: {exc.strerror or exc}"
+    return None
 
 
 class StatusLine:
@@ -61,9 +79,11 @@ class StatusLine:
     a cancel.
     """
 
-    def __init__(self, path: RoutePath, stream: TextIO = sys.stdout, settle_s: float = 1.0) -> None:
+    def __init__(self, path: RoutePath, stream: TextIO = sys.stdout, settle_s: float = 1.0,
+                 ui_wanted: bool = True) -> None:
         self.path = path
         self.stream = stream
+        self.ui_wanted = ui_wanted
         self.tty = stream.isatty()
         self.period_s = 0.1 if self.tty else 1.0
         self.settle_s = settle_s
@@ -89,9 +109,7 @@ class StatusLine:
         state = ctl.state
         if not self.ui_url_shown:
             self.ui_url_shown = True
-            if runtime.ui is not None and getattr(runtime.ui, "url", ""):
-                self._line(f"operator interface: {runtime.ui.url}/  (projector: {runtime.ui.url}/projector.html)",
-                           final=True)
+            self.show_ui(runtime.ui)
         if state is ControllerState.COMANIPULATING and self.t_start is None:
             self.t_start = t
         dev = math.nan
@@ -121,6 +139,18 @@ class StatusLine:
                 text += f"  fault {ctl.fault.code.value}: {ctl.fault.message}"
             self._line(text)
 
+    def show_ui(self, ui: UiBridge | None) -> None:
+        """Where the operator interface is, with the tablet's token, and what each page is for."""
+        if ui is not None and ui.url:
+            self._line("operator interface (open in a browser on this machine):", final=True)
+            self._line(f"  tablet     {ui.tablet_url}", final=True)
+            self._line("             the operator's screen: Start, Cancel, the map; the token in the link "
+                       "authorizes its commands", final=True)
+            self._line(f"  projector  {ui.url}/projector", final=True)
+            self._line("             the arrow projected on the floor in front of the robot", final=True)
+        elif self.ui_wanted:
+            self._line("operator interface: not running (the warning above says why)", final=True)
+
     def _line(self, text: str, final: bool = False) -> None:
         if self.tty:
             pad = max(0, self.width - len(text))
@@ -148,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.runtime.recorder import default_runs_dir, make_run_dir
     from iiwa_comanip.sim.mock_hardware import MockHardware
     from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
+    from iiwa_comanip.ui.bridge import parse_bind
 
     if not (math.isfinite(args.max_time) and args.max_time > 0):
         raise ConfigError("--max-time", "max_time", args.max_time, "a finite number > 0 [s]")
@@ -167,11 +198,13 @@ def run(args: argparse.Namespace) -> int:
     def options() -> DaemonOptions:
         operator = NominalOperator(subject, path, d,
                                    admittance_m_s_per_n=profile.max_speed_m_s / (2.0 * profile.max_force_n))
-        ui_bind = None
-        if not _port_free(config.ui.bind_host, config.ui.port):
-            print(f"port {config.ui.port} on {config.ui.bind_host} is in use: serving the operator interface "
-                  "on a free port")
-            ui_bind = f"{config.ui.bind_host}:0"
+        ui_bind = args.ui_bind
+        host, port = parse_bind(ui_bind) if ui_bind else (config.ui.bind_host, config.ui.port)
+        problem = None if args.no_ui else port_problem(host, port)
+        if problem is not None:
+            print(f"demo: the operator interface cannot use port {port}: {problem}; "
+                  "it goes on a free port instead (below)", file=sys.stderr, flush=True)
+            ui_bind = f"[{host}]:0" if ":" in host else f"{host}:0"
         return DaemonOptions(hardware=MockHardware(operator), ui=False if args.no_ui else None, ui_optional=True,
                              ui_bind=ui_bind, realtime=False, max_time_s=args.max_time, run_dir=run_dir,
                              on_cycle=status, stop_when=status.done,
@@ -179,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"demo: path {name} forward, d = {d:g} m, simulated operator {subject.name} (seed {args.seed}), "
           f"mock drives on a virtual CAN bus; up to {args.max_time:g} s")
-    status = StatusLine(path)
+    status = StatusLine(path, ui_wanted=not args.no_ui)
     t0 = time.monotonic()
     try:
         daemon = Daemon(config, options())

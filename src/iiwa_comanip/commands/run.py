@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import errno
 from pathlib import Path
+
+#: errors opening the CAN socket that mean "this machine has no such bus": the hint to --hw mock applies
+NO_CAN_ERRNOS = (errno.EAFNOSUPPORT, errno.ENODEV)
 
 HELP = "run the co-manipulation controller (the systemd service; --hw mock runs it without a robot)"
 
@@ -11,10 +15,11 @@ HELP = "run the co-manipulation controller (the systemd service; --hw mock runs 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="robot config TOML (default: the shipped config/robot.toml)")
-    p.add_argument("--hw", choices=("mock", "real"), default="real",
+    p.add_argument("--hw", choices=("mock", "real"), default=None,
                    help="real: the [can] bus (SocketCAN), the UDP arm link, LEDs and audio as configured "
                         "([leds] backend, [audio] backend); mock: emulated drives on a virtual CAN bus, simulated "
-                        "arms and platform, recording LEDs and audio (default: real)")
+                        "arms and platform, recording LEDs and audio (default: real; on a machine without the "
+                        "robot's CAN interface the error says so and points to --hw mock)")
     p.add_argument("--ui-bind", metavar="HOST:PORT", default=None,
                    help="serve the operator interface here instead of the config's ui.bind_host:ui.port "
                         "(the token comes from the config or $IIWA_COMANIP_UI_TOKEN)")
@@ -32,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from iiwa_comanip.errors import ConfigError, HardwareError
+    from iiwa_comanip.errors import CanOpenError, ConfigError, HardwareError
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
     from iiwa_comanip.runtime.hardware import RealHardware
@@ -50,10 +55,17 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--inject", "inject", item, f"KIND@SECONDS with KIND in {', '.join(INJECTIONS)}")
         injections.append((kind, t))
     config = load_config(args.config)
-    if injections and args.hw != "mock":
+    mode = args.hw or "real"
+    if injections and mode != "mock":
         raise HardwareError("--inject works only with --hw mock")
-    hardware: HardwareFactory = MockHardware() if args.hw == "mock" else RealHardware()
+    hardware: HardwareFactory = MockHardware() if mode == "mock" else RealHardware()
     options = DaemonOptions(hardware=hardware, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
                             realtime=False if args.no_realtime else None, max_time_s=args.max_time,
                             run_dir=args.run_dir, on_cycle=Injector(tuple(injections)) if injections else None)
-    return Daemon(config, options).run()
+    try:
+        return Daemon(config, options).run()
+    except CanOpenError as exc:
+        if args.hw is None and exc.errno in NO_CAN_ERRNOS:    # --hw not given, and no robot bus here
+            raise CanOpenError(exc.interface, exc.channel, f"{exc.reason}. No robot here? "
+                               "`iiwa-comanip run --hw mock` runs the same service on mock drives", exc.errno) from exc
+        raise

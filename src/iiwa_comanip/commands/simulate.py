@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 HELP = ("simulate one co-manipulation run (the daemon's controller, mock CAN drives, simulated arms, "
         "platform and operator), faster than real time; writes summary.json, trace.csv, figure.png")
@@ -13,7 +18,8 @@ HELP = ("simulate one co-manipulation run (the daemon's controller, mock CAN dri
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--path", required=True, metavar="FILE",
                    help="path file (config/paths/*.toml), or the name of a configured path (e.g. paper_route)")
-    p.add_argument("--lane-half-width", type=float, required=True, metavar="D", help="lane half-width d [m], > 0")
+    p.add_argument("--lane-half-width", type=float, default=None, metavar="D",
+                   help="lane half-width d [m], > 0 (default: the config's paths.lane_half_width_m)")
     p.add_argument("--operator", default="nominal", metavar="KIND",
                    help="nominal (a simulated subject walking the path) or adversarial (random pushes at the "
                         "limits in any direction); default nominal")
@@ -57,7 +63,7 @@ def _localization(text: str) -> tuple[float, float, float]:
     return a, b, c
 
 
-def progress_bar(total_label: str, quiet: bool) -> tuple[object, object]:
+def progress_bar(total_label: str, quiet: bool) -> tuple[tqdm, Callable[[float, float, str], None]]:
     """A tqdm bar on stderr (disabled when not a TTY or quiet) and its update callback."""
     from tqdm import tqdm
 
@@ -79,20 +85,21 @@ def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.sim.simulate import SimOptions, simulate
 
-    options = SimOptions(path=args.path, lane_half_width_m=args.lane_half_width, operator=args.operator,
+    config = load_config(args.config)
+    d = config.paths.lane_half_width_m if args.lane_half_width is None else args.lane_half_width
+    options = SimOptions(path=args.path, lane_half_width_m=d, operator=args.operator,
                          seed=args.seed, route=args.route, max_time_s=args.max_time, realtime=args.realtime,
                          profile=args.profile, pose_source=args.pose_source, slip=args.slip,
                          localization_sigma_m=args.localization[0], localization_sigma_yaw_deg=args.localization[1],
                          localization_latency_s=args.localization[2], warmup_s=args.warmup)
     options.validate()                     # bad d / operator / time before anything starts
-    config = load_config(args.config)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    bar, update = progress_bar(f"{Path(str(args.path)).stem} {args.route} d={args.lane_half_width:g}", args.quiet)
+    bar, update = progress_bar(f"{Path(str(args.path)).stem} {args.route} d={d:g}", args.quiet)
     try:
         result = simulate(config, options, out, progress=update)
     finally:
-        bar.close()  # type: ignore[attr-defined]
+        bar.close()
     if not args.no_figure:
         from iiwa_comanip.sim.figures import run_figure
 

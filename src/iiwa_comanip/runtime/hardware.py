@@ -10,6 +10,7 @@ of ``--hw real``; :class:`Devices` the bundle it opens (a
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
@@ -20,7 +21,7 @@ from collections.abc import Callable
 
 import can
 
-from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.errors import CanOpenError, ConfigError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
@@ -148,6 +149,25 @@ def open_pose_receiver(config: Config, host: str, port: int) -> PoseStreamReceiv
     return PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
 
 
+#: what an OS error while opening the CAN socket means on this machine (``{channel}``, ``{bitrate}``)
+_CAN_OPEN_ERRNO = {
+    errno.EAFNOSUPPORT: "this machine has no SocketCAN (its kernel has no CAN support)",
+    errno.ENODEV: "there is no CAN interface {channel} on this machine (`ip link show` lists them)",
+    errno.ENETDOWN: "{channel} is down (`ip link set {channel} up type can bitrate {bitrate}`)",
+}
+
+
+def can_open_error(config: Config, exc: BaseException) -> CanOpenError:
+    """The :class:`~iiwa_comanip.errors.CanOpenError` for ``exc`` raised while opening ``[can]``."""
+    code = exc.errno if isinstance(exc, OSError) else getattr(exc.__cause__, "errno", None)
+    code = code if isinstance(code, int) else None
+    known = _CAN_OPEN_ERRNO.get(code) if code is not None else None
+    if known is None:
+        return CanOpenError(config.can.interface, config.can.channel, str(exc), code)
+    meaning = known.format(channel=config.can.channel, bitrate=config.can.bitrate)
+    return CanOpenError(config.can.interface, config.can.channel, f"{meaning} ({exc})", code)
+
+
 def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
     """Open the robot's devices (``--hw real``); the drives are not started yet."""
     overrides = blocking_timeout_overrides()
@@ -156,7 +176,7 @@ def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None
     try:
         bus = can.Bus(interface=config.can.interface, channel=config.can.channel, bitrate=config.can.bitrate)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise HardwareError(f"cannot open CAN {config.can.interface}:{config.can.channel}: {exc}") from exc
+        raise can_open_error(config, exc) from exc
     try:
         drives, arm_link, leds, audio = open_devices(config, "real", bus, dcfg, config.arm_link.bind_host,
                                                      config.arm_link.port)

@@ -89,7 +89,7 @@ from typing import TYPE_CHECKING, Any
 import can
 from can.interfaces.virtual import VirtualBus
 
-from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.errors import ConfigError, HardwareError, PathError
 from iiwa_comanip.runtime.pose import PoseEstimate
 
 if TYPE_CHECKING:
@@ -431,6 +431,9 @@ def _resolve_path(config: Config, spec: str | FsPath) -> tuple[str, Path]:
     known = config.paths.paths
     if text in known and not FsPath(text).suffix:
         return text, known[text]
+    if not FsPath(text).exists() and not FsPath(text).suffix and "/" not in text:   # a name, not a file
+        raise PathError(f"unknown path {text!r}; the configured paths ({config.paths.directory}) are: "
+                        f"{', '.join(sorted(known)) or 'none'} (or give a path file)")
     pf = load_path(text)                 # PathError naming the file, pose and key
     return pf.name, pf.path
 
