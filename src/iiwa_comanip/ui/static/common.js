@@ -18,7 +18,8 @@ function connectStatusStream(onStatus, onLink, timeoutMs) {
   timeoutMs = timeoutMs || 1000;
   let connected = false;
   let lastStamp = null;
-  let freshMs = -Infinity;
+  let freshMs = -Infinity;   // last fresh status on this connection
+  let lastFreshMs = -Infinity;  // last fresh status at all (shown to the operator)
   let state = null;
   const update = () => {
     const next = !connected ? "down" : (performance.now() - freshMs <= timeoutMs ? "up" : "stale");
@@ -34,7 +35,7 @@ function connectStatusStream(onStatus, onLink, timeoutMs) {
       if (!st || typeof st !== "object") return;
       const stamp = st.stamp;
       if (typeof stamp === "number" && isFinite(stamp)) {
-        if (lastStamp !== null && stamp > lastStamp) freshMs = performance.now();
+        if (lastStamp !== null && stamp > lastStamp) freshMs = lastFreshMs = performance.now();
         lastStamp = stamp;   // a stamp that goes back (a restarted loop) is a new baseline
       }
       update();
@@ -46,7 +47,7 @@ function connectStatusStream(onStatus, onLink, timeoutMs) {
   setInterval(update, 100);
   update();
   open();
-  return { state: () => state, freshAgoMs: () => performance.now() - freshMs };
+  return { state: () => state, freshAgoMs: () => performance.now() - lastFreshMs };
 }
 
 async function getJson(url) {

@@ -390,8 +390,8 @@ function onLink(state) {
 setInterval(() => {
   if (ui.link === "up" || !ui.stream) return;
   const ago = ui.stream.freshAgoMs();
-  $("nolink-age").textContent = isFinite(ago) ? "Last update " + Math.round(ago / 1000) + " s ago. Reconnecting…"
-                                              : "Reconnecting…";
+  const next = ui.link === "down" ? "Reconnecting…" : "Waiting for the robot…";
+  $("nolink-age").textContent = isFinite(ago) ? "Last update " + Math.round(ago / 1000) + " s ago. " + next : next;
 }, 500);
 
 // ---------------------------------------------------------------- map
