@@ -6,10 +6,7 @@ import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from tqdm import tqdm
+from typing import Any
 
 HELP = ("simulate one co-manipulation run (the daemon's controller, mock CAN drives, simulated arms, "
         "platform and operator), faster than real time; writes summary.json, trace.csv, figure.png")
@@ -63,7 +60,7 @@ def _localization(text: str) -> tuple[float, float, float]:
     return a, b, c
 
 
-def progress_bar(total_label: str, quiet: bool) -> tuple[tqdm, Callable[[float, float, str], None]]:
+def progress_bar(total_label: str, quiet: bool) -> tuple[Any, Callable[[float, float, str], None]]:
     """A tqdm bar on stderr (disabled when not a TTY or quiet) and its update callback."""
     from tqdm import tqdm
 
