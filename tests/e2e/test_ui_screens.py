@@ -274,7 +274,12 @@ def test_forces_in_the_operators_words(rig: Rig, page) -> None:
     page.click("#details-open")
     forces = page.locator("#d-forces").inner_text()
     assert "left" in forces and "9.5" in forces and "-11.0" in forces
-    assert "stale" in page.locator("#d-inputs").inner_text()               # reject counters
+    rows = page.eval_on_selector_all("#d-inputs tr", "rs => rs.map(r => [r.className, "
+                                     "Array.from(r.cells).map(c => c.textContent)])")
+    by_input = {cells[0]: (cls, cells[1:]) for cls, cells in rows[1:]}
+    cls, (received, accepted, refused) = by_input["arm_link"]
+    assert cls == "bad" and refused == "stale 3" and int(received) - int(accepted) == 3    # the fake's refusals
+    assert by_input["pose_stream"][0] == "" and by_input["pose_stream"][1][2] == "none"
     assert "200 Hz" in page.locator("#d-loop").inner_text()
 
 

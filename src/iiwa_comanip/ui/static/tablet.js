@@ -225,14 +225,8 @@ function renderDetails(st) {
     { cells: ["skipped ticks", String(lp.skipped)] },
   ], true));
   const inputs = st.inputs && typeof st.inputs === "object" ? Object.entries(st.inputs) : [];
-  const rows = [];
-  for (const [name, counters] of inputs) {
-    for (const [k, v] of Object.entries(counters || {})) {
-      const good = /accepted|received|ok|sent/.test(k);
-      rows.push({ cells: [name, k.replace(/_/g, " "), String(v)], bad: !good && v > 0 });
-    }
-  }
-  fill("d-inputs", rows.length === 0 ? "–" : table(["input", "counter", "count"], rows, true));
+  fill("d-inputs", inputs.length === 0 ? "–" : table(["input", "received", "accepted", "refused"],
+    inputs.map(([name, c]) => inputRow(name, c || {}))));
   const p = st.pose || {};
   const tw = st.twist || {};
   const ctl = [
@@ -245,6 +239,18 @@ function renderDetails(st) {
   ];
   if (typeof st.healthy === "boolean") ctl.push({ cells: ["inputs healthy", String(st.healthy)], bad: !st.healthy });
   fill("d-controller", table(null, ctl));
+}
+
+// An input's counters (status["inputs"][name], e.g. the arm link's): what came, what was taken, and
+// each reason of refusal that happened (aggregates and informational counters left out).
+const INFO_COUNTERS = /^(received|accepted(_.*)?|rejected|malformed|resyncs|clock_relearns)$/;
+function inputRow(name, c) {
+  const accepted = isNum(c.accepted) ? c.accepted
+    : Object.entries(c).filter(([k]) => k.startsWith("accepted_")).reduce((a, [, v]) => a + v, 0);
+  const refused = Object.entries(c).filter(([k, v]) => !INFO_COUNTERS.test(k) && isNum(v) && v > 0)
+    .map(([k, v]) => k.replace(/_/g, " ") + " " + v);
+  return { cells: [name, isNum(c.received) ? String(c.received) : "–", String(accepted),
+                   refused.length ? refused.join(", ") : "none"], bad: refused.length > 0 };
 }
 
 // ---------------------------------------------------------------- live values, operator words
