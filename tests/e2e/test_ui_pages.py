@@ -146,6 +146,7 @@ def test_reset_after_a_fault(rig: Rig, page) -> None:
     page.click("#reset")
     wait_state(page, "IDLE")
     assert page.locator("#fault-card").is_hidden()
+    page.click("#details-open")
     assert page.locator("#d-faults").inner_text() == "none"
 
 

@@ -162,9 +162,13 @@ $("path").onchange = () => drawMap(ui.latest);
 $("route").onchange = () => drawMap(ui.latest);
 
 // ---------------------------------------------------------------- details sheet
-$("details-open").onclick = () => $("details").classList.toggle("hidden");
-$("details-close").onclick = () => $("details").classList.add("hidden");
-$("fault-details").onclick = () => $("details").classList.remove("hidden");
+function openDetails(on) {
+  $("details").classList.toggle("hidden", !on);
+  if (on) renderDetails(ui.link === "up" && ui.latest ? ui.latest : {});
+}
+$("details-open").onclick = () => openDetails($("details").classList.contains("hidden"));
+$("details-close").onclick = () => openDetails(false);
+$("fault-details").onclick = () => openDetails(true);
 
 // head: column titles (null: none); a row with fewer cells than columns spans its last cell to the end;
 // numeric: columns from the second on are right-aligned numbers
@@ -343,7 +347,7 @@ function render(st) {
     $("fault-what").textContent = fault.what_happened || "The robot stopped because of a fault.";
     $("fault-todo").textContent = fault.what_to_do || "Press Reset. If it does not clear, call maintenance.";
   }
-  renderDetails(st);
+  if (!live || !$("details").classList.contains("hidden")) renderDetails(st);   // built only when seen
 
   // the profile select follows the robot's profile when that changes (not while the operator chooses)
   const prof = $("profile");
