@@ -15,6 +15,8 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--autoplay-policy=no-user-gesture-required"]
 #: screenshots for a person to look at (never committed); set IIWA_COMANIP_SHOTS to change
 SHOTS = Path(os.environ.get("IIWA_COMANIP_SHOTS", "/tmp/iiwa-comanip-e2e"))
+#: set to docs/img to refresh the screenshots the README shows (tests/e2e/test_ui_screens.py takes them)
+DOC_SHOTS = os.environ.get("IIWA_COMANIP_DOC_SHOTS", "")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -27,20 +29,35 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                     reason="/usr/bin/chromium is missing (apt-get install chromium; tools/setup --all does it)"))
 
 
+class ScaledBrowser:
+    """The launched browser; every context it makes waits ``scaled(30 s)`` by default (playwright's 30 s
+    times the machine-speed factor, ``iiwa_comanip.timescale``) for anything without its own timeout."""
+
+    def __init__(self, browser) -> None:
+        self._browser = browser
+
+    def new_context(self, **kwargs):
+        ctx = self._browser.new_context(**kwargs)
+        ctx.set_default_timeout(scaled(30_000))   # [ms]
+        return ctx
+
+    def __getattr__(self, name: str):
+        return getattr(self._browser, name)
+
+
 @pytest.fixture(scope="session")
 def browser():
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        yield b
+        yield ScaledBrowser(b)
         b.close()
 
 
 @pytest.fixture
 def page(browser):
     ctx = browser.new_context(viewport={"width": 1024, "height": 768})
-    ctx.set_default_timeout(scaled(30_000))      # [ms], playwright's default
     pg = ctx.new_page()
     errors: list[str] = []
     pg.on("pageerror", lambda exc: errors.append(str(exc)))
@@ -50,8 +67,12 @@ def page(browser):
     assert errors == [], f"JavaScript errors on the page: {errors}"
 
 
-def shot(page, name: str) -> Path:
+def shot(page, name: str, doc: bool = False) -> Path:
+    """A screenshot under SHOTS; with ``doc``, also under DOC_SHOTS when that is set (the README's)."""
     SHOTS.mkdir(parents=True, exist_ok=True)
     path = SHOTS / f"{name}.png"
     page.screenshot(path=str(path))
+    if doc and DOC_SHOTS:
+        Path(DOC_SHOTS).mkdir(parents=True, exist_ok=True)
+        (Path(DOC_SHOTS) / f"{name}.png").write_bytes(path.read_bytes())
     return path

@@ -90,7 +90,7 @@ import can
 import numpy as np
 from can.interfaces.virtual import VirtualBus
 
-from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.errors import ConfigError, HardwareError, PathError
 from iiwa_comanip.runtime.pose import PoseEstimate
 from iiwa_comanip.timescale import timeout_scale
 
@@ -438,6 +438,9 @@ def _resolve_path(config: Config, spec: str | FsPath) -> tuple[str, Path]:
     known = config.paths.paths
     if text in known and not FsPath(text).suffix:
         return text, known[text]
+    if not FsPath(text).exists() and not FsPath(text).suffix and "/" not in text:   # a name, not a file
+        raise PathError(f"unknown path {text!r}; the configured paths ({config.paths.directory}) are: "
+                        f"{', '.join(sorted(known)) or 'none'} (or give a path file)")
     pf = load_path(text)                 # PathError naming the file, pose and key
     return pf.name, pf.path
 
