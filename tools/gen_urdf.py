@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 # --- Platform (ours; its mass does not enter the arms' model) -------------------------------
@@ -39,17 +38,30 @@ PLATFORM_MASS_KG = 300.0
 
 # --- LBR iiwa 7 R800: KUKA LBR iiwa 7 R800 spec sheet / public datasheet figures -------------
 # Axis heights above the arm base in the stretched pose (datasheet dimension drawing):
-# A2 at 0.340 m, A4 at 0.740 m, A6 at 1.140 m, flange at 1.266 m. The heights of A1, A3, A5, A7
-# (coaxial with the arm in that pose) only place link boundaries and masses; ours.
-A1_Z_M = 0.150
-A2_Z_M = 0.340
-A3_Z_M = 0.550
-A4_Z_M = 0.740
-A5_Z_M = 0.950
-A6_Z_M = 1.140
-A7_Z_M = 1.221
-FLANGE_Z_M = 1.266
-JOINT_Z_M = (A1_Z_M, A2_Z_M, A3_Z_M, A4_Z_M, A5_Z_M, A6_Z_M, A7_Z_M)
+# A2 at 0.340 m, A4 at 0.740 m, A6 at 1.140 m, flange at 1.266 m.
+#
+# Link frames and inertials: LBR-Stack, lbr_fri_ros2_stack, lbr_description/urdf/iiwa7/
+# iiwa7_description.xacro (Apache-2.0; figures extracted from KUKA's CAD model), read at commit
+# 218d723. We take its numbers (facts), not its file. Its frames differ from the datasheet
+# drawing only where that drawing says nothing: the coaxial axes A1/A3/A5/A7 sit at 0.1475,
+# 0.5475, 0.9475 and 1.231 m, and the frames of link_2, link_4 and link_6 sit 10.5, 10.5 and
+# 70.7 mm beside the arm's axis along their own joint axis (y); each offset is undone by the next
+# joint's, so the TCP kinematics are the datasheet's exactly, while the centres of mass below are
+# expressed in these frames.
+# Origin of joint a_i in the frame of link_(i-1) [m] (all joints: rpy = 0):
+JOINT_ORIGINS_M = (
+    (0.0, 0.0, 0.1475),
+    (0.0, -0.0105, 0.1925),
+    (0.0, 0.0105, 0.2075),
+    (0.0, 0.0105, 0.1925),
+    (0.0, -0.0105, 0.2075),
+    (0.0, -0.0707, 0.1925),
+    (0.0, 0.0707, 0.091),
+)
+FLANGE_ORIGIN_M = (0.0, 0.0, 0.035)  # media flange in the link_7 frame [m]
+JOINT_Z_M = tuple(round(sum(o[2] for o in JOINT_ORIGINS_M[:i + 1]), 9) for i in range(7))
+A2_Z_M, A4_Z_M, A6_Z_M, A7_Z_M = JOINT_Z_M[1], JOINT_Z_M[3], JOINT_Z_M[5], JOINT_Z_M[6]
+FLANGE_Z_M = round(A7_Z_M + FLANGE_ORIGIN_M[2], 9)
 JOINT_AXES = ((0, 0, 1), (0, 1, 0), (0, 0, 1), (0, -1, 0), (0, 0, 1), (0, 1, 0), (0, 0, 1))
 # Range of motion A1..A7 [deg] (datasheet): +-170, +-120, +-170, +-120, +-170, +-120, +-175.
 JOINT_LIMITS_DEG = (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0)
@@ -57,21 +69,31 @@ JOINT_LIMITS_DEG = (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0)
 JOINT_TORQUES_NM = (176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0)
 # Max. velocity A1..A7 [deg/s] (datasheet): 98, 98, 100, 130, 140, 180, 180 -> URDF velocity.
 JOINT_SPEEDS_DEG_S = (98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0)
-# Weight: approx. 23.9 kg (datasheet). KUKA publishes no per-link split; the split below is
-# ours (plausible, heavier near the base), link_0 .. link_7, summing to 23.9 kg.
-LINK_MASSES_KG = (4.0, 3.5, 3.5, 3.5, 3.5, 2.4, 2.6, 0.9)
-# Centre of mass of link i in its own frame (origin on joint a_i; link_0: arm base) [m]; ours.
+# Link inertials, link_0 .. link_7 (LBR-Stack, see above): mass [kg]; centre of mass in the link
+# frame [m]; inertia about the centre of mass in link-frame axes (ixx, ixy, ixz, iyy, iyz, izz)
+# [kg m^2]. The masses sum to 23.9 kg, the datasheet's weight.
+LINK_MASSES_KG = (4.855658, 3.394011, 4.031991, 3.394011, 4.031989, 1.529239, 2.403626, 0.259474)
 LINK_COMS_M = (
-    (-0.01, 0.0, 0.07),
-    (0.0, -0.03, 0.12),
-    (0.0, 0.04, 0.07),
-    (0.0, 0.03, 0.13),
-    (0.0, -0.04, 0.07),
-    (0.0, -0.02, 0.12),
-    (0.0, 0.01, 0.03),
-    (0.0, 0.0, 0.02),
+    (-0.012857, 0.0, 0.069964),
+    (0.0, -0.034819, 0.123299),
+    (0.0, 0.039793, 0.086944),
+    (0.0, 0.034819, 0.123299),
+    (0.0, -0.039793, 0.086944),
+    (0.0, -0.029824, 0.076267),
+    (0.0, 0.07102, 0.00495),
+    (3.0e-06, -2.0e-06, 0.013782),
 )
-LINK_RADIUS_M = 0.065  # solid-cylinder radius for the inertia tensors [m]; ours
+LINK_INERTIAS_KG_M2 = (
+    (0.017839, 0.0, 0.000781, 0.022294, 0.0, 0.021334),
+    (0.021383, 0.0, 0.0, 0.020403, 0.003797, 0.007563),
+    (0.031697, 0.0, 0.0, 0.03008, 0.005889, 0.009666),
+    (0.021383, 0.0, 0.0, 0.020403, -0.003797, 0.007563),
+    (0.031695, 0.0, 0.0, 0.030079, -0.005889, 0.009665),
+    (0.008485, 0.0, 0.0, 0.007136, 0.002806, 0.003848),
+    (0.007067, 0.0, 0.0, 0.006804, 0.000311, 0.004629),
+    (0.000171, 0.0, 0.0, 0.000171, 0.0, 0.000299),
+)
+LINK_RADIUS_M = 0.065  # radius of the visual cylinders [m]; ours
 
 # --- Tool -------------------------------------------------------------------------------------
 TCP_OFFSET_M = 0.10  # vacuum-tool TCP beyond the flange, along flange z [m]; ours
@@ -94,18 +116,6 @@ DEFAULT_HOLD_TCP_M: dict[str, tuple[float, float, float]] = {
 Mount = tuple[float, float, float, float, float, float]
 
 
-@dataclass(frozen=True)
-class _Cylinder:
-    mass: float
-    com: tuple[float, float, float]
-    length: float
-
-    def inertia(self) -> tuple[float, float, float]:
-        r, m, h = LINK_RADIUS_M, self.mass, self.length
-        ixx = m * (3.0 * r * r + h * h) / 12.0
-        return ixx, ixx, 0.5 * m * r * r
-
-
 def _f(x: float) -> str:
     s = f"{x:.9g}"
     return "0" if s in ("-0", "0") else s
@@ -120,9 +130,19 @@ def _link_lengths() -> list[float]:
     return [zs[i + 1] - zs[i] for i in range(8)]
 
 
+def _frame_y_offsets() -> list[float]:
+    """y of each link frame, link_0 .. link_7, off the arm's axis [m] (visuals sit on the axis)."""
+    out, y = [0.0], 0.0
+    for o in JOINT_ORIGINS_M:
+        y += o[1]
+        out.append(round(y, 9))
+    return out
+
+
 def _arm(prefix: str, mount: Mount) -> str:
     x, y, z, roll, pitch, yaw = mount
     lengths = _link_lengths()
+    y_off = _frame_y_offsets()
     out = [
         f"  <!-- ===== {prefix} arm: LBR iiwa 7 R800 ===== -->",
         f'  <joint name="{prefix}_mount" type="fixed">',
@@ -132,27 +152,26 @@ def _arm(prefix: str, mount: Mount) -> str:
         "  </joint>",
     ]
     for i in range(8):
-        cyl = _Cylinder(LINK_MASSES_KG[i], LINK_COMS_M[i], lengths[i])
-        ixx, iyy, izz = cyl.inertia()
+        ixx, ixy, ixz, iyy, iyz, izz = LINK_INERTIAS_KG_M2[i]
         out += [
             f'  <link name="{prefix}_link_{i}">',
             "    <inertial>",
-            f'      <origin xyz="{_xyz(cyl.com)}" rpy="0 0 0"/>',
-            f'      <mass value="{_f(cyl.mass)}"/>',
-            f'      <inertia ixx="{_f(ixx)}" ixy="0" ixz="0" iyy="{_f(iyy)}" iyz="0" izz="{_f(izz)}"/>',
+            f'      <origin xyz="{_xyz(LINK_COMS_M[i])}" rpy="0 0 0"/>',
+            f'      <mass value="{_f(LINK_MASSES_KG[i])}"/>',
+            f'      <inertia ixx="{_f(ixx)}" ixy="{_f(ixy)}" ixz="{_f(ixz)}" iyy="{_f(iyy)}" iyz="{_f(iyz)}" '
+            f'izz="{_f(izz)}"/>',
             "    </inertial>",
             "    <visual>",
-            f'      <origin xyz="0 0 {_f(lengths[i] / 2)}" rpy="0 0 0"/>',
+            f'      <origin xyz="{_xyz((0.0, -y_off[i], lengths[i] / 2))}" rpy="0 0 0"/>',
             f'      <geometry><cylinder radius="{_f(LINK_RADIUS_M)}" length="{_f(lengths[i])}"/></geometry>',
             "    </visual>",
             "  </link>",
         ]
-    z_prev = 0.0
     for j in range(7):
         lim = math.radians(JOINT_LIMITS_DEG[j])
         out += [
             f'  <joint name="{prefix}_joint_a{j + 1}" type="revolute">',
-            f'    <origin xyz="0 0 {_f(JOINT_Z_M[j] - z_prev)}" rpy="0 0 0"/>',
+            f'    <origin xyz="{_xyz(JOINT_ORIGINS_M[j])}" rpy="0 0 0"/>',
             f'    <parent link="{prefix}_link_{j}"/>',
             f'    <child link="{prefix}_link_{j + 1}"/>',
             f'    <axis xyz="{_xyz(JOINT_AXES[j])}"/>',
@@ -160,10 +179,9 @@ def _arm(prefix: str, mount: Mount) -> str:
             f'velocity="{_f(math.radians(JOINT_SPEEDS_DEG_S[j]))}"/>',
             "  </joint>",
         ]
-        z_prev = JOINT_Z_M[j]
     out += [
         f'  <joint name="{prefix}_flange_joint" type="fixed">',
-        f'    <origin xyz="0 0 {_f(FLANGE_Z_M - A7_Z_M)}" rpy="0 0 0"/>',
+        f'    <origin xyz="{_xyz(FLANGE_ORIGIN_M)}" rpy="0 0 0"/>',
         f'    <parent link="{prefix}_link_7"/>',
         f'    <child link="{prefix}_flange"/>',
         "  </joint>",
@@ -187,13 +205,13 @@ HEADER = """<?xml version="1.0"?>
   Sources of the figures:
   - Arm kinematics: KUKA LBR iiwa 7 R800 spec sheet / public datasheet figures: axis heights
     above the arm base in the stretched pose A2 0.340 m, A4 0.740 m, A6 1.140 m, flange 1.266 m.
-    Heights of the coaxial axes A1/A3/A5/A7 (0.150/0.550/0.950/1.221 m) are ours: they do not
-    change the kinematics, only where link masses sit.
+  - Link frames (heights of the coaxial axes A1/A3/A5/A7 0.1475/0.5475/0.9475/1.231 m, the
+    y offsets of the link_2/4/6 frames) and link inertials (mass, centre of mass, inertia):
+    LBR-Stack lbr_description, iiwa7_description.xacro (Apache-2.0, CAD-based); 23.9 kg in all.
   - Joint limits (range of motion, datasheet): A1..A7 +-170/120/170/120/170/120/175 deg.
   - Effort (max. torque, datasheet): A1..A7 176/176/110/110/110/40/40 Nm.
   - Velocity (max. axis speed, datasheet): A1..A7 98/98/100/130/140/180/180 deg/s.
-  - Mass: total approx. 23.9 kg (datasheet); the per-link split, centres of mass and the
-    solid-cylinder inertias (radius {radius} m) are ours, plausible but not KUKA's.
+  - Arm gravity on a real arm: calibrate it (iiwa-comanip calibrate-arm, config/arms/).
   - TCP: {tcp} m beyond the flange along flange z (our vacuum tool). Tool masses are NOT here:
     they are calibrated and live in config/tools/.
   - Platform: 1.2 m x 0.8 m, deck at 0.5 m; base_link on the floor under its centre (ours).
@@ -219,7 +237,7 @@ def urdf_text(mounts: dict[str, Mount] | None = None) -> str:
     izz = mass * (lx * lx + ly * ly) / 12.0
     mounts_txt = "; ".join(f"{a} ({_xyz(p)})" for a, p in m.items())
     parts = [
-        HEADER.format(radius=_f(LINK_RADIUS_M), tcp=_f(TCP_OFFSET_M), mounts=mounts_txt),
+        HEADER.format(tcp=_f(TCP_OFFSET_M), mounts=mounts_txt),
         '<robot name="comanip_robot">',
         '  <link name="base_link">',
         "    <inertial>",

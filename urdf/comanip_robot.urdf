@@ -7,13 +7,13 @@
   Sources of the figures:
   - Arm kinematics: KUKA LBR iiwa 7 R800 spec sheet / public datasheet figures: axis heights
     above the arm base in the stretched pose A2 0.340 m, A4 0.740 m, A6 1.140 m, flange 1.266 m.
-    Heights of the coaxial axes A1/A3/A5/A7 (0.150/0.550/0.950/1.221 m) are ours: they do not
-    change the kinematics, only where link masses sit.
+  - Link frames (heights of the coaxial axes A1/A3/A5/A7 0.1475/0.5475/0.9475/1.231 m, the
+    y offsets of the link_2/4/6 frames) and link inertials (mass, centre of mass, inertia):
+    LBR-Stack lbr_description, iiwa7_description.xacro (Apache-2.0, CAD-based); 23.9 kg in all.
   - Joint limits (range of motion, datasheet): A1..A7 +-170/120/170/120/170/120/175 deg.
   - Effort (max. torque, datasheet): A1..A7 176/176/110/110/110/40/40 Nm.
   - Velocity (max. axis speed, datasheet): A1..A7 98/98/100/130/140/180/180 deg/s.
-  - Mass: total approx. 23.9 kg (datasheet); the per-link split, centres of mass and the
-    solid-cylinder inertias (radius 0.065 m) are ours, plausible but not KUKA's.
+  - Arm gravity on a real arm: calibrate it (iiwa-comanip calibrate-arm, config/arms/).
   - TCP: 0.1 m beyond the flange along flange z (our vacuum tool). Tool masses are NOT here:
     they are calibrated and live in config/tools/.
   - Platform: 1.2 m x 0.8 m, deck at 0.5 m; base_link on the floor under its centre (ours).
@@ -40,143 +40,143 @@
   </joint>
   <link name="left_link_0">
     <inertial>
-      <origin xyz="-0.01 0 0.07" rpy="0 0 0"/>
-      <mass value="4"/>
-      <inertia ixx="0.011725" ixy="0" ixz="0" iyy="0.011725" iyz="0" izz="0.00845"/>
+      <origin xyz="-0.012857 0 0.069964" rpy="0 0 0"/>
+      <mass value="4.855658"/>
+      <inertia ixx="0.017839" ixy="0" ixz="0.000781" iyy="0.022294" iyz="0" izz="0.021334"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.075" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.15"/></geometry>
+      <origin xyz="0 0 0.07375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1475"/></geometry>
     </visual>
   </link>
   <link name="left_link_1">
     <inertial>
-      <origin xyz="0 -0.03 0.12" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.0142260417" ixy="0" ixz="0" iyy="0.0142260417" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 -0.034819 0.123299" rpy="0 0 0"/>
+      <mass value="3.394011"/>
+      <inertia ixx="0.021383" ixy="0" ixz="0" iyy="0.020403" iyz="0.003797" izz="0.007563"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.095" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.19"/></geometry>
+      <origin xyz="0 0 0.09625" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1925"/></geometry>
     </visual>
   </link>
   <link name="left_link_2">
     <inertial>
-      <origin xyz="0 0.04 0.07" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.016559375" ixy="0" ixz="0" iyy="0.016559375" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 0.039793 0.086944" rpy="0 0 0"/>
+      <mass value="4.031991"/>
+      <inertia ixx="0.031697" ixy="0" ixz="0" iyy="0.03008" iyz="0.005889" izz="0.009666"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.105" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.21"/></geometry>
+      <origin xyz="0 0.0105 0.10375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.2075"/></geometry>
     </visual>
   </link>
   <link name="left_link_3">
     <inertial>
-      <origin xyz="0 0.03 0.13" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.0142260417" ixy="0" ixz="0" iyy="0.0142260417" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 0.034819 0.123299" rpy="0 0 0"/>
+      <mass value="3.394011"/>
+      <inertia ixx="0.021383" ixy="0" ixz="0" iyy="0.020403" iyz="-0.003797" izz="0.007563"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.095" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.19"/></geometry>
+      <origin xyz="0 0 0.09625" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1925"/></geometry>
     </visual>
   </link>
   <link name="left_link_4">
     <inertial>
-      <origin xyz="0 -0.04 0.07" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.016559375" ixy="0" ixz="0" iyy="0.016559375" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 -0.039793 0.086944" rpy="0 0 0"/>
+      <mass value="4.031989"/>
+      <inertia ixx="0.031695" ixy="0" ixz="0" iyy="0.030079" iyz="-0.005889" izz="0.009665"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.105" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.21"/></geometry>
+      <origin xyz="0 -0.0105 0.10375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.2075"/></geometry>
     </visual>
   </link>
   <link name="left_link_5">
     <inertial>
-      <origin xyz="0 -0.02 0.12" rpy="0 0 0"/>
-      <mass value="2.4"/>
-      <inertia ixx="0.009755" ixy="0" ixz="0" iyy="0.009755" iyz="0" izz="0.00507"/>
+      <origin xyz="0 -0.029824 0.076267" rpy="0 0 0"/>
+      <mass value="1.529239"/>
+      <inertia ixx="0.008485" ixy="0" ixz="0" iyy="0.007136" iyz="0.002806" izz="0.003848"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.095" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.19"/></geometry>
+      <origin xyz="0 0 0.09625" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1925"/></geometry>
     </visual>
   </link>
   <link name="left_link_6">
     <inertial>
-      <origin xyz="0 0.01 0.03" rpy="0 0 0"/>
-      <mass value="2.6"/>
-      <inertia ixx="0.0041678" ixy="0" ixz="0" iyy="0.0041678" iyz="0" izz="0.0054925"/>
+      <origin xyz="0 0.07102 0.00495" rpy="0 0 0"/>
+      <mass value="2.403626"/>
+      <inertia ixx="0.007067" ixy="0" ixz="0" iyy="0.006804" iyz="0.000311" izz="0.004629"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.0405" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.081"/></geometry>
+      <origin xyz="0 0.0707 0.0455" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.091"/></geometry>
     </visual>
   </link>
   <link name="left_link_7">
     <inertial>
-      <origin xyz="0 0 0.02" rpy="0 0 0"/>
-      <mass value="0.9"/>
-      <inertia ixx="0.0011025" ixy="0" ixz="0" iyy="0.0011025" iyz="0" izz="0.00190125"/>
+      <origin xyz="3e-06 -2e-06 0.013782" rpy="0 0 0"/>
+      <mass value="0.259474"/>
+      <inertia ixx="0.000171" ixy="0" ixz="0" iyy="0.000171" iyz="0" izz="0.000299"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.0225" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.045"/></geometry>
+      <origin xyz="0 0 0.0175" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.035"/></geometry>
     </visual>
   </link>
   <joint name="left_joint_a1" type="revolute">
-    <origin xyz="0 0 0.15" rpy="0 0 0"/>
+    <origin xyz="0 0 0.1475" rpy="0 0 0"/>
     <parent link="left_link_0"/>
     <child link="left_link_1"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.96705973" upper="2.96705973" effort="176" velocity="1.71042267"/>
   </joint>
   <joint name="left_joint_a2" type="revolute">
-    <origin xyz="0 0 0.19" rpy="0 0 0"/>
+    <origin xyz="0 -0.0105 0.1925" rpy="0 0 0"/>
     <parent link="left_link_1"/>
     <child link="left_link_2"/>
     <axis xyz="0 1 0"/>
     <limit lower="-2.0943951" upper="2.0943951" effort="176" velocity="1.71042267"/>
   </joint>
   <joint name="left_joint_a3" type="revolute">
-    <origin xyz="0 0 0.21" rpy="0 0 0"/>
+    <origin xyz="0 0.0105 0.2075" rpy="0 0 0"/>
     <parent link="left_link_2"/>
     <child link="left_link_3"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.96705973" upper="2.96705973" effort="110" velocity="1.74532925"/>
   </joint>
   <joint name="left_joint_a4" type="revolute">
-    <origin xyz="0 0 0.19" rpy="0 0 0"/>
+    <origin xyz="0 0.0105 0.1925" rpy="0 0 0"/>
     <parent link="left_link_3"/>
     <child link="left_link_4"/>
     <axis xyz="0 -1 0"/>
     <limit lower="-2.0943951" upper="2.0943951" effort="110" velocity="2.26892803"/>
   </joint>
   <joint name="left_joint_a5" type="revolute">
-    <origin xyz="0 0 0.21" rpy="0 0 0"/>
+    <origin xyz="0 -0.0105 0.2075" rpy="0 0 0"/>
     <parent link="left_link_4"/>
     <child link="left_link_5"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.96705973" upper="2.96705973" effort="110" velocity="2.44346095"/>
   </joint>
   <joint name="left_joint_a6" type="revolute">
-    <origin xyz="0 0 0.19" rpy="0 0 0"/>
+    <origin xyz="0 -0.0707 0.1925" rpy="0 0 0"/>
     <parent link="left_link_5"/>
     <child link="left_link_6"/>
     <axis xyz="0 1 0"/>
     <limit lower="-2.0943951" upper="2.0943951" effort="40" velocity="3.14159265"/>
   </joint>
   <joint name="left_joint_a7" type="revolute">
-    <origin xyz="0 0 0.081" rpy="0 0 0"/>
+    <origin xyz="0 0.0707 0.091" rpy="0 0 0"/>
     <parent link="left_link_6"/>
     <child link="left_link_7"/>
     <axis xyz="0 0 1"/>
     <limit lower="-3.05432619" upper="3.05432619" effort="40" velocity="3.14159265"/>
   </joint>
   <joint name="left_flange_joint" type="fixed">
-    <origin xyz="0 0 0.045" rpy="0 0 0"/>
+    <origin xyz="0 0 0.035" rpy="0 0 0"/>
     <parent link="left_link_7"/>
     <child link="left_flange"/>
   </joint>
@@ -195,143 +195,143 @@
   </joint>
   <link name="right_link_0">
     <inertial>
-      <origin xyz="-0.01 0 0.07" rpy="0 0 0"/>
-      <mass value="4"/>
-      <inertia ixx="0.011725" ixy="0" ixz="0" iyy="0.011725" iyz="0" izz="0.00845"/>
+      <origin xyz="-0.012857 0 0.069964" rpy="0 0 0"/>
+      <mass value="4.855658"/>
+      <inertia ixx="0.017839" ixy="0" ixz="0.000781" iyy="0.022294" iyz="0" izz="0.021334"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.075" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.15"/></geometry>
+      <origin xyz="0 0 0.07375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1475"/></geometry>
     </visual>
   </link>
   <link name="right_link_1">
     <inertial>
-      <origin xyz="0 -0.03 0.12" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.0142260417" ixy="0" ixz="0" iyy="0.0142260417" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 -0.034819 0.123299" rpy="0 0 0"/>
+      <mass value="3.394011"/>
+      <inertia ixx="0.021383" ixy="0" ixz="0" iyy="0.020403" iyz="0.003797" izz="0.007563"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.095" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.19"/></geometry>
+      <origin xyz="0 0 0.09625" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1925"/></geometry>
     </visual>
   </link>
   <link name="right_link_2">
     <inertial>
-      <origin xyz="0 0.04 0.07" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.016559375" ixy="0" ixz="0" iyy="0.016559375" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 0.039793 0.086944" rpy="0 0 0"/>
+      <mass value="4.031991"/>
+      <inertia ixx="0.031697" ixy="0" ixz="0" iyy="0.03008" iyz="0.005889" izz="0.009666"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.105" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.21"/></geometry>
+      <origin xyz="0 0.0105 0.10375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.2075"/></geometry>
     </visual>
   </link>
   <link name="right_link_3">
     <inertial>
-      <origin xyz="0 0.03 0.13" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.0142260417" ixy="0" ixz="0" iyy="0.0142260417" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 0.034819 0.123299" rpy="0 0 0"/>
+      <mass value="3.394011"/>
+      <inertia ixx="0.021383" ixy="0" ixz="0" iyy="0.020403" iyz="-0.003797" izz="0.007563"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.095" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.19"/></geometry>
+      <origin xyz="0 0 0.09625" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1925"/></geometry>
     </visual>
   </link>
   <link name="right_link_4">
     <inertial>
-      <origin xyz="0 -0.04 0.07" rpy="0 0 0"/>
-      <mass value="3.5"/>
-      <inertia ixx="0.016559375" ixy="0" ixz="0" iyy="0.016559375" iyz="0" izz="0.00739375"/>
+      <origin xyz="0 -0.039793 0.086944" rpy="0 0 0"/>
+      <mass value="4.031989"/>
+      <inertia ixx="0.031695" ixy="0" ixz="0" iyy="0.030079" iyz="-0.005889" izz="0.009665"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.105" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.21"/></geometry>
+      <origin xyz="0 -0.0105 0.10375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.2075"/></geometry>
     </visual>
   </link>
   <link name="right_link_5">
     <inertial>
-      <origin xyz="0 -0.02 0.12" rpy="0 0 0"/>
-      <mass value="2.4"/>
-      <inertia ixx="0.009755" ixy="0" ixz="0" iyy="0.009755" iyz="0" izz="0.00507"/>
+      <origin xyz="0 -0.029824 0.076267" rpy="0 0 0"/>
+      <mass value="1.529239"/>
+      <inertia ixx="0.008485" ixy="0" ixz="0" iyy="0.007136" iyz="0.002806" izz="0.003848"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.095" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.19"/></geometry>
+      <origin xyz="0 0 0.09625" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.1925"/></geometry>
     </visual>
   </link>
   <link name="right_link_6">
     <inertial>
-      <origin xyz="0 0.01 0.03" rpy="0 0 0"/>
-      <mass value="2.6"/>
-      <inertia ixx="0.0041678" ixy="0" ixz="0" iyy="0.0041678" iyz="0" izz="0.0054925"/>
+      <origin xyz="0 0.07102 0.00495" rpy="0 0 0"/>
+      <mass value="2.403626"/>
+      <inertia ixx="0.007067" ixy="0" ixz="0" iyy="0.006804" iyz="0.000311" izz="0.004629"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.0405" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.081"/></geometry>
+      <origin xyz="0 0.0707 0.0455" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.091"/></geometry>
     </visual>
   </link>
   <link name="right_link_7">
     <inertial>
-      <origin xyz="0 0 0.02" rpy="0 0 0"/>
-      <mass value="0.9"/>
-      <inertia ixx="0.0011025" ixy="0" ixz="0" iyy="0.0011025" iyz="0" izz="0.00190125"/>
+      <origin xyz="3e-06 -2e-06 0.013782" rpy="0 0 0"/>
+      <mass value="0.259474"/>
+      <inertia ixx="0.000171" ixy="0" ixz="0" iyy="0.000171" iyz="0" izz="0.000299"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.0225" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.065" length="0.045"/></geometry>
+      <origin xyz="0 0 0.0175" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.065" length="0.035"/></geometry>
     </visual>
   </link>
   <joint name="right_joint_a1" type="revolute">
-    <origin xyz="0 0 0.15" rpy="0 0 0"/>
+    <origin xyz="0 0 0.1475" rpy="0 0 0"/>
     <parent link="right_link_0"/>
     <child link="right_link_1"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.96705973" upper="2.96705973" effort="176" velocity="1.71042267"/>
   </joint>
   <joint name="right_joint_a2" type="revolute">
-    <origin xyz="0 0 0.19" rpy="0 0 0"/>
+    <origin xyz="0 -0.0105 0.1925" rpy="0 0 0"/>
     <parent link="right_link_1"/>
     <child link="right_link_2"/>
     <axis xyz="0 1 0"/>
     <limit lower="-2.0943951" upper="2.0943951" effort="176" velocity="1.71042267"/>
   </joint>
   <joint name="right_joint_a3" type="revolute">
-    <origin xyz="0 0 0.21" rpy="0 0 0"/>
+    <origin xyz="0 0.0105 0.2075" rpy="0 0 0"/>
     <parent link="right_link_2"/>
     <child link="right_link_3"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.96705973" upper="2.96705973" effort="110" velocity="1.74532925"/>
   </joint>
   <joint name="right_joint_a4" type="revolute">
-    <origin xyz="0 0 0.19" rpy="0 0 0"/>
+    <origin xyz="0 0.0105 0.1925" rpy="0 0 0"/>
     <parent link="right_link_3"/>
     <child link="right_link_4"/>
     <axis xyz="0 -1 0"/>
     <limit lower="-2.0943951" upper="2.0943951" effort="110" velocity="2.26892803"/>
   </joint>
   <joint name="right_joint_a5" type="revolute">
-    <origin xyz="0 0 0.21" rpy="0 0 0"/>
+    <origin xyz="0 -0.0105 0.2075" rpy="0 0 0"/>
     <parent link="right_link_4"/>
     <child link="right_link_5"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.96705973" upper="2.96705973" effort="110" velocity="2.44346095"/>
   </joint>
   <joint name="right_joint_a6" type="revolute">
-    <origin xyz="0 0 0.19" rpy="0 0 0"/>
+    <origin xyz="0 -0.0707 0.1925" rpy="0 0 0"/>
     <parent link="right_link_5"/>
     <child link="right_link_6"/>
     <axis xyz="0 1 0"/>
     <limit lower="-2.0943951" upper="2.0943951" effort="40" velocity="3.14159265"/>
   </joint>
   <joint name="right_joint_a7" type="revolute">
-    <origin xyz="0 0 0.081" rpy="0 0 0"/>
+    <origin xyz="0 0.0707 0.091" rpy="0 0 0"/>
     <parent link="right_link_6"/>
     <child link="right_link_7"/>
     <axis xyz="0 0 1"/>
     <limit lower="-3.05432619" upper="3.05432619" effort="40" velocity="3.14159265"/>
   </joint>
   <joint name="right_flange_joint" type="fixed">
-    <origin xyz="0 0 0.045" rpy="0 0 0"/>
+    <origin xyz="0 0 0.035" rpy="0 0 0"/>
     <parent link="right_link_7"/>
     <child link="right_flange"/>
   </joint>

@@ -204,7 +204,10 @@ def test_gravity_sign_leaning_forward(model: RobotModel) -> None:
     q[1] = 0.5  # A2 leans forward
     g = model.gravity_torques("left", q)
     assert g[1] < -20.0  # the joint pulls back against gravity (rnea sign)
-    np.testing.assert_allclose(model.gravity_torques("left", np.zeros(7)), 0.0, atol=1e-9)
+    # stretched: only link_7's published CoM is off the axis in x (3 um, 0.259474 kg), which A2, A4
+    # (axis -y) and A6 feel; the vertical axes feel nothing (hand computation)
+    t = 0.259474 * G * 3.0e-6
+    np.testing.assert_allclose(model.gravity_torques("left", np.zeros(7)), [0, -t, 0, t, 0, -t, 0], atol=1e-12)
 
 
 # --- frames ------------------------------------------------------------------------------------
@@ -300,7 +303,7 @@ def test_mount_override_equals_generated_urdf(gen, tmp_path: Path) -> None:
                                        rtol=0, atol=1e-6)
     # the arm mounted horizontally carries its weight on A2 in its zero pose; upright it does not
     assert abs(overridden.gravity_torques("left", np.zeros(7))[1]) > 20.0
-    assert abs(RobotModel.from_urdf().gravity_torques("left", np.zeros(7))[1]) < 1e-9
+    assert abs(RobotModel.from_urdf().gravity_torques("left", np.zeros(7))[1]) < 1e-5  # link_7 CoM 3 um off
 
 
 def test_mount_errors() -> None:
@@ -349,9 +352,25 @@ def test_limits_from_datasheet(model: RobotModel) -> None:
     np.testing.assert_allclose(model.tau_limits("right"), [176, 176, 110, 110, 110, 40, 40])
     full = pin.buildModelFromUrdf(str(resources.urdf_path()))
     arm_mass = sum(full.inertias[j].mass for j in range(1, 8))
-    # link_0 (4.0 kg) is merged into the root body, with the platform (300 kg)
-    assert arm_mass + 4.0 == pytest.approx(23.9)
-    assert full.inertias[0].mass == pytest.approx(300.0 + 2 * 4.0)
+    # link_0 (4.855658 kg, LBR-Stack) is merged into the root body, with the platform (300 kg)
+    assert arm_mass + 4.855658 == pytest.approx(23.9, abs=1e-6)
+    assert full.inertias[0].mass == pytest.approx(300.0 + 2 * 4.855658)
+
+
+def test_published_inertials_and_frames() -> None:
+    """A few of the LBR-Stack figures (urdf/README.md), read back from the shipped URDF by Pinocchio."""
+    full = pin.buildModelFromUrdf(str(resources.urdf_path()))
+    body = {n: full.inertias[full.getJointId(f"left_joint_a{n}")] for n in range(1, 8)}
+    assert body[2].mass == pytest.approx(4.031991, abs=1e-9)
+    assert body[7].mass == pytest.approx(0.259474, abs=1e-9)
+    np.testing.assert_allclose(body[6].lever, [0.0, 0.07102, 0.00495], atol=1e-12)
+    np.testing.assert_allclose(body[1].lever, [0.0, -0.034819, 0.123299], atol=1e-12)
+    I4 = body[4].inertia  # about the CoM, link axes
+    assert I4[1, 2] == pytest.approx(-0.005889, abs=1e-12) and I4[0, 0] == pytest.approx(0.031695, abs=1e-12)
+    placement = {n: full.jointPlacements[full.getJointId(f"left_joint_a{n}")].translation for n in range(2, 8)}
+    np.testing.assert_allclose(placement[2], [0.0, -0.0105, 0.1925], atol=1e-12)
+    np.testing.assert_allclose(placement[6], [0.0, -0.0707, 0.1925], atol=1e-12)
+    np.testing.assert_allclose(placement[7], [0.0, 0.0707, 0.091], atol=1e-12)
 
 
 # --- generality and errors --------------------------------------------------------------------
