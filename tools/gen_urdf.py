@@ -299,12 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "urdf" / "comanip_robot.urdf")
     ap.add_argument("--print-hold", action="store_true", help="print the closed-form holding pose per arm")
     args = ap.parse_args(argv)
-    mounts = {"left": tuple(args.left), "right": tuple(args.right)}
-    args.out.write_text(urdf_text(mounts))  # type: ignore[arg-type]
+    mounts: dict[str, Mount] = {arm: (a[0], a[1], a[2], a[3], a[4], a[5])
+                                for arm, a in (("left", args.left), ("right", args.right))}
+    args.out.write_text(urdf_text(mounts))
     print(f"wrote {args.out}")
     if args.print_hold:
         for arm in ("left", "right"):
-            q = hold_pose(mounts[arm], DEFAULT_HOLD_TCP_M[arm])  # type: ignore[arg-type]
+            q = hold_pose(mounts[arm], DEFAULT_HOLD_TCP_M[arm])
             print(f"{arm}: hold_q = ({', '.join(f'{v:.6f}' for v in q)})")
     return 0
 
