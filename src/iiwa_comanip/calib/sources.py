@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from iiwa_comanip.calib.tool import GRAVITY_M_S2, Sample
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
@@ -30,7 +31,7 @@ from iiwa_comanip.errors import ArmLinkError, CalibrationError
 __all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench"]
 
 
-def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: Sequence[float],
+def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: npt.ArrayLike,
                 gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(6,) ``[F; T]`` the tool's weight applies at the TCP, TCP frame [N, Nm]."""
     g_t = np.asarray(base_R_tcp, dtype=float).T @ np.array((0.0, 0.0, -gravity_m_s2))
@@ -77,7 +78,7 @@ class SimulatedToolArm:
         self.max_speed_rad_s = float(max_speed_rad_s)
         self.gravity_m_s2 = gravity_m_s2
 
-    def static_torque(self, q: Sequence[float]) -> np.ndarray:
+    def static_torque(self, q: npt.ArrayLike) -> np.ndarray:
         """(n,) noise-free torque at rest at ``q``, offsets included [Nm]."""
         R = self.model.tcp_rotation(self.arm, q)
         W = tool_wrench(R, self.mass_kg, self.com_m, self.gravity_m_s2)

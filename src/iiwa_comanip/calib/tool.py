@@ -51,20 +51,13 @@ force layer uses), and order the poses by nearest neighbour from the holding pos
 for the operator). Both steps keep the gravity directions in the TCP frame at least
 ``min_separation_rad`` apart, so they spread over the sphere.
 
-Clearance rules (simple and conservative, for an arm mounted upright on the deck):
-the TCP and the wrist point (``wrist_offset_m`` back from the TCP along the tool z axis) lie at
-least ``min_tcp_z_m`` / ``min_wrist_z_m`` above the base frame's floor (deck 0.5 m + clearance),
-on the arm's own side of the platform (``y·side ≥ min_side_y_m``, away from the other arm), and
-``|A2| ≤ max_abs_a2_rad`` so the elbow stays above the shoulder (hence above the mount).
-These are checks, not a collision model: the integrator watches the first run.
+The clearance rules (:class:`~iiwa_comanip.calib.plan.PlanLimits`), the candidate, greedy,
+exchange and ordering steps are shared with the arm calibration (:mod:`iiwa_comanip.calib.plan`).
 
 Samples per pose (:func:`measure_window`, :func:`collect_pose`)
 ---------------------------------------------------------------
-A sample is *moving* when a joint speed between successive samples exceeds
-``max_joint_speed_rad_s`` (or the arm is farther than ``pose_tolerance_rad`` from the planned
-pose): the window restarts, moving samples are never used. After ``settle_s`` of stillness the
-next ``window_s`` of samples are averaged; samples with a joint farther than ``outlier_sigma``
-robust standard deviations (1.4826·MAD) from the window median are dropped as outliers.
+Stillness detection and outlier rejection: :mod:`iiwa_comanip.calib.samples` (re-exported here);
+the weighted least squares: :func:`iiwa_comanip.calib.wls.solve_wls`.
 """
 
 from __future__ import annotations
@@ -73,14 +66,19 @@ import datetime as _dt
 import math
 import os
 import tempfile
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from iiwa_comanip.errors import CalibrationError, ModelError
+from iiwa_comanip.calib.plan import (PlanLimits, candidate_poses, exchange_a_optimal, greedy_d_optimal,
+                                     information, visiting_order)
+from iiwa_comanip.calib.samples import PoseMeasurement, Sample, collect_pose, measure_window
+from iiwa_comanip.calib.wls import solve_wls
+from iiwa_comanip.errors import CalibrationError
 
 __all__ = [
     "GRAVITY_M_S2", "PARAM_NAMES", "PlanLimits", "PosePlan", "PoseMeasurement", "ToolEstimate", "Sample",
@@ -92,8 +90,6 @@ GRAVITY_M_S2 = 9.81
 PARAM_NAMES = ("mass", "m*com_x", "m*com_y", "m*com_z")
 _COM_NAMES = ("com_x", "com_y", "com_z")
 
-Sample = tuple[float, np.ndarray, np.ndarray]
-"""One arm sample ``(t [s], q (n,) [rad], tau (n,) [Nm])``."""
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -101,13 +97,13 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ regressor
-def gravity_in_tcp(model: Any, arm: str, q: Sequence[float], gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+def gravity_in_tcp(model: Any, arm: str, q: npt.ArrayLike, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(3,) gravity ``base_R_tcpᵀ [0, 0, −g]`` in the TCP frame [m/s²]."""
     R = np.asarray(model.tcp_rotation(arm, q), dtype=float)
     return R.T @ np.array((0.0, 0.0, -gravity_m_s2))
 
 
-def gravity_regressor(model: Any, arm: str, q: Sequence[float], gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+def gravity_regressor(model: Any, arm: str, q: npt.ArrayLike, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(n, 4) ``A(q)`` with ``tau − g(q) = A(q) θ``, ``θ = (m, m c_x, m c_y, m c_z)`` [kg, kg·m].
 
     Column 0: ``−J_vᵀ g_tcp`` [Nm/kg]; columns 1-3: ``J_wᵀ [g_tcp]ₓ`` [Nm/(kg·m)] (module docstring).
@@ -121,54 +117,12 @@ def gravity_regressor(model: Any, arm: str, q: Sequence[float], gravity_m_s2: fl
 
 
 def load_information(As: np.ndarray, offsets: bool = True) -> np.ndarray:
-    """(4, 4) information on ``θ`` from the regressors ``As`` (k, n, 4) at unit noise.
-
-    With ``offsets`` the per-joint offsets are eliminated: ``Σ (A_k − Ā)ᵀ (A_k − Ā)``.
-    """
-    As = np.asarray(As, dtype=float)
-    if offsets:
-        As = As - As.mean(axis=0, keepdims=True)
-    return np.einsum("kji,kjl->il", As, As)
+    """(4, 4) information on ``θ`` from the regressors ``As`` (k, n, 4) at unit noise
+    (:func:`iiwa_comanip.calib.plan.information`; with ``offsets`` they are eliminated)."""
+    return information(As, offsets)
 
 
 # ------------------------------------------------------------------------------------ pose plan
-@dataclass(frozen=True)
-class PlanLimits:
-    """What a planned pose must satisfy (module docstring, "Clearance rules")."""
-
-    joint_margin_rad: float = math.radians(10.0)   # [rad] from each joint limit
-    min_conditioning: float = 0.05                 # smallest singular value of the TCP Jacobian
-    min_tcp_z_m: float = 0.75                      # [m] TCP height in the base frame (deck 0.5 m)
-    min_wrist_z_m: float = 0.75                    # [m] wrist point height
-    wrist_offset_m: float = 0.226                  # [m] A6 axis to TCP along the tool z (shipped URDF)
-    min_side_y_m: float = 0.05                     # [m] TCP and wrist y·side (own side of the platform)
-    max_abs_a2_rad: float = math.radians(80.0)     # [rad] elbow above the shoulder
-    min_separation_rad: float = math.radians(20.0)  # [rad] between planned gravity directions (TCP frame)
-
-    def check(self, model: Any, arm: str, q: np.ndarray, side: float) -> str | None:
-        """None if ``q`` is acceptable, else the first rule it breaks (text).
-
-        ``side``: +1 / -1 for an arm on the +y / -y side of the platform, 0: no side rule.
-        """
-        lo, hi = model.q_limits(arm)
-        if np.any(q < lo + self.joint_margin_rad) or np.any(q > hi - self.joint_margin_rad):
-            return "joint limit margin"
-        if abs(q[1]) > self.max_abs_a2_rad:
-            return "elbow below shoulder (|A2|)"
-        H = np.asarray(model.base_H_tcp(arm, q), dtype=float)
-        p, z = H[:3, 3], H[:3, 2]
-        w = p - self.wrist_offset_m * z
-        if p[2] < self.min_tcp_z_m:
-            return f"TCP z {p[2]:.3f} m < {self.min_tcp_z_m} m"
-        if w[2] < self.min_wrist_z_m:
-            return f"wrist z {w[2]:.3f} m < {self.min_wrist_z_m} m"
-        if side != 0.0 and (side * p[1] < self.min_side_y_m or side * w[1] < self.min_side_y_m):
-            return "other arm's side"
-        if model.conditioning(arm, q) < self.min_conditioning:
-            return "near a singularity"
-        return None
-
-
 @dataclass(frozen=True)
 class PosePlan:
     """Planned static poses of one arm.
@@ -194,123 +148,16 @@ class PosePlan:
         return float(np.degrees(np.arccos(d.max())))
 
 
-def _side(model: Any, arm: str) -> float:
-    try:
-        y = float(np.asarray(model.base_H_tcp(arm, model.hold_q(arm)))[1, 3])
-    except ModelError:  # a model without hold_q: no side rule
-        return 0.0
-    return 1.0 if y >= 0 else -1.0
-
-
 def _candidates(model: Any, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
                 gravity_m_s2: float) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = model.q_limits(arm)
-    lo_m, hi_m = lo + limits.joint_margin_rad, hi - limits.joint_margin_rad
-    side = _side(model, arm)
-    qs, As = [], []
-    tries = 0
-    while len(qs) < n_candidates and tries < 50 * n_candidates:
-        tries += 1
-        q = rng.uniform(lo_m, hi_m)
-        if limits.check(model, arm, q, side) is None:
-            qs.append(q)
-            As.append(gravity_regressor(model, arm, q, gravity_m_s2))
-    if len(qs) < 8:
-        raise CalibrationError(f"arm {arm!r}: only {len(qs)} of {tries} random poses pass the plan limits "
-                               f"{limits}; relax them")
-    return np.array(qs), np.array(As)
+    return candidate_poses(model, arm, n_candidates, rng, limits,
+                           lambda q: gravity_regressor(model, arm, q, gravity_m_s2))
 
 
-def _separated(g: np.ndarray, chosen: Sequence[int], min_cos: float) -> np.ndarray:
-    """Mask of candidates whose gravity direction is more than the separation angle from every chosen one."""
-    if not len(chosen):
-        return np.ones(g.shape[0], dtype=bool)
-    return np.max(g @ g[list(chosen)].T, axis=1) < min_cos
-
-
-def _greedy(As: np.ndarray, n: int, offsets: bool, chosen: Sequence[np.ndarray] = (),
-            g: np.ndarray | None = None, min_cos: float = 1.0) -> list[int]:
-    """Indices of ``n`` candidates chosen greedily for the largest ``log det`` (ridge for the first ones).
-
-    With ``g`` (unit gravity directions of the candidates), a candidate closer than ``acos(min_cos)``
-    to an already picked one is skipped while others remain.
-    """
-    scale = np.sqrt(np.einsum("kji,kji->i", As, As) / As.shape[0])   # typical column norm per parameter
-    Ac = As / scale
-    ridge = 1e-6 * np.eye(4)
-    P = np.zeros((4, 4))
-    s = np.zeros(As.shape[1:])
-    k = 0
-    for a in chosen:
-        a = np.asarray(a) / scale
-        P += a.T @ a
-        s += a
-        k += 1
-    picked: list[int] = []
-    available = np.ones(As.shape[0], dtype=bool)
-    AtA = np.einsum("cji,cjl->cil", Ac, Ac)
-    for _ in range(n):
-        Pn = P[None] + AtA
-        if offsets:
-            sn = s[None] + Ac
-            M = Pn - np.einsum("cji,cjl->cil", sn, sn) / (k + 1)
-        else:
-            M = Pn
-        sign, logdet = np.linalg.slogdet(M + ridge[None])
-        logdet = np.where((sign > 0) & available, logdet, -np.inf)
-        if g is not None and picked:
-            sep = _separated(g, picked, min_cos)
-            if np.any(np.isfinite(logdet[sep])):
-                logdet = np.where(sep, logdet, -np.inf)
-        i = int(np.argmax(logdet))
-        picked.append(i)
-        available[i] = False
-        P += AtA[i]
-        s += Ac[i]
-        k += 1
-    return picked
-
-
-def _a_criterion(M: np.ndarray, lever_m: float) -> np.ndarray:
-    """``trace(C_cc) + lever_m² C_mm`` of ``C = M⁻¹`` (batched): the variance of ``m·c`` plus that of
-    ``c·Δm`` for a CoM ``lever_m`` away [kg²·m²]; +inf where ``M`` is singular."""
-    out = np.full(M.shape[0], np.inf)
-    det = np.linalg.det(M)
-    ok = det > 1e-300
-    if np.any(ok):
-        C = np.linalg.inv(M[ok])
-        out[ok] = C[:, 1, 1] + C[:, 2, 2] + C[:, 3, 3] + lever_m ** 2 * C[:, 0, 0]
-    return out
-
-
-def _exchange(As: np.ndarray, picked: list[int], offsets: bool, lever_m: float = 0.3,
-              passes: int = 4, g: np.ndarray | None = None, min_cos: float = 1.0) -> list[int]:
-    """Fedorov-style exchange: swap single planned poses for candidates while :func:`_a_criterion` drops."""
-    cur = list(picked)
-    AtA = np.einsum("cji,cjl->cil", As, As)
-
-    def info(P: np.ndarray, s: np.ndarray, k: int) -> np.ndarray:
-        return P - np.einsum("...ji,...jl->...il", s, s) / k if offsets else P
-
-    best = float(_a_criterion(load_information(As[cur], offsets)[None], lever_m)[0])
-    for _ in range(passes):
-        improved = False
-        for pos in range(len(cur)):
-            rest = cur[:pos] + cur[pos + 1:]
-            P = AtA[rest].sum(axis=0)
-            s = As[rest].sum(axis=0)
-            vals = _a_criterion(info(P[None] + AtA, s[None] + As, len(cur)), lever_m)
-            vals[cur] = np.inf
-            if g is not None:
-                vals = np.where(_separated(g, rest, min_cos), vals, np.inf)
-            i = int(np.argmin(vals))
-            if vals[i] < best * (1.0 - 1e-9):
-                best = float(vals[i])
-                cur[pos] = i
-                improved = True
-        if not improved:
-            break
-    return cur
+def _tool_weight(lever_m: float = 0.3) -> np.ndarray:
+    """A-criterion weight: ``trace(C_(mc)) + lever_m² C_m``, the variance of ``m·c`` plus that of ``c·Δm``
+    for a CoM ``lever_m`` away [kg²·m²]."""
+    return np.diag([lever_m ** 2, 1.0, 1.0, 1.0])
 
 
 def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offsets: bool = True,
@@ -324,21 +171,10 @@ def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offset
     qs, As = _candidates(model, arm, n_candidates, rng, limits, gravity_m_s2)
     g_c = np.array([gravity_in_tcp(model, arm, q, gravity_m_s2) for q in qs]) / gravity_m_s2
     min_cos = math.cos(limits.min_separation_rad)
-    picked = _greedy(As, min(n_poses, len(qs)), offsets, g=g_c, min_cos=min_cos)
-    picked = _exchange(As, picked, offsets, g=g_c, min_cos=min_cos)
+    picked = greedy_d_optimal(As, min(n_poses, len(qs)), offsets, g=g_c, min_cos=min_cos)
+    picked = exchange_a_optimal(As, picked, offsets, _tool_weight(), g=g_c, min_cos=min_cos)
     q_sel, A_sel = qs[picked], As[picked]
-    # visiting order: nearest neighbour in joint space from the holding pose
-    try:
-        cur = np.asarray(model.hold_q(arm), dtype=float)
-    except ModelError:  # a model without hold_q: start from the first pose
-        cur = q_sel[0]
-    order: list[int] = []
-    left = list(range(len(picked)))
-    while left:
-        j = min(left, key=lambda i: float(np.max(np.abs(q_sel[i] - cur))))
-        order.append(j)
-        left.remove(j)
-        cur = q_sel[j]
+    order = visiting_order(model, arm, q_sel)
     q_sel, A_sel = q_sel[order], A_sel[order]
     g = np.array([gravity_in_tcp(model, arm, q, gravity_m_s2) for q in q_sel]) / gravity_m_s2
     M = load_information(A_sel, offsets)
@@ -346,7 +182,7 @@ def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offset
     return PosePlan(arm, q_sel, g, A_sel, float(logdet) if sign > 0 else -math.inf, offsets)
 
 
-def suggest_pose(model: Any, arm: str, q_existing: Sequence[Sequence[float]], *, seed: int = 1,
+def suggest_pose(model: Any, arm: str, q_existing: Sequence[npt.ArrayLike], *, seed: int = 1,
                  offsets: bool = True, limits: PlanLimits | None = None, n_candidates: int = 600,
                  gravity_m_s2: float = GRAVITY_M_S2) -> tuple[np.ndarray, np.ndarray]:
     """The candidate pose that most increases the load information if added: ``(q, g_tcp unit)``."""
@@ -355,131 +191,8 @@ def suggest_pose(model: Any, arm: str, q_existing: Sequence[Sequence[float]], *,
     qs, As = _candidates(model, arm, n_candidates, rng, limits, gravity_m_s2)
     existing = [gravity_regressor(model, arm, q, gravity_m_s2) for q in q_existing]
     # the scale in _greedy comes from the candidates; existing poses enter the same way
-    i = _greedy(As, 1, offsets, chosen=existing)[0]
+    i = greedy_d_optimal(As, 1, offsets, chosen=existing)[0]
     return qs[i], gravity_in_tcp(model, arm, qs[i], gravity_m_s2) / gravity_m_s2
-
-
-# ------------------------------------------------------------------------------------ samples
-@dataclass(frozen=True)
-class PoseMeasurement:
-    """One pose: settle-window mean of the still samples.
-
-    ``q`` (n,) mean joint position [rad]; ``tau`` (n,) mean torque [Nm]; ``tau_std`` (n,) within-window
-    sample standard deviation per joint [Nm] (the mean's standard error is ``tau_std / √n_used``);
-    ``n_used``; ``n_moving`` samples rejected as motion, ``n_outliers`` rejected as outliers;
-    ``t_start_s``, ``t_end_s``: first and last sample used.
-    """
-
-    q: np.ndarray
-    tau: np.ndarray
-    tau_std: np.ndarray
-    n_used: int
-    n_moving: int = 0
-    n_outliers: int = 0
-    t_start_s: float = math.nan
-    t_end_s: float = math.nan
-
-    @property
-    def tau_sem(self) -> np.ndarray:
-        """(n,) standard error of the mean torque [Nm]."""
-        return self.tau_std / math.sqrt(self.n_used)
-
-
-def measure_window(t: np.ndarray, q: np.ndarray, tau: np.ndarray, *, max_joint_speed_rad_s: float = 0.01,
-                   outlier_sigma: float = 5.0, min_samples: int = 20, n_moving: int = 0) -> PoseMeasurement:
-    """Average a window of samples (``t`` (N,), ``q`` (N, n), ``tau`` (N, n)).
-
-    Samples at either end of a step faster than ``max_joint_speed_rad_s`` are dropped (motion),
-    then samples with any joint more than ``outlier_sigma`` robust standard deviations from the
-    median (outliers). Raises :class:`CalibrationError` if fewer than ``min_samples`` remain.
-    """
-    t = np.asarray(t, dtype=float)
-    q = np.asarray(q, dtype=float)
-    tau = np.asarray(tau, dtype=float)
-    N = t.shape[0]
-    keep = np.ones(N, dtype=bool)
-    if N >= 2:
-        dt = np.diff(t)
-        dq = np.abs(np.diff(q, axis=0)).max(axis=1)
-        fast = (dt <= 0) | (dq > max_joint_speed_rad_s * np.maximum(dt, 0.0))
-        keep[1:] &= ~fast
-        keep[:-1] &= ~fast
-    moving = int(N - keep.sum())
-    tk = tau[keep]
-    if tk.shape[0] < min_samples:
-        raise CalibrationError(f"only {tk.shape[0]} still samples in the window (need {min_samples}): "
-                               f"the arm moved")
-    med = np.median(tk, axis=0)
-    dev = np.abs(tk - med)
-    rob = 1.4826 * np.median(dev, axis=0)
-    rob = np.maximum(rob, 1e-9 + 1e-9 * np.abs(med))
-    good = np.all(dev <= outlier_sigma * rob, axis=1)
-    idx = np.nonzero(keep)[0][good]
-    if idx.size < min_samples:
-        raise CalibrationError(f"only {idx.size} samples left after outlier rejection (need {min_samples})")
-    tau_u = tau[idx]
-    std = tau_u.std(axis=0, ddof=1) if idx.size > 1 else np.zeros(tau.shape[1])
-    return PoseMeasurement(q=q[idx].mean(axis=0), tau=tau_u.mean(axis=0), tau_std=std, n_used=int(idx.size),
-                           n_moving=moving + n_moving, n_outliers=int(keep.sum() - idx.size),
-                           t_start_s=float(t[idx[0]]), t_end_s=float(t[idx[-1]]))
-
-
-def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: float = 1.0,
-                 settle_s: float = 0.25, max_joint_speed_rad_s: float = 0.01,
-                 target_q: Sequence[float] | None = None, pose_tolerance_rad: float = math.radians(3.0),
-                 timeout_s: float = 120.0, outlier_sigma: float = 5.0, label: str = "pose") -> PoseMeasurement:
-    """Consume ``(t, q, tau)`` samples until the arm has been still for ``settle_s + window_s``.
-
-    Still: every joint speed between successive samples at most ``max_joint_speed_rad_s`` and, with
-    ``target_q``, every joint within ``pose_tolerance_rad`` of it. Any moving sample restarts the
-    wait; the first ``settle_s`` of a still stretch are dropped, the next ``window_s`` are averaged
-    with :func:`measure_window`. Raises :class:`CalibrationError` if ``timeout_s`` of sample time
-    pass without such a window, or the source ends.
-    """
-    target = None if target_q is None else np.asarray(target_q, dtype=float)
-    ts: list[float] = []
-    qs: list[np.ndarray] = []
-    taus: list[np.ndarray] = []
-    t0 = math.nan
-    prev_t, prev_q = math.nan, None
-    last_dt_t = math.nan
-    still_since = math.nan
-    n_moving = 0
-    for t, q, tau in samples:
-        t = float(t)
-        q = np.asarray(q, dtype=float)
-        if math.isnan(t0):
-            t0 = t
-        if t - t0 > timeout_s:
-            where = "" if target is None else " at the planned pose"
-            raise CalibrationError(f"{label}: the arm was not still{where} for {settle_s + window_s:.2f} s "
-                                   f"within {timeout_s:.0f} s")
-        if prev_q is not None and t <= prev_t:
-            continue  # duplicate / reordered sample
-        moving = prev_q is not None and float(np.max(np.abs(q - prev_q))) > max_joint_speed_rad_s * (t - prev_t)
-        if target is not None and float(np.max(np.abs(q - target))) > pose_tolerance_rad:
-            moving = True
-        last_dt_t = prev_t if prev_q is not None else t
-        prev_t, prev_q = t, q
-        if moving or math.isnan(still_since):
-            if moving:
-                n_moving += 1
-                ts.clear()
-                qs.clear()
-                taus.clear()
-                still_since = math.nan
-                continue
-            still_since = t
-        if t - still_since < settle_s:
-            continue
-        ts.append(t)
-        qs.append(q)
-        taus.append(np.asarray(tau, dtype=float))
-        if ts[-1] - ts[0] + (t - last_dt_t) >= window_s - 1e-9:
-            return measure_window(np.array(ts), np.array(qs), np.array(taus),
-                                  max_joint_speed_rad_s=max_joint_speed_rad_s, outlier_sigma=outlier_sigma,
-                                  n_moving=n_moving)
-    raise CalibrationError(f"{label}: the sample source ended before a still window")
 
 
 # ------------------------------------------------------------------------------------ estimate
@@ -566,24 +279,9 @@ def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement],
         rows_A.append(A)
         rows_y.append(y)
         rows_s.append(np.maximum(m.tau_sem, sigma_floor_nm))
-    A = np.vstack(rows_A)
-    y = np.concatenate(rows_y)
-    s = np.concatenate(rows_s)
-    Aw, yw = A / s[:, None], y / s
-    col = np.linalg.norm(Aw, axis=0)
-    col = np.where(col > 0, col, 1.0)
-    As = Aw / col
-    U, S, Vt = np.linalg.svd(As, full_matrices=False)
-    ok = S > rank_tol * S[0]
-    Sinv = np.where(ok, 1.0 / np.where(ok, S, 1.0), 0.0)
-    x = (Vt.T * Sinv) @ (U.T @ yw) / col
-    cov_noise = ((Vt.T * Sinv ** 2) @ Vt) / np.outer(col, col)
-    rank = int(ok.sum())
-    dof = A.shape[0] - rank
-    r = y - A @ x
-    chi2 = float(np.sum((r / s) ** 2) / dof) if dof > 0 else math.nan
-    cov = cov_noise * max(1.0, chi2 if math.isfinite(chi2) else 1.0)
-    cond = float(S[0] / S[-1]) if S[-1] > 0 else math.inf
+    sol = solve_wls(np.vstack(rows_A), np.concatenate(rows_y), np.concatenate(rows_s), rank_tol=rank_tol)
+    x, cov, cov_noise, col, As, S = sol.x, sol.cov, sol.cov_noise, sol.col, sol.scaled, sol.singular_values
+    r, chi2, dof, cond = sol.residual, sol.chi2_reduced, sol.dof, sol.condition_number
 
     unobservable: list[str] = []
     warnings: list[str] = []
