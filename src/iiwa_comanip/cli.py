@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "mock-drives": "mock_drives",
     "sim-arms": "sim_arms",
     "calibrate-tool": "calibrate_tool",
+    "calibrate-arm": "calibrate_arm",
     "teach-path": "teach_path",
     "bench": "bench",
     "twist": "twist",

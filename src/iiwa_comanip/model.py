@@ -57,13 +57,14 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import eigenpy
 import numpy as np
 import pinocchio as pin
 
 from iiwa_comanip import resources
+from iiwa_comanip.arm_params import ArmParams, load_arm_params
 from iiwa_comanip.errors import ModelError, ModelInputError
 
 __all__ = [
@@ -74,10 +75,21 @@ __all__ = [
     "RobotModel",
     "SHIPPED_ARMS",
     "Mount",
+    "ToolLoad",
 ]
 
 Mount = tuple[float, float, float, float, float, float]
 """Arm base placement ``(x, y, z, roll, pitch, yaw)`` [m, rad] in the base frame (URDF rpy)."""
+
+
+class ToolLoad(Protocol):
+    """A load at the TCP: ``mass_kg`` [kg] and ``com_m`` (3,) [m] in the TCP frame (e.g. ``ToolParams``)."""
+
+    @property
+    def mass_kg(self) -> float: ...
+
+    @property
+    def com_m(self) -> Sequence[float]: ...
 
 
 @dataclass(frozen=True)
@@ -181,18 +193,25 @@ class ArmModel:
     both need the model (e.g. a simulator and the controller) each build their own RobotModel.
     """
 
-    __slots__ = ("name", "spec", "nq", "damping", "_model", "_data", "_tcp_fid", "_perm", "_inv",
-                 "_q_lower", "_q_upper", "_tau_max", "_hold_q", "_eps2", "_lmax2", "_q_buf", "_svd")
+    __slots__ = ("name", "spec", "nq", "damping", "arm_params", "_model", "_data", "_tcp_fid", "_perm", "_inv",
+                 "_jids", "_tau_off", "_q_lower", "_q_upper", "_tau_max", "_hold_q", "_eps2", "_lmax2", "_q_buf",
+                 "_svd")
 
     def __init__(self, name: str, spec: ArmSpec, model: pin.Model, tcp_fid: int, perm: np.ndarray | None,
-                 damping: Damping) -> None:
+                 damping: Damping, jids: Sequence[int] | None = None) -> None:
         self.name = name
         self.spec = spec
         self.nq = len(spec.joint_names)
         self.damping = damping
+        #: the applied :class:`~iiwa_comanip.arm_params.ArmParams` (None: the URDF's inertials, no offsets)
+        self.arm_params: ArmParams | None = None
         self._model = model
         self._data = model.createData()
         self._tcp_fid = tcp_fid
+        # Pinocchio joint id of each spec joint (the body it moves is "link i" of the gravity parameters)
+        self._jids = tuple(jids) if jids is not None else tuple(model.getJointId(j) for j in spec.joint_names)
+        # identified torque-sensor offsets in the reduced model's order (None: none)
+        self._tau_off: np.ndarray | None = None
         # perm[i] = index in the reduced model's q of the spec's joint i (None: identity)
         self._perm = perm
         self._inv = None if perm is None else np.argsort(perm)
@@ -218,6 +237,13 @@ class ArmModel:
                     f"[{self._q_lower[j]:.4f}, {self._q_upper[j]:.4f}]")
             self._hold_q = hq
             self._hold_q.setflags(write=False)
+
+    def copy(self) -> ArmModel:
+        """An independent copy (own Pinocchio model and workspace; same parameters and offsets)."""
+        c = ArmModel(self.name, self.spec, self._model.copy(), self._tcp_fid, self._perm, self.damping, self._jids)
+        c._tau_off = None if self._tau_off is None else self._tau_off.copy()
+        c.arm_params = self.arm_params
+        return c
 
     # --- index maps ---------------------------------------------------------------------------
     def _to_spec(self, v_model: np.ndarray) -> np.ndarray:
@@ -254,10 +280,117 @@ class ArmModel:
         J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
         return J if self._perm is None else J[:, self._perm]
 
-    def gravity_torques(self, q: object) -> np.ndarray:
-        """(n,) ``g(q)`` [Nm]: joint torques holding the arm (without tool) at rest at ``q``."""
+    def _g(self, qm: np.ndarray) -> np.ndarray:
+        """``g(q) + b`` in the reduced model's order (a new array)."""
+        g = pin.computeGeneralizedGravity(self._model, self._data, qm)
+        return g + self._tau_off if self._tau_off is not None else g.copy()
+
+    def gravity_torques(self, q: object, tool: ToolLoad | None = None) -> np.ndarray:
+        """(n,) ``g(q)`` [Nm]: what the joint torque sensors read with the arm at rest at ``q``, nothing at the TCP.
+
+        With arm parameters applied (:meth:`apply_arm_params`) this is the identified gravity plus the
+        sensors' offsets ``b``; otherwise the URDF's gravity. ``tool``: a load at the TCP (``mass_kg``
+        [kg], ``com_m`` (3,) TCP frame [m], e.g. a :class:`~iiwa_comanip.layers.force.ToolParams`): then
+        ``g_arm+tool(q) = g(q) − Jᵀ W_tool`` with the tool's weight ``W_tool = [m g_tcp; c × m g_tcp]``,
+        ``g_tcp = base_R_tcpᵀ G`` (the sign of :meth:`joint_torques`).
+        """
         qm = self._vec(q, "q")
-        return self._to_spec(pin.computeGeneralizedGravity(self._model, self._data, qm).copy())
+        g = self._g(qm)
+        if tool is not None:
+            mass = float(tool.mass_kg)
+            com = np.asarray(tool.com_m, dtype=np.float64)
+            if com.shape != (3,) or not math.isfinite(mass):
+                raise ModelInputError(f"arm {self.name!r}: tool needs a finite mass_kg and a 3-vector com_m, "
+                                      f"got {tool.mass_kg!r}, {tool.com_m!r}")
+            J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
+            R = pin.updateFramePlacement(self._model, self._data, self._tcp_fid).rotation
+            f = mass * (R.T @ self._model.gravity.linear)
+            g -= J.T @ np.concatenate((f, np.cross(com, f)))
+        return self._to_spec(g)
+
+    # --- gravity parameters (arm calibration, iiwa_comanip.arm_params) ------------------------
+    def gravity_regressor(self, q: object) -> np.ndarray:
+        """(n, 4n) ``Y(q)`` with ``g(q) = Y(q) φ + b`` at rest: rows are the joints, columns ``φ``
+        (:func:`iiwa_comanip.arm_params.param_names`: per link i, the body moved by the arm's i-th
+        joint, mass [kg] then first moment ``m c`` [kg·m] in that joint's frame).
+
+        Pinocchio's joint torque regressor at zero velocity and acceleration (its inertia columns
+        vanish there).
+        """
+        qm = self._vec(q, "q")
+        z = np.zeros(self._model.nv)
+        Y = pin.computeJointTorqueRegressor(self._model, self._data, qm, z, z)
+        cols = np.concatenate([np.arange(10 * (j - 1), 10 * (j - 1) + 4) for j in self._jids])
+        return self._to_spec(Y[:, cols])
+
+    def gravity_parameters(self) -> np.ndarray:
+        """(4n,) ``φ`` of the model as it is (the URDF's, or after :meth:`apply_arm_params`)."""
+        return np.concatenate([np.asarray(self._model.inertias[j].toDynamicParameters(), dtype=float)[:4]
+                               for j in self._jids])
+
+    def torque_offsets(self) -> np.ndarray:
+        """(n,) the torque sensors' offsets ``b`` [Nm] added to ``g`` (zeros without arm parameters)."""
+        return np.zeros(self.nq) if self._tau_off is None else self._to_spec(self._tau_off.copy())
+
+    def set_gravity_parameters(self, phi: object, offsets_nm: object | None = None) -> None:
+        """Set ``φ`` (4n,) (masses > 0; each body's rotational inertia about its CoM is kept) and the
+        sensors' offsets (n,) [Nm] (None: none). Simulation and :meth:`apply_arm_params` use it."""
+        p = np.asarray(phi, dtype=np.float64)
+        if p.shape != (4 * self.nq,) or not np.all(np.isfinite(p)):
+            raise ModelInputError(f"arm {self.name!r}: gravity parameters must be {4 * self.nq} finite values, "
+                                  f"got shape {p.shape}")
+        for i, j in enumerate(self._jids):
+            m = float(p[4 * i])
+            if not m > 0.0:
+                raise ModelError(f"arm {self.name!r}: link {i + 1} mass {m!r} kg: must be > 0")
+            old = self._model.inertias[j]
+            self._model.inertias[j] = pin.Inertia(m, p[4 * i + 1:4 * i + 4] / m, old.inertia.copy())
+        if offsets_nm is None:
+            self._tau_off = None
+        else:
+            b = self._vec(offsets_nm, "offsets_nm")
+            self._tau_off = b.copy() if np.any(b != 0.0) else None
+
+    def apply_arm_params(self, params: ArmParams, *, check_tol_nm: float = 1e-6) -> None:
+        """Use an identified gravity model (:mod:`iiwa_comanip.arm_params`) on top of the URDF's.
+
+        ``φ`` becomes the URDF's plus the smallest change of the first moments (masses kept) with
+        ``P φ = β``; the offsets are added to ``g``. Then the file's check poses are recomputed:
+        a difference above ``check_tol_nm`` (+1e-9 relative) means other kinematics, joint axes or
+        mount orientation than at the identification, and raises :class:`ModelError` (the model is
+        left as it was).
+        """
+        where = f"{params.where()}: arm {self.name!r}"
+        if params.arm != self.name:
+            raise ModelError(f"{where}: the file is for arm {params.arm!r}")
+        if tuple(params.joints) != tuple(self.spec.joint_names):
+            raise ModelError(f"{where}: joints {list(params.joints)} differ from the model's "
+                             f"{list(self.spec.joint_names)}")
+        P = params.matrix()
+        phi0 = self.gravity_parameters()
+        moments = np.array([i % 4 != 0 for i in range(4 * self.nq)])
+        r = params.values() - P @ phi0
+        Pm = P[:, moments]
+        delta = np.linalg.lstsq(Pm, r, rcond=None)[0]
+        if np.linalg.norm(Pm @ delta - r) > 1e-9 * (1.0 + np.linalg.norm(r)):
+            raise ModelError(f"{where}: the base combinations cannot be met by changing the links' first moments "
+                             "(not a file written by calibrate-arm)")
+        phi = phi0.copy()
+        phi[moments] += delta
+        saved_phi, saved_off, saved_params = phi0, (None if self._tau_off is None else self._tau_off.copy()), \
+            self.arm_params
+        self.set_gravity_parameters(phi, params.offsets_nm)
+        for k, (q, tau) in enumerate(zip(params.check_q_rad, params.check_tau_nm)):
+            diff = self.gravity_torques(q) - np.asarray(tau)
+            j = int(np.argmax(np.abs(diff)))
+            if abs(diff[j]) > check_tol_nm + 1e-9 * abs(tau[j]):
+                self.set_gravity_parameters(saved_phi, None)
+                self._tau_off = saved_off
+                self.arm_params = saved_params
+                raise ModelError(f"{where}: check pose {k + 1}: A{j + 1} torque {diff[j]:+.3g} Nm off the file's: "
+                                 "the URDF's link frames, joint axes or mount orientation differ from those the arm "
+                                 "was identified with; run calibrate-arm again")
+        self.arm_params = params
 
     def conditioning(self, q: object) -> float:
         """Smallest singular value of the 6 x n TCP Jacobian (0 at a singularity)."""
@@ -272,7 +405,7 @@ class ArmModel:
         w = np.asarray(tcp_wrench, dtype=np.float64)
         if w.shape != (6,):
             raise ModelInputError(f"arm {self.name!r}: tcp_wrench must have 6 values [F; T], got shape {w.shape}")
-        g = pin.computeGeneralizedGravity(self._model, self._data, qm)
+        g = self._g(qm)
         J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
         return self._to_spec(g - J.T @ w)
 
@@ -287,6 +420,8 @@ class ArmModel:
         model, data = self._model, self._data
         fid = self._tcp_fid
         r = pin.computeGeneralizedGravity(model, data, qm) - taum  # = J^T W
+        if self._tau_off is not None:
+            r += self._tau_off
         pin.computeJointJacobians(model, data, qm)  # forward kinematics + joint Jacobians
         placement = pin.updateFramePlacement(model, data, fid)
         base_R_tcp = placement.rotation.copy()
@@ -298,7 +433,7 @@ class ArmModel:
         """(6,) ``[F [N]; T [Nm]]`` the environment applies at the TCP, in the TCP frame."""
         qm = self._vec(q, "q")
         taum = self._vec(tau, "tau")
-        r = pin.computeGeneralizedGravity(self._model, self._data, qm) - taum
+        r = self._g(qm) - taum
         J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
         return self._solve(J, r)[0]
 
@@ -350,11 +485,12 @@ class RobotModel:
         self.arm_names: tuple[str, ...] = tuple(self._arms)
 
     @classmethod
-    def from_config(cls, robot: Any) -> RobotModel:
-        """Build from the config's ``[robot]`` section (``urdf``, ``arms.<name>.joints/tcp_frame/mount``).
+    def from_config(cls, robot: Any, *, arm_params: bool = True) -> RobotModel:
+        """Build from the config's ``[robot]`` section (``urdf``, ``arms.<name>.joints/tcp_frame/mount/arm_params``).
 
         The shipped holding poses are kept for arms that are the shipped ones (same URDF, same
-        joints, no mount override); other arms get no ``hold_q``.
+        joints, no mount override); other arms get no ``hold_q``. ``arm_params=False``: ignore the
+        arms' ``arm_params`` files (the URDF's inertials, e.g. as the start of a calibration).
         """
         shipped_urdf = robot.urdf is None or Path(robot.urdf).resolve() == resources.urdf_path().resolve()
         arms: dict[str, ArmSpec] = {}
@@ -362,14 +498,18 @@ class RobotModel:
             shipped = SHIPPED_ARMS.get(name)
             same = (shipped_urdf and shipped is not None and tuple(a.joints) == shipped.joint_names
                     and a.mount is None)
-            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=shipped.hold_q if same else None)
+            hold_q = shipped.hold_q if same and shipped is not None else None
+            arms[name] = ArmSpec(tuple(a.joints), a.tcp_frame, hold_q=hold_q)
         mounts = {name: tuple(a.mount) for name, a in robot.arms.items() if a.mount is not None}
-        return cls.from_urdf(robot.urdf, arms=arms, mounts=mounts or None)
+        params = ({name: a.arm_params for name, a in robot.arms.items() if getattr(a, "arm_params", None) is not None}
+                  if arm_params else {})
+        return cls.from_urdf(robot.urdf, arms=arms, mounts=mounts or None, arm_params=params or None)
 
     @classmethod
     def from_urdf(cls, path: str | Path | None = None, arms: Mapping[str, ArmSpec] | None = None,
                   mounts: Mapping[str, Sequence[float]] | None = None, *,
-                  damping: Damping | None = None) -> RobotModel:
+                  damping: Damping | None = None,
+                  arm_params: Mapping[str, str | Path | ArmParams] | None = None) -> RobotModel:
         """Load a URDF and build one reduced model per arm.
 
         ``path``: URDF file (None: the shipped ``urdf/comanip_robot.urdf``). ``arms``: arm name ->
@@ -377,7 +517,12 @@ class RobotModel:
         ``mounts``: arm name -> ``(x, y, z, roll, pitch, yaw)`` [m, rad], the placement of the
         arm's base link (the parent link of its first joint) in the base frame; replaces the
         URDF's. The arm base must hang rigidly from the URDF root. ``damping``: see
-        :class:`Damping`.
+        :class:`Damping`. ``arm_params``: arm name -> arm-parameter file (``config/arms/<arm>.toml``,
+        written by ``calibrate-arm``) or a loaded :class:`~iiwa_comanip.arm_params.ArmParams`: that
+        arm's identified gravity model and torque offsets replace the URDF's inertials in
+        ``gravity_torques``, ``joint_torques``, ``compute`` and ``estimate_tcp_wrench``
+        (:meth:`ArmModel.apply_arm_params`). A bad file raises ``ConfigError`` naming it; one that
+        does not fit this URDF and mount raises :class:`ModelError`.
         """
         urdf = Path(path) if path is not None else resources.urdf_path()
         if not urdf.is_file():
@@ -391,9 +536,19 @@ class RobotModel:
         for name in mounts:
             if name not in specs:
                 raise ModelError(f"{urdf}: mounts names unknown arm {name!r}; arms: {sorted(specs)}")
+        params = dict(arm_params or {})
+        for name in params:
+            if name not in specs:
+                raise ModelError(f"{urdf}: arm_params names unknown arm {name!r}; arms: {sorted(specs)}")
         damping = damping or Damping()
         built = {name: _build_arm(urdf, full, name, spec, mounts.get(name), damping) for name, spec in specs.items()}
+        for name, item in params.items():
+            built[name].apply_arm_params(item if isinstance(item, ArmParams) else load_arm_params(item))
         return cls(built, urdf)
+
+    def copy(self) -> RobotModel:
+        """An independent copy (e.g. a simulated arm's truth, or a second thread's model)."""
+        return RobotModel({name: a.copy() for name, a in self._arms.items()}, self.urdf_path)
 
     # --- per-arm access -----------------------------------------------------------------------
     def arm(self, arm: str) -> ArmModel:
@@ -427,9 +582,10 @@ class RobotModel:
         """(n,) ``g(q) - J^T W`` [Nm]."""
         return self.arm(arm).joint_torques(q, tcp_wrench)
 
-    def gravity_torques(self, arm: str, q: object) -> np.ndarray:
-        """(n,) ``g(q)`` [Nm]."""
-        return self.arm(arm).gravity_torques(q)
+    def gravity_torques(self, arm: str, q: object, tool: ToolLoad | None = None) -> np.ndarray:
+        """(n,) ``g(q)`` [Nm] (arm parameters and offsets included); with ``tool``: ``g_arm+tool(q)``
+        (:meth:`ArmModel.gravity_torques`)."""
+        return self.arm(arm).gravity_torques(q, tool)
 
     def tcp_jacobian(self, arm: str, q: object) -> np.ndarray:
         """(6, n) TCP Jacobian, LOCAL frame."""
@@ -476,7 +632,7 @@ def _build_arm(urdf: Path, full: pin.Model, name: str, spec: ArmSpec, mount: Seq
     perm_or_none = None if np.array_equal(perm, np.arange(len(ids))) else perm
     if mount is not None:
         _set_mount(model, ids, _se3_from_mount(mount, name), where)
-    return ArmModel(name, spec, model, tcp_fid, perm_or_none, damping)
+    return ArmModel(name, spec, model, tcp_fid, perm_or_none, damping, jids=ids)
 
 
 def _set_mount(model: pin.Model, ids: list[int], base_M_mount: pin.SE3, where: str) -> None:

@@ -3,6 +3,8 @@
 * :class:`SimulatedToolArm`: one simulated arm carrying a known tool (the ground truth of a
   test), with white torque noise and constant joint torque offsets; it moves itself through the
   poses (:meth:`SimulatedToolArm.move_to` yields the motion, then still samples forever).
+* :func:`simulated_arm`: the same with an arm whose *own* inertials are not the model's (drawn
+  errors, or another URDF's): the rehearsal of ``calibrate-arm``.
 * :class:`ArmLinkSource`: the real arm's stream from :class:`iiwa_comanip.hw.armlink.ArmLinkReceiver`.
 
 Simulated torques::
@@ -28,7 +30,7 @@ import numpy.typing as npt
 from iiwa_comanip.calib.tool import GRAVITY_M_S2, Sample
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
 
-__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench"]
+__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm"]
 
 
 def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: npt.ArrayLike,
@@ -121,6 +123,39 @@ class SimulatedToolArm:
         while True:
             for row in zip(*self.still(chunk)):
                 yield row
+
+
+def simulated_arm(model: Any, arm: str, *, seed: int, truth_urdf: str | None = None,
+                  mounts: Any = None, mass_error: float = 0.2, com_error_m: float = 0.03,
+                  max_offset_nm: float = 1.0, tool: Any = None, torque_noise_nm: float = 0.5,
+                  rate_hz: float = 200.0) -> SimulatedToolArm:
+    """A simulated arm whose true gravity differs from ``model``'s (deterministic for a ``seed``).
+
+    The truth is a copy of ``model`` whose links' masses and centres of mass are drawn around the
+    model's (:func:`iiwa_comanip.calib.arm.perturbed_parameters`: each mass times ``1 + U(±mass_error)``,
+    each CoM coordinate ``+ U(±com_error_m)`` [m]) or, with ``truth_urdf``, that URDF's arm (same
+    joint and TCP names, ``mounts`` as for ``model``). The sensors get constant offsets
+    ``U(±max_offset_nm)`` [Nm] per joint and white noise ``torque_noise_nm``. ``tool``: a load the
+    arm carries at the TCP (``mass_kg``, ``com_m``; None: no tool). Draw order from
+    ``numpy.random.default_rng(seed)``: the inertial errors, then the offsets, then the noise. The
+    returned arm's ``model`` is the truth.
+    """
+    from iiwa_comanip.calib.arm import perturbed_parameters
+    from iiwa_comanip.model import RobotModel
+
+    rng = np.random.default_rng(seed)
+    a = model.arm(arm)
+    if truth_urdf is not None:
+        truth = RobotModel.from_urdf(truth_urdf, arms={arm: a.spec},
+                                     mounts={arm: mounts[arm]} if mounts and arm in mounts else None)
+    else:
+        truth = model.copy()
+        truth.arm(arm).set_gravity_parameters(perturbed_parameters(model, arm, rng, mass_error=mass_error,
+                                                                   com_error_m=com_error_m))
+    mass = float(tool.mass_kg) if tool is not None else 0.0
+    com = tuple(tool.com_m) if tool is not None else (0.0, 0.0, 0.0)
+    return SimulatedToolArm(truth, arm, mass, com, rate_hz=rate_hz, torque_noise_nm=torque_noise_nm,
+                            max_offset_nm=max_offset_nm, rng=rng)
 
 
 class ArmLinkSource:

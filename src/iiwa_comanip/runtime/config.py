@@ -12,8 +12,8 @@ among the choices, and an unknown key (a typo such as ``rate_hx`` is caught, wit
 Relative paths resolve against the directory of the file that names them.
 
 Files read besides the main one: the profiles file (``[profile.<name>]`` tables, built with
-:meth:`iiwa_comanip.layers.force.ForceProfile.from_mapping`), each arm's tool file (:class:`ToolFile`)
-and the path directory (:func:`iiwa_comanip.pathfile.load_paths`, which raises its own
+:meth:`iiwa_comanip.layers.force.ForceProfile.from_mapping`), each arm's tool file (:class:`ToolFile`),
+its arm-parameter file (:func:`iiwa_comanip.arm_params.load_arm_params`) and the path directory (:func:`iiwa_comanip.pathfile.load_paths`, which raises its own
 :class:`~iiwa_comanip.errors.PathError` naming file, pose and key).
 
 ``IIWA_COMANIP_UI_TOKEN`` in the environment overrides ``ui.token``.
@@ -109,6 +109,9 @@ class ArmSection:
                                           unit="m, rad", length=6, lo=-10.0, hi=10.0)
     tool: Path | None = opt(None, doc="tool file (mass, CoM); absent: no tool compensation", exists="file")
     tool_params: ToolFile | None = derived()
+    arm_params: Path | None = opt(None, doc="arm-parameter file (`config/arms/<arm>.toml`, written by "
+                                  "`calibrate-arm`): the arm's identified gravity model and torque offsets, "
+                                  "used instead of the URDF's inertials; absent: the URDF's", exists="file")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -706,6 +709,13 @@ def load_config(path: str | os.PathLike[str] | None = None, *, env: Mapping[str,
             if tool.arm != name:
                 raise ConfigError(str(arm.tool), "arm", tool.arm, f"{name!r} (the file is named by "
                                   f"robot.arms.{name}.tool in {file})")
+        if arm.arm_params is not None:
+            from iiwa_comanip.arm_params import load_arm_params
+            ap = load_arm_params(arm.arm_params)
+            if ap.arm != name or tuple(ap.joints) != tuple(arm.joints):
+                raise ConfigError(str(arm.arm_params), "arm/joints", f"{ap.arm} {list(ap.joints)}",
+                                  f"arm {name!r} with joints {list(arm.joints)} (the file is named by "
+                                  f"robot.arms.{name}.arm_params in {file})")
         arms[name] = dataclasses.replace(arm, tool_params=tool)
     robot = sections["robot"]
     sections["robot"] = dataclasses.replace(robot, arms=types.MappingProxyType(arms),
