@@ -196,7 +196,8 @@ def load_arm_params(path: str | os.PathLike[str]) -> ArmParams:
     if not (isinstance(cov, list) and len(cov) == m and all(isinstance(r, list) and len(r) == m for r in cov)):
         raise ConfigError(f, "uncertainty.covariance", "<matrix>", f"a {m} x {m} matrix (base parameters, then "
                           "offsets)")
-    C = np.array([[_number(f, f"uncertainty.covariance[{i}][{j}]", v) for j, v in enumerate(r)] for i, r in enumerate(cov)])
+    C = np.array([[_number(f, f"uncertainty.covariance[{i}][{j}]", v) for j, v in enumerate(r)]
+                  for i, r in enumerate(cov)])
     if not np.allclose(C, C.T, rtol=1e-9, atol=1e-15) or np.any(np.diag(C) < 0):
         raise ConfigError(f, "uncertainty.covariance", "<matrix>", "a symmetric matrix with a non-negative diagonal")
     checks = data["check"]

@@ -302,8 +302,9 @@ class ArmModel:
             if com.shape != (3,) or not math.isfinite(mass):
                 raise ModelInputError(f"arm {self.name!r}: tool needs a finite mass_kg and a 3-vector com_m, "
                                       f"got {tool.mass_kg!r}, {tool.com_m!r}")
-            J = pin.computeFrameJacobian(self._model, self._data, qm, self._tcp_fid, pin.LOCAL)
+            pin.computeJointJacobians(self._model, self._data, qm)     # forward kinematics + joint Jacobians
             R = pin.updateFramePlacement(self._model, self._data, self._tcp_fid).rotation
+            J = pin.getFrameJacobian(self._model, self._data, self._tcp_fid, pin.LOCAL)
             f = mass * (R.T @ self._model.gravity.linear)
             g -= J.T @ np.concatenate((f, np.cross(com, f)))
         return self._to_spec(g)

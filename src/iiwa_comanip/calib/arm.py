@@ -188,7 +188,8 @@ def reachable_poses(model: Any, arm: str, n: int, *, seed: int, limits: PlanLimi
     raise CalibrationError(f"arm {arm!r}: only {len(out)} reachable poses away from the calibration's")
 
 
-def residual_wrenches(model: Any, arm: str, qs: Sequence[npt.ArrayLike], taus: Sequence[npt.ArrayLike],
+def residual_wrenches(model: Any, arm: str, qs: Sequence[npt.ArrayLike] | np.ndarray,
+                      taus: Sequence[npt.ArrayLike] | np.ndarray,
                       tool: Any | None = None) -> np.ndarray:
     """(k, 6) the wrench ``model`` estimates at rest with nobody touching, after removing the tool's
     weight (``tool``: mass_kg, com_m), TCP frame [N, Nm]: the residual the daemon shows when idle."""

@@ -193,6 +193,20 @@ def a_criterion(M: np.ndarray, W: np.ndarray) -> np.ndarray:
     return out
 
 
+def _a_criterion_added(P: np.ndarray, As: np.ndarray, W: np.ndarray) -> np.ndarray | None:
+    """``trace(W (P + A_cᵀ A_c)⁻¹)`` for every candidate ``c`` by the Woodbury identity (``P`` invertible;
+    None if it is not): with ``C = P⁻¹``, ``B = A_c C``, ``S = I + B A_cᵀ`` the value is
+    ``trace(W C) − trace(S⁻¹ B W Bᵀ)``: one small ``n × n`` solve per candidate instead of a ``p × p`` inverse."""
+    sign, logdet = np.linalg.slogdet(P)
+    if sign <= 0 or logdet < math.log(1e-300):
+        return None
+    C = np.linalg.inv(P)
+    B = As @ C                                            # (c, n, p)
+    S = np.eye(As.shape[1])[None] + B @ np.swapaxes(As, 1, 2)
+    G = B @ W @ np.swapaxes(B, 1, 2)                      # (c, n, n)
+    return float(np.einsum("ij,ji->", W, C)) - np.einsum("cii->c", np.linalg.solve(S, G))
+
+
 def exchange_a_optimal(As: np.ndarray, picked: list[int], offsets: bool, W: np.ndarray, passes: int = 4,
                        g: np.ndarray | None = None, min_cos: float = 1.0) -> list[int]:
     """Fedorov-style exchange: swap single planned poses for candidates while :func:`a_criterion` drops."""
@@ -209,7 +223,9 @@ def exchange_a_optimal(As: np.ndarray, picked: list[int], offsets: bool, W: np.n
             rest = cur[:pos] + cur[pos + 1:]
             P = AtA[rest].sum(axis=0)
             s = As[rest].sum(axis=0)
-            vals = a_criterion(info(P[None] + AtA, s[None] + As, len(cur)), W)
+            vals = None if offsets else _a_criterion_added(P, As, W)
+            if vals is None:
+                vals = a_criterion(info(P[None] + AtA, s[None] + As, len(cur)), W)
             vals[cur] = np.inf
             if g is not None:
                 vals = np.where(separated(g, rest, min_cos), vals, np.inf)

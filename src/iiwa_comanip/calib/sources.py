@@ -74,7 +74,7 @@ class SimulatedToolArm:
         q_start = np.asarray(q0 if q0 is not None else model.hold_q(arm), dtype=float)
         self.n = q_start.shape[0]
         self.offsets_nm = (np.asarray(offsets_nm, dtype=float) if offsets_nm is not None
-                           else self.rng.uniform(-max_offset_nm, max_offset_nm, self.n))
+                           else np.asarray(self.rng.uniform(-max_offset_nm, max_offset_nm, self.n), dtype=float))
         self.q = q_start
         self.t_s = 0.0
         self.max_speed_rad_s = float(max_speed_rad_s)
