@@ -41,6 +41,7 @@ from iiwa_comanip.layers.filter import MovingAverage
 from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.path import Braking, Lane, Path
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
+from iiwa_comanip.runtime.residual import RestResidual
 from iiwa_comanip.runtime.supervisor import ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor
 
 log = logging.getLogger(__name__)
@@ -55,6 +56,10 @@ class ControllerState(str, Enum):
     CANCELLED = "CANCELLED"
     FAULT = "FAULT"
     TEACHING = "TEACHING"
+
+
+#: states in which the platform does not follow the arms: the residual at rest is estimated there
+_IDLE_STATES = frozenset((ControllerState.IDLE, ControllerState.ARRIVED, ControllerState.CANCELLED))
 
 
 class ArmSampleLike(Protocol):
@@ -171,6 +176,8 @@ class Controller:
         self._guard_braking = self._drive_braking()
         self.leds = LedPattern(params.led_dead_band_m_s, params.led_blink_period_s)
         self.supervisor = Supervisor(params.safety)
+        #: each arm's compensated wrench at rest while idle (status["arm_residual"], run summary)
+        self.rest_residual = RestResidual(self.arms, window_samples=max(1, round(1.0 / params.dt_s)))
         self.state = ControllerState.IDLE
         self.fault: Fault | None = None
         self.mission: _Mission | None = None
@@ -352,6 +359,13 @@ class Controller:
                 forces[arm] = (float(f[0]), float(f[1]), float(f[2]))
                 arm_checks[arm].force_n = forces[arm]
             V = fout.twist
+            if self.state in _IDLE_STATES:                # the residual at rest (runtime.residual)
+                for arm in self.arms:
+                    sample = inp.arm_samples.get(arm)
+                    if sample is not None:
+                        self.rest_residual.update(arm, sample.q, fout.arm_F_e[arm], fout.arm_T_e[arm])
+        if self.state not in _IDLE_STATES:
+            self.rest_residual.reset()
         pose_finite = all(math.isfinite(c) for c in inp.pose)
 
         progress = deviation = 0.0
@@ -444,6 +458,7 @@ class Controller:
                       "right": out.leds.right} if out else None),
             "faults": [self.fault.as_dict()] if self.fault else [],
             "last_command_result": self.last_command_result,
+            "arm_residual": self.rest_residual.as_dict(),
         }
         if out:
             vx, vy, _ = out.twist_cmd

@@ -398,7 +398,8 @@ class Daemon:
                 if self.runtime is not None:
                     ctl = self.runtime.controller
                     extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
-                             "faults": [ctl.fault.as_dict()] if ctl.fault else []}
+                             "faults": [ctl.fault.as_dict()] if ctl.fault else [],
+                             "arm_residual": ctl.rest_residual.summary()}
                 self.summary = recorder.close(**extra)
             if ui is not None:
                 ui.stop()

@@ -76,6 +76,17 @@ class Forces(TypedDict):
     right: list[float]
 
 
+class ArmResidual(TypedDict):
+    """One arm's wrench at rest while idle (IDLE, ARRIVED, CANCELLED), after tool compensation
+    (``runtime.residual``), base frame: ``force_n`` ``[fx, fy, fz]`` [N], ``torque_nm`` ``[tx, ty, tz]``
+    [N·m], ``force_norm_n`` [N] and the ``samples`` averaged. A part held while idle shows as its
+    weight share in ``fz``. Above 1.5 N with nobody touching: calibrate the arm (``hw/bring-up.md``)."""
+    force_n: list[float]
+    torque_nm: list[float]
+    force_norm_n: float
+    samples: int
+
+
 class Arrow(TypedDict):
     """Eq. 28: direction to the next path pose in the base (robot) frame.
 
@@ -159,6 +170,7 @@ class UiStatus(TypedDict, total=False):
     loop: LoopStats
     events: list[CueEvent]
     last_command_result: CommandResult | None
+    arm_residual: dict[str, ArmResidual | None]   #: per arm; None when not IDLE or just moved
     stamp: float
 
 

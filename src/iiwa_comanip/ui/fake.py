@@ -118,6 +118,11 @@ class FakeController:
             "loop": {"rate_hz": 200.0, "p50_us": 40.0, "p99_us": 180.0, "max_us": 600.0, "overruns": 0, "skipped": 0},
             "events": list(self.events),
             "last_command_result": self.last_command_result,
+            "arm_residual": ({"left": {"force_n": [0.4, -0.2, 0.3], "torque_nm": [0.05, 0.02, -0.01],
+                                       "force_norm_n": 0.539, "samples": 200},
+                              "right": {"force_n": [-0.3, 0.1, 0.6], "torque_nm": [-0.03, 0.04, 0.0],
+                                        "force_norm_n": 0.678, "samples": 200}}
+                             if self.state == "IDLE" else {"left": None, "right": None}),
             "stamp": self.t_s,
         }
 
