@@ -513,3 +513,59 @@ def test_cli_check_with_the_identified_model_configured(tmp_path: Path, capsys: 
                      "--seed", "1", "--tool", "none", "--check"]) == 0
     out = capsys.readouterr().out
     assert "verdict: OK" in out and "identified model" in out
+
+
+def test_cli_robot_mode_check_over_the_arm_link(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--check --external-motion against a simulated arm streamed over the real UDP arm link (loopback): the
+    command waits for each check pose, records it when the arm is still there and gives the verdict."""
+    import socket
+    import threading
+    import time
+
+    from iiwa_comanip.hw.armlink import ArmLinkSender
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert cli.main(["calibrate-arm", "--arm", "left", "--check", "--check-poses", "3", "--print-plan"]) == 0
+    import tomllib
+    poses = np.radians(np.array(tomllib.loads(capsys.readouterr().out)["q_deg"], dtype=float))
+    sim = simulated_arm(MODEL, "left", seed=9, torque_noise_nm=0.1)
+    sim.max_speed_rad_s = 3.0
+    stop = threading.Event()
+    hold_r = MODEL.hold_q("right")
+    g_r = MODEL.gravity_torques("right", hold_r)
+
+    def stream() -> None:
+        with ArmLinkSender("127.0.0.1", port) as tx:
+            seq, start = 0, time.monotonic()
+            while not stop.is_set():
+                for q in poses:
+                    t1, q1, tau1 = sim.move(q)
+                    t2, q2, tau2 = sim.still(400)   # 2 s still per pose: robust on a loaded machine
+                    for t, qq, tau in zip(np.r_[t1, t2], np.vstack([q1, q2]), np.vstack([tau1, tau2])):
+                        if stop.is_set():
+                            return
+                        delay = start + t - time.monotonic()
+                        if delay > 0:
+                            time.sleep(delay)
+                        tx.send("left", seq, float(t), qq, tau)
+                        tx.send("right", seq, float(t), hold_r, g_r)
+                        seq += 1
+
+    th = threading.Thread(target=stream, daemon=True)
+    th.start()
+    try:
+        rc = cli.main(["calibrate-arm", "--arm", "left", "--tool", "none", "--check", "--check-poses", "3",
+                       "--external-motion", "--arm-link-bind", "127.0.0.1", "--arm-link-port", str(port),
+                       "--window-s", "0.3", "--settle-s", "0.05", "--timeout-s", "60"])
+    finally:
+        stop.set()
+        th.join(timeout=5)
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert text.count("recorded") == 3 and "verdict: calibrate the arm" in text
+    # the printed residual is the simulated arm's, read with the URDF's model (the oracle: the truth's torques)
+    expected = [np.linalg.norm(MODEL.estimate_tcp_wrench("left", q, sim.static_torque(q))[:3]) for q in poses]
+    printed = [float(line.split()[1]) for line in text.splitlines() if re.match(r"^\s+[1-3]\s+[0-9.]+\s+\[", line)]
+    np.testing.assert_allclose(printed, expected, atol=0.3)
