@@ -20,6 +20,13 @@ Conventions (``docs/architecture.md``, DESIGN.md):
   where ``W = [F; T]`` is the wrench the environment (operator, tool weight, part) applies at
   the TCP, force [N] then torque [Nm], in the TCP frame.
 
+Gravity ``g(q)``: the URDF's link inertials (published CAD figures, ``urdf/README.md``) or, with an
+arm-parameter file applied (``from_urdf(arm_params=...)``, :mod:`iiwa_comanip.arm_params`, written by
+``calibrate-arm``), the arm's identified gravity model plus its torque sensors' offsets ``b``:
+``g(q) = Y(q) φ + b`` (:meth:`ArmModel.gravity_regressor`). Every method below uses the same ``g``,
+so ``g_arm(q) = gravity_torques(arm, q)`` and ``g_arm+tool(q) = gravity_torques(arm, q, tool)`` are
+consistent with the wrench estimate.
+
 Wrench estimate (damped least squares). With ``r = g(q) - tau`` (= ``J^T W``) and the SVD
 ``J = U S V^T`` (``S = diag(s_1 >= ... >= s_6)``):
 
