@@ -569,3 +569,24 @@ def test_cli_robot_mode_check_over_the_arm_link(tmp_path: Path, capsys: pytest.C
     expected = [np.linalg.norm(MODEL.estimate_tcp_wrench("left", q, sim.static_torque(q))[:3]) for q in poses]
     printed = [float(line.split()[1]) for line in text.splitlines() if re.match(r"^\s+[1-3]\s+[0-9.]+\s+\[", line)]
     np.testing.assert_allclose(printed, expected, atol=0.3)
+
+
+def test_cli_refuses_poses_that_do_not_determine_the_model(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                           pose_files: dict[str, Path]) -> None:
+    """Two poses cannot determine 12 base parameters and 7 offsets: no file, the reason named."""
+    two = tmp_path / "two.toml"
+    q = _plan_q(pose_files["left"])[:2]
+    two.write_text("q_deg = [\n" + "\n".join("  [" + ", ".join(repr(math.degrees(v)) for v in qi) + "],"
+                                             for qi in q) + "\n]\n")
+    out = tmp_path / "left.toml"
+    with pytest.raises(ConfigError, match="at least 4 poses"):
+        from iiwa_comanip.commands.calibrate_tool import _read_pose_file
+        _read_pose_file(str(two), 7)
+    four = tmp_path / "four.toml"
+    q4 = np.vstack([q, q])                                        # four poses, two distinct: rank-deficient
+    four.write_text("q_deg = [\n" + "\n".join("  [" + ", ".join(repr(math.degrees(v)) for v in qi) + "],"
+                                              for qi in q4) + "\n]\n")
+    assert cli.main(["calibrate-arm", "--arm", "left", "--simulated-arm", "--tool", "none", "--pose-file", str(four),
+                     "--out", str(out)]) == 1
+    assert "refused: the poses determine only" in capsys.readouterr().err
+    assert not out.exists()

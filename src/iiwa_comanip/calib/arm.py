@@ -392,7 +392,8 @@ def estimate_arm(model: Any, arm: str, structure: BaseStructure, measurements: S
     if eval_q is None:
         eval_q = reachable_poses(model, arm, 100, seed=4242, exclude=[m.q for m in measurements])
     W = _force_weight(model, arm, structure, eval_q)
-    force_std = float(math.sqrt(max(float(np.einsum("ij,ji->", W, sol.cov)), 0.0)))
+    # undetermined directions have no variance in the truncated solution: their error is unbounded
+    force_std = float(math.sqrt(max(float(np.einsum("ij,ji->", W, sol.cov)), 0.0))) if identifiable else math.inf
     std = sol.std
     return ArmIdentification(structure=structure, beta=sol.x[:p].copy(), beta_std=std[:p].copy(),
                              offsets_nm=sol.x[p:].copy(), offsets_std_nm=std[p:].copy(), cov=sol.cov.copy(),
