@@ -19,15 +19,20 @@ for an upright 7-axis arm). The file holds, for each base parameter, its ``combi
 non-zero entries of its row of ``P``, named ``link<i>.m`` [kg] and ``link<i>.mx`` / ``.my`` /
 ``.mz`` [kg·m]), its identified ``value`` and ``std``; the constant torque offset of each joint's
 sensor ``offsets_nm`` [Nm] with ``offsets_std_nm``; ``uncertainty.covariance``, the covariance of
-``(β, offsets)`` (that order); a ``[condition]`` report of the identification; and ``[[check]]`` poses with the torques
-the identified model predicts there (offsets included).
+``(β, offsets)`` (that order); a ``[condition]`` report of the identification; and ``[[check]]``
+poses with the torques the identified model predicts there (offsets included).
 
-Applying it (:meth:`~iiwa_comanip.model.ArmModel.apply_arm_params`): the URDF's ``φ₀`` is changed
-by the smallest change of the first moments ``m_i c_i`` (masses kept) that gives ``P φ = β``; the
-combinations the arm does not see keep the URDF's values and do not matter for ``g``. The sensors'
-offsets are added to ``g``. The loader then recomputes the check torques: they differ when the
-URDF's kinematics, the arm's joint axes or the mount's orientation are not those the arm was
-identified with, and loading is refused (``ModelError``); the mount's position does not matter.
+Applying it (:meth:`~iiwa_comanip.model.ArmModel.apply_arm_params`): every base parameter leads with
+a first moment, and the regressor of the first moments depends on the joints' rotations only (not on
+the link offsets, which enter through the masses), so ``g(q) = Y_b(q) β + b`` is the identified
+function of the joint angles whatever the URDF's link offsets. The loader regroups ``β`` for the
+model it is loaded on (``P`` for that URDF, :func:`grouping`; the file's ``combination`` is what
+``β`` meant in the URDF of the identification), changes the URDF's ``φ₀`` by the smallest change of
+the first moments ``m_i c_i`` (masses kept) that gives ``P φ = β`` (the combinations the arm does
+not see keep the URDF's values and do not matter for ``g``) and adds the sensors' offsets. It
+refuses (``ModelError``) a model whose base parameters are not the file's (a mount of another
+orientation: e.g. tilted, gravity then acts on A1) and one whose check torques differ (other joint
+axes); the mount's position and its yaw do not matter.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ import os
 import re
 import tempfile
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,7 +53,7 @@ import numpy as np
 from iiwa_comanip.errors import CalibrationError, ConfigError
 
 __all__ = ["BaseParam", "ArmParams", "param_names", "load_arm_params", "arm_params_text", "write_arm_params",
-           "PARAM_KINDS"]
+           "PARAM_KINDS", "grouping"]
 
 PARAM_KINDS = ("m", "mx", "my", "mz")
 """Per link: mass [kg], then first moment ``m c`` along x, y, z of the joint frame [kg·m]."""
@@ -105,12 +111,42 @@ class ArmParams:
         """(p, 4n) ``P``: base parameters from ``φ``."""
         return np.array([b.row(self.n) for b in self.base]).reshape(len(self.base), 4 * self.n)
 
+    def base_columns(self) -> list[int]:
+        """Index in ``φ`` of each base parameter's leading term (its ``name``)."""
+        names = param_names(self.n)
+        return [names.index(b.name) for b in self.base]
+
     def values(self) -> np.ndarray:
         """(p,) identified ``β``."""
         return np.array([b.value for b in self.base], dtype=float)
 
     def where(self) -> str:
         return str(self.file) if self.file is not None else f"<arm params of {self.arm!r}>"
+
+
+def grouping(Y: np.ndarray, n: int, base_columns: Sequence[int]) -> tuple[np.ndarray, float, float]:
+    """``P`` (p, 4n) regrouping every column of the stacked regressor ``Y`` (k·n, 4n) on the base columns.
+
+    ``Y_d = Y_b K`` by least squares (with the offsets' constant columns alongside, which must not be
+    needed), so ``Y φ = Y_b (φ_b + K φ_d)``: ``P`` has ``I`` on the base columns and ``K`` elsewhere
+    (rounded to 12 decimals: the coefficients are sums of link offsets). Returns ``(P, fit, offset_part)``:
+    the relative residual of the regrouping (exact: ~1e-15) and the largest coefficient the constant
+    columns took (a gravity column that acts like a sensor offset).
+    """
+    cols = list(base_columns)
+    k = Y.shape[0] // n
+    const = np.tile(np.eye(n), (k, 1))
+    others = [j for j in range(Y.shape[1]) if j not in cols]
+    A = np.hstack([Y[:, cols], const])
+    K_full = np.linalg.lstsq(A, Y[:, others], rcond=None)[0] if others else np.zeros((A.shape[1], 0))
+    K = np.round(K_full[:len(cols)], 12)
+    y_norm = max(float(np.linalg.norm(Y)), 1e-12)
+    fit = float(np.linalg.norm(Y[:, cols] @ K - Y[:, others])) / y_norm
+    offset_part = float(np.max(np.abs(K_full[len(cols):]), initial=0.0))
+    P = np.zeros((len(cols), Y.shape[1]))
+    P[np.arange(len(cols)), cols] = 1.0
+    P[:, others] = K
+    return P, fit, offset_part
 
 
 # ------------------------------------------------------------------------------------ loading
@@ -181,6 +217,8 @@ def load_arm_params(path: str | os.PathLike[str]) -> ArmParams:
                 raise ConfigError(f, f"{key}.combination", pname, f"a parameter of a {n}-joint arm: "
                                   f"link1..link{n} . m, mx, my, mz")
             c[pname] = _number(f, f"{key}.combination.{pname}", coef)
+        if name not in names or abs(c.get(name, 0.0) - 1.0) > 1e-12:
+            raise ConfigError(f, f"{key}.name", name, "the parameter this combination leads with (coefficient 1)")
         base.append(BaseParam(name, _number(f, f"{key}.value", r.get("value")),
                               _number(f, f"{key}.std", r.get("std"), lo=0.0), c))
     P = np.array([b.row(n) for b in base])

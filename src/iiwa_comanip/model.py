@@ -71,7 +71,7 @@ import numpy as np
 import pinocchio as pin
 
 from iiwa_comanip import resources
-from iiwa_comanip.arm_params import ArmParams, load_arm_params
+from iiwa_comanip.arm_params import ArmParams, grouping, load_arm_params
 from iiwa_comanip.errors import ModelError, ModelInputError
 
 __all__ = [
@@ -362,11 +362,13 @@ class ArmModel:
     def apply_arm_params(self, params: ArmParams, *, check_tol_nm: float = 1e-6) -> None:
         """Use an identified gravity model (:mod:`iiwa_comanip.arm_params`) on top of the URDF's.
 
-        ``φ`` becomes the URDF's plus the smallest change of the first moments (masses kept) with
-        ``P φ = β``; the offsets are added to ``g``. Then the file's check poses are recomputed:
-        a difference above ``check_tol_nm`` (+1e-9 relative) means other kinematics, joint axes or
-        mount orientation than at the identification, and raises :class:`ModelError` (the model is
-        left as it was).
+        The file's base parameters ``β`` are regrouped for this model (their leading terms are first
+        moments, whose regressor depends on the joints' rotations only, so another URDF with other
+        link offsets gives the same identified ``g(q)``); ``φ`` becomes the URDF's plus the smallest
+        change of the first moments (masses kept) with ``P φ = β``; the offsets are added to ``g``.
+        Refused (:class:`ModelError`, the model left as it was): combinations that do not span this
+        model's gravity, or check torques off by more than ``check_tol_nm`` (+1e-9 relative): other
+        joint axes or another mount orientation than at the identification.
         """
         where = f"{params.where()}: arm {self.name!r}"
         if params.arm != self.name:
@@ -374,30 +376,34 @@ class ArmModel:
         if tuple(params.joints) != tuple(self.spec.joint_names):
             raise ModelError(f"{where}: joints {list(params.joints)} differ from the model's "
                              f"{list(self.spec.joint_names)}")
-        P = params.matrix()
+        rng = np.random.default_rng(20240519)
+        lo, hi = self._q_lower, self._q_upper
+        Y = np.vstack([self.gravity_regressor(q) for q in rng.uniform(lo, hi, (60, self.nq))])
+        cols = params.base_columns()
+        P, fit, offset_part = grouping(Y, self.nq, cols)
+        if (fit > 1e-9 or offset_part > 1e-9 or np.linalg.matrix_rank(Y[:, cols]) < len(cols)
+                or np.linalg.matrix_rank(Y) > len(cols)):
+            raise ModelError(f"{where}: the identified combinations ({', '.join(b.name for b in params.base)}) are "
+                             "not this model's base parameters: other joint axes or mount orientation; run "
+                             "calibrate-arm again")
         phi0 = self.gravity_parameters()
         moments = np.array([i % 4 != 0 for i in range(4 * self.nq)])
         r = params.values() - P @ phi0
-        Pm = P[:, moments]
-        delta = np.linalg.lstsq(Pm, r, rcond=None)[0]
-        if np.linalg.norm(Pm @ delta - r) > 1e-9 * (1.0 + np.linalg.norm(r)):
-            raise ModelError(f"{where}: the base combinations cannot be met by changing the links' first moments "
-                             "(not a file written by calibrate-arm)")
+        delta = np.linalg.lstsq(P[:, moments], r, rcond=None)[0]
         phi = phi0.copy()
         phi[moments] += delta
-        saved_phi, saved_off, saved_params = phi0, (None if self._tau_off is None else self._tau_off.copy()), \
-            self.arm_params
+        saved_off, saved_params = (None if self._tau_off is None else self._tau_off.copy()), self.arm_params
         self.set_gravity_parameters(phi, params.offsets_nm)
         for k, (q, tau) in enumerate(zip(params.check_q_rad, params.check_tau_nm)):
             diff = self.gravity_torques(q) - np.asarray(tau)
             j = int(np.argmax(np.abs(diff)))
             if abs(diff[j]) > check_tol_nm + 1e-9 * abs(tau[j]):
-                self.set_gravity_parameters(saved_phi, None)
+                self.set_gravity_parameters(phi0, None)
                 self._tau_off = saved_off
                 self.arm_params = saved_params
                 raise ModelError(f"{where}: check pose {k + 1}: A{j + 1} torque {diff[j]:+.3g} Nm off the file's: "
-                                 "the URDF's link frames, joint axes or mount orientation differ from those the arm "
-                                 "was identified with; run calibrate-arm again")
+                                 "the URDF's joint axes or the mount's orientation differ from those the arm was "
+                                 "identified with; run calibrate-arm again")
         self.arm_params = params
 
     def conditioning(self, q: object) -> float:

@@ -59,6 +59,11 @@ def _enable(robot_toml: Path, arm: str) -> str:
     return text
 
 
+def _joint(text: str, old_xyz: str, new_xyz: str) -> str:
+    """The URDF text with the first joint origin ``old_xyz`` replaced (left arm: its joints come first)."""
+    return text.replace(f'<origin xyz="{old_xyz}" rpy="0 0 0"/>', f'<origin xyz="{new_xyz}" rpy="0 0 0"/>', 1)
+
+
 def _plan_q(pose_file: Path) -> np.ndarray:
     import tomllib
     return np.radians(np.array(tomllib.loads(pose_file.read_text())["q_deg"], dtype=float))
@@ -194,26 +199,30 @@ def test_file_round_trip_is_exact(structures: dict[str, ca.BaseStructure], tmp_p
     write_arm_params(tmp_path / "a.toml", params, force=True)
 
 
-def test_file_refused_where_the_kinematics_differ(structures: dict[str, ca.BaseStructure], tmp_path: Path) -> None:
-    """The check poses catch a tilted mount and other link frames; a mount moved or turned about the
-    vertical, or a link frame shifted along its own joint axis where nothing grouped depends on it
-    (link_2's), changes nothing gravity sees and is accepted."""
+def test_file_follows_link_offsets_and_refuses_other_axes_or_tilt(structures: dict[str, ca.BaseStructure],
+                                                                  tmp_path: Path) -> None:
+    """The identified g(q) is a function of the joint angles: a URDF with other link offsets (A6/A7 frames on
+    the axis, A4 1 cm higher) gives the same torques from the same file; another mount position or yaw too.
+    A tilted mount or a flipped joint axis cannot: refused."""
     _, _, params = _exact_params("left", np.random.default_rng(4), structures["left"])
     f = write_arm_params(tmp_path / "left.toml", params)
-    with pytest.raises(ModelError, match="check pose 1.*mount orientation"):
-        RobotModel.from_urdf(arm_params={"left": f}, mounts={"left": (0.3, 0.25, 0.5, 0.1, 0.0, 0.0)})
-    RobotModel.from_urdf(arm_params={"left": f}, mounts={"left": (0.6, 0.1, 0.7, 0.0, 0.0, 1.2)})
+    ref = RobotModel.from_urdf(arm_params={"left": f})
     text = resources.urdf_path().read_text()
-    link2 = text.replace('<origin xyz="0 -0.0105 0.1925" rpy="0 0 0"/>', '<origin xyz="0 0 0.1925" rpy="0 0 0"/>', 1)
-    link2 = link2.replace('<origin xyz="0 0.0105 0.2075" rpy="0 0 0"/>', '<origin xyz="0 0 0.2075" rpy="0 0 0"/>', 1)
-    link6 = text.replace('<origin xyz="0 -0.0707 0.1925" rpy="0 0 0"/>', '<origin xyz="0 0 0.1925" rpy="0 0 0"/>', 1)
-    link6 = link6.replace('<origin xyz="0 0.0707 0.091" rpy="0 0 0"/>', '<origin xyz="0 0 0.091" rpy="0 0 0"/>', 1)
-    for name, t in (("link2.urdf", link2), ("link6.urdf", link6)):
+    offsets = _joint(_joint(_joint(text, "0 -0.0707 0.1925", "0 0 0.1925"), "0 0.0707 0.091", "0 0 0.091"),
+                     "0 0.0105 0.1925", "0 0.0105 0.2025")
+    flipped = text.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>', 1)
+    for name, t in (("offsets.urdf", offsets), ("flipped.urdf", flipped)):
         assert t != text
         (tmp_path / name).write_text(t)
-    RobotModel.from_urdf(tmp_path / "link2.urdf", arm_params={"left": f})
-    with pytest.raises(ModelError, match="link frames"):
-        RobotModel.from_urdf(tmp_path / "link6.urdf", arm_params={"left": f})
+    moved = RobotModel.from_urdf(tmp_path / "offsets.urdf", arm_params={"left": f})
+    turned = RobotModel.from_urdf(arm_params={"left": f}, mounts={"left": (0.6, 0.1, 0.7, 0.0, 0.0, 1.2)})
+    for q in np.random.default_rng(3).uniform(*MODEL.q_limits("left"), (10, 7)):
+        np.testing.assert_allclose(moved.gravity_torques("left", q), ref.gravity_torques("left", q), atol=1e-9)
+        np.testing.assert_allclose(turned.gravity_torques("left", q), ref.gravity_torques("left", q), atol=1e-9)
+    with pytest.raises(ModelError, match="not this model's base parameters"):
+        RobotModel.from_urdf(arm_params={"left": f}, mounts={"left": (0.3, 0.25, 0.5, 0.1, 0.0, 0.0)})
+    with pytest.raises(ModelError, match="check pose 1.*joint axes"):
+        RobotModel.from_urdf(tmp_path / "flipped.urdf", arm_params={"left": f})
     with pytest.raises(ModelError, match="for arm 'left'"):
         RobotModel.from_urdf(arm_params={"right": f})
     with pytest.raises(ModelError, match="unknown arm 'middle'"):
@@ -228,6 +237,7 @@ def test_file_refused_where_the_kinematics_differ(structures: dict[str, ca.BaseS
     (lambda t: t.replace("arm = ", "colour = 1\narm = ", 1), "colour"),
     (lambda t: t.replace("[uncertainty]", "[uncertainty]\nfoo = 1", 1), "uncertainty"),
     (lambda t: t.replace('name = "link2.mx"', 'name = "link2.mx"\nstd = -1.0', 1), "(syntax)"),
+    (lambda t: t.replace('name = "link2.mx"', 'name = "link3.mx"', 1), "base[0].name"),
 ])
 def test_file_errors_name_the_file_and_key(edit, key: str, structures: dict[str, ca.BaseStructure],
                                            tmp_path: Path) -> None:
@@ -590,3 +600,25 @@ def test_cli_refuses_poses_that_do_not_determine_the_model(tmp_path: Path, capsy
                      "--out", str(out)]) == 1
     assert "refused: the poses determine only" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_simulated_arm_urdf_with_other_link_offsets_or_axes(pose_files: dict[str, Path], tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Other link offsets (A4 1 cm higher, the A2/A3 frames moved along their axes) describe the same kind of
+    arm: the truth's parameters are still compared. A flipped joint axis cannot be represented: the command
+    says so instead of comparing parameters."""
+    text = _perturbed_urdf(tmp_path, 8).read_text()
+    offsets = _joint(_joint(text, "0 -0.0105 0.1925", "0 0.02 0.1925"), "0 0.0105 0.1925", "0 0.0105 0.2025")
+    flipped = text.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>', 1)
+    assert offsets != text and flipped != text
+    for name, t in (("offsets.urdf", offsets), ("flipped.urdf", flipped)):
+        (tmp_path / name).write_text(t)
+    assert cli.main(["calibrate-arm", "--arm", "left", "--simulated-arm-urdf", str(tmp_path / "offsets.urdf"),
+                     "--tool", "none", "--pose-file", str(pose_files["left"])]) == 0
+    out = capsys.readouterr().out
+    assert "base parameters within 3 sigma" in out
+    after = float(re.search(r"after p50 [0-9.]+ N, p95 ([0-9.]+) N", out).group(1))
+    assert after <= 1.5
+    assert cli.main(["calibrate-arm", "--arm", "left", "--simulated-arm-urdf", str(tmp_path / "flipped.urdf"),
+                     "--tool", "none", "--pose-file", str(pose_files["left"])]) == 0
+    assert "not in the model's family" in capsys.readouterr().out

@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from iiwa_comanip.arm_params import ArmParams, BaseParam, param_names
+from iiwa_comanip.arm_params import ArmParams, BaseParam, grouping, param_names
 from iiwa_comanip.calib.plan import (PlanLimits, candidate_poses, exchange_a_optimal, greedy_d_optimal,
                                      information, visiting_order)
 from iiwa_comanip.calib.samples import PoseMeasurement
@@ -140,23 +140,12 @@ def base_structure(model: Any, arm: str, *, n_poses: int = 120, seed: int = 2024
             Q = np.column_stack([Q, r / np.linalg.norm(r)])
     if not chosen:
         raise CalibrationError(f"arm {arm!r}: gravity does not act on any joint (is the model's gravity zero?)")
-    Yb = Y[:, chosen]
-    A = np.hstack([Yb, const])
-    others = [j for j in range(4 * n) if j not in chosen]
-    K_full = np.linalg.lstsq(A, Y[:, others], rcond=None)[0]
-    y_norm = max(float(np.linalg.norm(Y)), 1e-12)
-    fit = float(np.linalg.norm(A @ K_full - Y[:, others])) / y_norm
+    P, fit, offset_part = grouping(Y, n, chosen)
     if fit > 1e-9:
         raise CalibrationError(f"arm {arm!r}: base parameters not exact (relative fit {fit:.2e})")
-    if float(np.max(np.abs(K_full[len(chosen):]), initial=0.0)) > 1e-9 * max(1.0, float(np.max(np.abs(K_full)))):
+    if offset_part > 1e-9 * max(1.0, float(np.max(np.abs(P)))):
         raise CalibrationError(f"arm {arm!r}: a gravity parameter acts like a constant torque (offset); "
                                "this mount cannot separate it from the sensor offsets")
-    K = np.round(K_full[:len(chosen)], 12)      # geometric sums: 0.2075, 0.4, ... (rounding noise off)
-    if float(np.linalg.norm(Yb @ K - Y[:, others])) / y_norm > 1e-9:
-        raise CalibrationError(f"arm {arm!r}: base parameters not exact after rounding")
-    P = np.zeros((len(chosen), 4 * n))
-    P[np.arange(len(chosen)), chosen] = 1.0
-    P[:, others] = K
     names = param_names(n)
     return BaseStructure(n=n, columns=tuple(chosen), P=P, names=tuple(names[j] for j in chosen))
 

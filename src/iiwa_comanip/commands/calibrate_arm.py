@@ -268,17 +268,24 @@ def _report_simulation(args: argparse.Namespace, sim: Any, urdf_model: Any, iden
 
     from iiwa_comanip.calib import arm as ca
 
+    # the truth's base parameters: its gravity projected on the model's base regressor over random poses
+    # (exact, whatever its link offsets, when its gravity is in the model's family; else the fit says so)
     truth = sim.model.arm(arm)
-    same_kinematics = all(np.allclose(truth.base_H_tcp(q), urdf_model.arm(arm).base_H_tcp(q), atol=1e-9)
-                          for q in poses[:5])
-    if same_kinematics:
-        beta_true = structure.beta(truth.gravity_parameters())
+    rng = np.random.default_rng(12345)
+    lo, hi = urdf_model.q_limits(arm)
+    qs = rng.uniform(lo, hi, (200, structure.n))
+    Y = np.vstack([structure.regressor(urdf_model, arm, q) for q in qs])
+    g = np.concatenate([truth.gravity_torques(q) for q in qs])
+    beta_true = np.linalg.lstsq(Y, g, rcond=None)[0]
+    fit_rms = float(np.sqrt(np.mean((Y @ beta_true - g) ** 2)))
+    if fit_rms < 1e-6:
         z = np.abs(est.beta - beta_true) / est.beta_std
         zo = np.abs(est.offsets_nm - sim.offsets_nm) / est.offsets_std_nm
         print(f"truth: base parameters within 3 sigma: {int((z <= 3).sum())}/{z.size} (largest {z.max():.1f} "
               f"sigma), offsets {int((zo <= 3).sum())}/{zo.size} (largest {zo.max():.1f} sigma)")
     else:
-        print("truth: the simulated URDF's kinematics differ from the model's: no parameter comparison")
+        print(f"truth: the simulated arm's gravity is not in the model's family (other kinematics: fit RMS "
+              f"{fit_rms:.3g} Nm): no parameter comparison")
     val = ca.reachable_poses(urdf_model, arm, args.validation_poses, seed=10_000 + args.seed, limits=limits,
                              exclude=poses)
     taus = [sim.static_torque(q) for q in val]
