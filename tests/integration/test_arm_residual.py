@@ -103,8 +103,10 @@ def test_daemon_summary_and_status_carry_the_residual(config, tmp_path: Path) ->
     """The daemon on mock hardware: the mock arms hold the 4 kg part, so the residual is its weight share in
     fz (planar components ~0: the mock arms use the URDF's inertials)."""
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.sim.mock_hardware import MockHardware
 
-    d = Daemon(config, DaemonOptions(hw="mock", ui=False, realtime=False, max_time_s=1.5, run_dir=tmp_path / "run"))
+    d = Daemon(config, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=1.5,
+                                     run_dir=tmp_path / "run"))
     assert d.run() == 0
     res = d.summary.extra["arm_residual"]
     for arm in ("left", "right"):
