@@ -58,7 +58,7 @@ import datetime as _dt
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -69,6 +69,9 @@ from iiwa_comanip.calib.plan import (PlanLimits, candidate_poses, exchange_a_opt
 from iiwa_comanip.calib.samples import PoseMeasurement
 from iiwa_comanip.calib.wls import WlsSolution, solve_wls
 from iiwa_comanip.errors import CalibrationError, ModelError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel, ToolLoad
 
 __all__ = ["BaseStructure", "base_structure", "ArmPlan", "plan_arm_poses", "ArmIdentification", "estimate_arm",
            "tool_torques", "reachable_poses", "residual_wrenches", "perturbed_parameters", "CHECK_POSES_Q"]
@@ -95,7 +98,7 @@ class BaseStructure:
     def p(self) -> int:
         return len(self.columns)
 
-    def regressor(self, model: Any, arm: str, q: npt.ArrayLike) -> np.ndarray:
+    def regressor(self, model: RobotModel, arm: str, q: npt.ArrayLike) -> np.ndarray:
         """(n, p) ``Y_b(q)``: ``g(q) = Y_b(q) β + b``."""
         return np.asarray(model.arm(arm).gravity_regressor(q), dtype=float)[:, list(self.columns)]
 
@@ -115,7 +118,7 @@ def _preference(n: int) -> list[int]:
     return moments + [4 * i for i in range(n)]
 
 
-def base_structure(model: Any, arm: str, *, n_poses: int = 120, seed: int = 20240518,
+def base_structure(model: RobotModel, arm: str, *, n_poses: int = 120, seed: int = 20240518,
                    tol: float = 1e-8) -> BaseStructure:
     """The base parameters of ``arm`` (module docstring); deterministic for a given model."""
     a = model.arm(arm)
@@ -151,15 +154,16 @@ def base_structure(model: Any, arm: str, *, n_poses: int = 120, seed: int = 2024
 
 
 # ------------------------------------------------------------------------------------ tool and residuals
-def tool_torques(model: Any, arm: str, q: npt.ArrayLike, tool: Any | None) -> np.ndarray:
+def tool_torques(model: RobotModel, arm: str, q: npt.ArrayLike, tool: ToolLoad | None) -> np.ndarray:
     """(n,) the joint torques the tool's weight adds at rest at ``q`` (``−Jᵀ W_tool``); zeros for no tool."""
     if tool is None or float(tool.mass_kg) == 0.0:
         return np.zeros(model.arm(arm).nq)
     return np.asarray(model.gravity_torques(arm, q, tool), dtype=float) - np.asarray(model.gravity_torques(arm, q))
 
 
-def reachable_poses(model: Any, arm: str, n: int, *, seed: int, limits: PlanLimits | None = None,
-                    exclude: Sequence[npt.ArrayLike] = (), min_distance_rad: float = math.radians(5.0)) -> np.ndarray:
+def reachable_poses(model: RobotModel, arm: str, n: int, *, seed: int, limits: PlanLimits | None = None,
+                    exclude: Sequence[npt.ArrayLike] | np.ndarray = (),
+                    min_distance_rad: float = math.radians(5.0)) -> np.ndarray:
     """(n, nq) random poses passing the plan's clearance rules, each farther than ``min_distance_rad``
     (max over joints) from every pose of ``exclude`` (e.g. the calibration's)."""
     limits = limits or PlanLimits()
@@ -177,9 +181,9 @@ def reachable_poses(model: Any, arm: str, n: int, *, seed: int, limits: PlanLimi
     raise CalibrationError(f"arm {arm!r}: only {len(out)} reachable poses away from the calibration's")
 
 
-def residual_wrenches(model: Any, arm: str, qs: Sequence[npt.ArrayLike] | np.ndarray,
+def residual_wrenches(model: RobotModel, arm: str, qs: Sequence[npt.ArrayLike] | np.ndarray,
                       taus: Sequence[npt.ArrayLike] | np.ndarray,
-                      tool: Any | None = None) -> np.ndarray:
+                      tool: ToolLoad | None = None) -> np.ndarray:
     """(k, 6) the wrench ``model`` estimates at rest with nobody touching, after removing the tool's
     weight (``tool``: mass_kg, com_m), TCP frame [N, Nm]: the residual the daemon shows when idle."""
     from iiwa_comanip.calib.sources import tool_wrench
@@ -193,7 +197,7 @@ def residual_wrenches(model: Any, arm: str, qs: Sequence[npt.ArrayLike] | np.nda
     return np.array(out)
 
 
-def perturbed_parameters(model: Any, arm: str, rng: np.random.Generator, *, mass_error: float = 0.2,
+def perturbed_parameters(model: RobotModel, arm: str, rng: np.random.Generator, *, mass_error: float = 0.2,
                          com_error_m: float = 0.03) -> np.ndarray:
     """(4n,) ``φ`` of a simulated arm: each link's mass times ``1 + U(−mass_error, mass_error)``, each
     CoM coordinate plus ``U(−com_error_m, com_error_m)`` [m], from the model's ``φ``."""
@@ -221,7 +225,7 @@ class ArmPlan:
         return int(self.q.shape[0])
 
 
-def _force_weight(model: Any, arm: str, structure: BaseStructure, qs: np.ndarray) -> np.ndarray:
+def _force_weight(model: RobotModel, arm: str, structure: BaseStructure, qs: np.ndarray) -> np.ndarray:
     """``W`` = mean ``Ãᵀ Ã`` over ``qs`` with ``Ã = ((Jᵀ)⁺)_F [Y_b | I]`` (module docstring)."""
     n, p = structure.n, structure.p
     W = np.zeros((p + n, p + n))
@@ -233,7 +237,7 @@ def _force_weight(model: Any, arm: str, structure: BaseStructure, qs: np.ndarray
     return W / len(qs)
 
 
-def plan_arm_poses(model: Any, arm: str, structure: BaseStructure, n_poses: int = 30, *, seed: int = 0,
+def plan_arm_poses(model: RobotModel, arm: str, structure: BaseStructure, n_poses: int = 30, *, seed: int = 0,
                    limits: PlanLimits | None = None, n_candidates: int = 1500, n_eval: int = 150) -> ArmPlan:
     """A plan of ``n_poses`` static poses (module docstring); deterministic for a ``seed``."""
     need = math.ceil((structure.p + structure.n) / structure.n) + 1
@@ -314,11 +318,11 @@ class ArmIdentification:
         lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
-    def predict(self, model: Any, arm: str, q: npt.ArrayLike) -> np.ndarray:
+    def predict(self, model: RobotModel, arm: str, q: npt.ArrayLike) -> np.ndarray:
         """(n,) ``Y_b(q) β + b``: the identified torques at rest at ``q`` (nothing at the TCP) [Nm]."""
         return self.structure.regressor(model, arm, q) @ self.beta + self.offsets_nm
 
-    def to_params(self, model: Any, arm: str, *, tool: str = "none", source: str = "",
+    def to_params(self, model: RobotModel, arm: str, *, tool: str = "none", source: str = "",
                   date: _dt.date | None = None) -> ArmParams:
         """The :class:`~iiwa_comanip.arm_params.ArmParams` to write (check poses: the holding pose and
         :data:`CHECK_POSES_Q`, clipped to the joint limits)."""
@@ -346,8 +350,8 @@ class ArmIdentification:
                          date=(date or _dt.date.today()).isoformat())
 
 
-def estimate_arm(model: Any, arm: str, structure: BaseStructure, measurements: Sequence[PoseMeasurement], *,
-                 tool: Any | None = None, rank_tol: float = 1e-8, max_condition: float = 1000.0,
+def estimate_arm(model: RobotModel, arm: str, structure: BaseStructure, measurements: Sequence[PoseMeasurement], *,
+                 tool: ToolLoad | None = None, rank_tol: float = 1e-8, max_condition: float = 1000.0,
                  sigma_floor_nm: float = 1e-4, eval_q: np.ndarray | None = None) -> ArmIdentification:
     """Weighted least squares for ``(β, b)`` from the poses (module docstring).
 

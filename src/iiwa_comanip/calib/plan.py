@@ -36,11 +36,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from iiwa_comanip.errors import CalibrationError, ModelError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel
 
 __all__ = ["PlanLimits", "arm_side", "candidate_poses", "information", "greedy_d_optimal", "a_criterion",
            "exchange_a_optimal", "visiting_order", "separated"]
@@ -59,7 +62,7 @@ class PlanLimits:
     max_abs_a2_rad: float = math.radians(80.0)     # [rad] elbow above the shoulder
     min_separation_rad: float = math.radians(20.0)  # [rad] between planned gravity directions (TCP frame)
 
-    def check(self, model: Any, arm: str, q: np.ndarray, side: float) -> str | None:
+    def check(self, model: RobotModel, arm: str, q: np.ndarray, side: float) -> str | None:
         """None if ``q`` is acceptable, else the first rule it breaks (text).
 
         ``side``: +1 / -1 for an arm on the +y / -y side of the platform, 0: no side rule.
@@ -83,7 +86,7 @@ class PlanLimits:
         return None
 
 
-def arm_side(model: Any, arm: str) -> float:
+def arm_side(model: RobotModel, arm: str) -> float:
     """+1 / -1: the arm's holding pose is on the +y / -y side of the base frame; 0 without a holding pose."""
     try:
         y = float(np.asarray(model.base_H_tcp(arm, model.hold_q(arm)))[1, 3])
@@ -92,7 +95,7 @@ def arm_side(model: Any, arm: str) -> float:
     return 1.0 if y >= 0 else -1.0
 
 
-def candidate_poses(model: Any, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
+def candidate_poses(model: RobotModel, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
                     regressor: Callable[[np.ndarray], np.ndarray], *,
                     min_candidates: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Up to ``n_candidates`` random poses (uniform within the joint limits less the margin) that pass
@@ -239,7 +242,7 @@ def exchange_a_optimal(As: np.ndarray, picked: list[int], offsets: bool, W: np.n
     return cur
 
 
-def visiting_order(model: Any, arm: str, q: np.ndarray) -> list[int]:
+def visiting_order(model: RobotModel, arm: str, q: np.ndarray) -> list[int]:
     """Order of the poses ``q`` (k, n): nearest neighbour (max joint distance) from the holding pose."""
     try:
         cur = np.asarray(model.hold_q(arm), dtype=float)

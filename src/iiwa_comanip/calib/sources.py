@@ -21,14 +21,18 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from iiwa_comanip.calib.tool import GRAVITY_M_S2, Sample
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.hw.armlink import ArmLinkReceiver
+    from iiwa_comanip.model import RobotModel, ToolLoad
 
 __all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm"]
 
@@ -56,7 +60,7 @@ class SimulatedToolArm:
         max_speed_rad_s: peak joint speed of the moves.
     """
 
-    def __init__(self, model: Any, arm: str, mass_kg: float, com_m: Sequence[float], *, rate_hz: float = 200.0,
+    def __init__(self, model: RobotModel, arm: str, mass_kg: float, com_m: Sequence[float], *, rate_hz: float = 200.0,
                  torque_noise_nm: float = 0.5, offsets_nm: Sequence[float] | None = None,
                  max_offset_nm: float = 1.0, rng: np.random.Generator | None = None,
                  q0: Sequence[float] | None = None, max_speed_rad_s: float = 0.8,
@@ -125,10 +129,10 @@ class SimulatedToolArm:
                 yield row
 
 
-def simulated_arm(model: Any, arm: str, *, seed: int, truth_urdf: str | None = None,
-                  mounts: Any = None, mass_error: float = 0.2, com_error_m: float = 0.03,
-                  max_offset_nm: float = 1.0, tool: Any = None, torque_noise_nm: float = 0.5,
-                  rate_hz: float = 200.0) -> SimulatedToolArm:
+def simulated_arm(model: RobotModel, arm: str, *, seed: int, truth_urdf: str | None = None,
+                  mounts: Mapping[str, Sequence[float]] | None = None, mass_error: float = 0.2,
+                  com_error_m: float = 0.03, max_offset_nm: float = 1.0, tool: ToolLoad | None = None,
+                  torque_noise_nm: float = 0.5, rate_hz: float = 200.0) -> SimulatedToolArm:
     """A simulated arm whose true gravity differs from ``model``'s (deterministic for a ``seed``).
 
     The truth is a copy of ``model`` whose links' masses and centres of mass are drawn around the
@@ -167,7 +171,7 @@ class ArmLinkSource:
     ``timeout_s``.
     """
 
-    def __init__(self, receiver: Any, arm: str, *, poll_period_s: float = 0.001, timeout_s: float = 1.0,
+    def __init__(self, receiver: ArmLinkReceiver, arm: str, *, poll_period_s: float = 0.001, timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         self.receiver = receiver
         self.arm = arm

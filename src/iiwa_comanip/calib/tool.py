@@ -69,7 +69,7 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -79,6 +79,9 @@ from iiwa_comanip.calib.plan import (PlanLimits, candidate_poses, exchange_a_opt
 from iiwa_comanip.calib.samples import PoseMeasurement, Sample, collect_pose, measure_window
 from iiwa_comanip.calib.wls import solve_wls
 from iiwa_comanip.errors import CalibrationError
+
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel
 
 __all__ = [
     "GRAVITY_M_S2", "PARAM_NAMES", "PlanLimits", "PosePlan", "PoseMeasurement", "ToolEstimate", "Sample",
@@ -97,13 +100,13 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ regressor
-def gravity_in_tcp(model: Any, arm: str, q: npt.ArrayLike, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+def gravity_in_tcp(model: RobotModel, arm: str, q: npt.ArrayLike, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(3,) gravity ``base_R_tcpᵀ [0, 0, −g]`` in the TCP frame [m/s²]."""
     R = np.asarray(model.tcp_rotation(arm, q), dtype=float)
     return R.T @ np.array((0.0, 0.0, -gravity_m_s2))
 
 
-def gravity_regressor(model: Any, arm: str, q: npt.ArrayLike, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+def gravity_regressor(model: RobotModel, arm: str, q: npt.ArrayLike, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(n, 4) ``A(q)`` with ``tau − g(q) = A(q) θ``, ``θ = (m, m c_x, m c_y, m c_z)`` [kg, kg·m].
 
     Column 0: ``−J_vᵀ g_tcp`` [Nm/kg]; columns 1-3: ``J_wᵀ [g_tcp]ₓ`` [Nm/(kg·m)] (module docstring).
@@ -148,7 +151,7 @@ class PosePlan:
         return float(np.degrees(np.arccos(d.max())))
 
 
-def _candidates(model: Any, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
+def _candidates(model: RobotModel, arm: str, n_candidates: int, rng: np.random.Generator, limits: PlanLimits,
                 gravity_m_s2: float) -> tuple[np.ndarray, np.ndarray]:
     return candidate_poses(model, arm, n_candidates, rng, limits,
                            lambda q: gravity_regressor(model, arm, q, gravity_m_s2))
@@ -160,7 +163,7 @@ def _tool_weight(lever_m: float = 0.3) -> np.ndarray:
     return np.diag([lever_m ** 2, 1.0, 1.0, 1.0])
 
 
-def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offsets: bool = True,
+def plan_poses(model: RobotModel, arm: str, n_poses: int = 12, *, seed: int = 0, offsets: bool = True,
                limits: PlanLimits | None = None, n_candidates: int = 1500,
                gravity_m_s2: float = GRAVITY_M_S2) -> PosePlan:
     """A plan of ``n_poses`` static poses for ``arm`` (module docstring); deterministic for a ``seed``."""
@@ -182,7 +185,7 @@ def plan_poses(model: Any, arm: str, n_poses: int = 12, *, seed: int = 0, offset
     return PosePlan(arm, q_sel, g, A_sel, float(logdet) if sign > 0 else -math.inf, offsets)
 
 
-def suggest_pose(model: Any, arm: str, q_existing: Sequence[npt.ArrayLike], *, seed: int = 1,
+def suggest_pose(model: RobotModel, arm: str, q_existing: Sequence[npt.ArrayLike], *, seed: int = 1,
                  offsets: bool = True, limits: PlanLimits | None = None, n_candidates: int = 600,
                  gravity_m_s2: float = GRAVITY_M_S2) -> tuple[np.ndarray, np.ndarray]:
     """The candidate pose that most increases the load information if added: ``(q, g_tcp unit)``."""
@@ -254,8 +257,9 @@ def _describe_direction(v: np.ndarray, names: Sequence[str]) -> str:
     return " ".join(parts)
 
 
-def estimate_tool(model: Any, arm: str, measurements: Sequence[PoseMeasurement], *, estimate_offsets: bool = True,
-                  gravity_m_s2: float = GRAVITY_M_S2, rank_tol: float = 1e-8, max_condition: float = 200.0,
+def estimate_tool(model: RobotModel, arm: str, measurements: Sequence[PoseMeasurement], *,
+                  estimate_offsets: bool = True, gravity_m_s2: float = GRAVITY_M_S2, rank_tol: float = 1e-8,
+                  max_condition: float = 200.0,
                   max_com_std_m: float = 0.005, max_anisotropy: float = 3.0, sigma_floor_nm: float = 1e-4,
                   suggest: bool = True) -> ToolEstimate:
     """Weighted least squares for ``(m, m c)`` (+ joint offsets) from the poses (module docstring).

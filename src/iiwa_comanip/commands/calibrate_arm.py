@@ -27,8 +27,20 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from iiwa_comanip.calib.arm import ArmIdentification, BaseStructure
+    from iiwa_comanip.calib.plan import PlanLimits
+    from iiwa_comanip.calib.samples import PoseMeasurement
+    from iiwa_comanip.calib.sources import SimulatedToolArm
+    from iiwa_comanip.layers.force import ToolParams
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import Config
 
 HELP = "identify an arm's gravity model (link masses x CoMs, sensor offsets) and write its arm-parameter file"
 
@@ -84,7 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="reachable poses not used by the calibration for the before/after residual (50)")
 
 
-def _tool(args: argparse.Namespace, cfg: Any) -> tuple[Any, str]:
+def _tool(args: argparse.Namespace, cfg: Config) -> tuple[ToolParams | None, str]:
     """(the tool's load or None, its description for the file)."""
     from iiwa_comanip.runtime.config import load_tool_file
 
@@ -106,7 +118,7 @@ def _tool(args: argparse.Namespace, cfg: Any) -> tuple[Any, str]:
                + "] m)")
 
 
-def _stats(f: Any) -> str:
+def _stats(f: np.ndarray) -> str:
     import numpy as np
     return f"p50 {np.percentile(f, 50):.2f} N, p95 {np.percentile(f, 95):.2f} N, max {np.max(f):.2f} N"
 
@@ -210,8 +222,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _measure_on_robot(args: argparse.Namespace, cfg: Any, model: Any, arm: str, poses: Any,
-                      collect: dict[str, Any]) -> list[Any]:
+def _measure_on_robot(args: argparse.Namespace, cfg: Config, model: RobotModel, arm: str, poses: np.ndarray,
+                      collect: dict[str, Any]) -> list[PoseMeasurement]:
     from iiwa_comanip.calib.samples import collect_pose
     from iiwa_comanip.calib.sources import ArmLinkSource
     from iiwa_comanip.commands.calibrate_tool import _fmt_q
@@ -235,7 +247,8 @@ def _measure_on_robot(args: argparse.Namespace, cfg: Any, model: Any, arm: str, 
     return out
 
 
-def _report_check(args: argparse.Namespace, model: Any, arm: str, measurements: Any, tool: Any) -> int:
+def _report_check(args: argparse.Namespace, model: RobotModel, arm: str, measurements: Sequence[PoseMeasurement],
+                  tool: ToolParams | None) -> int:
     import numpy as np
 
     from iiwa_comanip.calib import arm as ca
@@ -262,8 +275,9 @@ def _report_check(args: argparse.Namespace, model: Any, arm: str, measurements: 
     return 0
 
 
-def _report_simulation(args: argparse.Namespace, sim: Any, urdf_model: Any, identified: Any, arm: str,
-                       structure: Any, est: Any, poses: Any, tool: Any, limits: Any) -> None:
+def _report_simulation(args: argparse.Namespace, sim: SimulatedToolArm, urdf_model: RobotModel,
+                       identified: RobotModel, arm: str, structure: BaseStructure, est: ArmIdentification,
+                       poses: np.ndarray, tool: ToolParams | None, limits: PlanLimits) -> None:
     import numpy as np
 
     from iiwa_comanip.calib import arm as ca

@@ -28,10 +28,10 @@ platform stands still (or at ``--max-time``, or with Enter on a terminal). The m
 at the reference's first pose and has no slip and no localization noise: this exercises the
 command's wiring (daemon, TEACHING, recording, end, writing), not the pose's accuracy.
 
-``--hw sim``: no daemon; the layers composed in lock-step with simulated time, faster than real time, on a platform with drive ramps, ``--slip`` and a
-noisy, delayed localization fused by :class:`~iiwa_comanip.runtime.pose.FusedPose`. This exercises
-the recording's accuracy: the must-hold test (the taught paper route, replayed, keeps the platform
-inside its lane) runs on it.
+``--hw sim``: no daemon; the layers composed in lock-step with simulated time, faster than real
+time, on a platform with drive ramps, ``--slip`` and a noisy, delayed localization fused by
+:class:`~iiwa_comanip.runtime.pose.FusedPose`. This exercises the recording's accuracy: the
+must-hold test (the taught paper route, replayed, keeps the platform inside its lane) runs on it.
 """
 
 from __future__ import annotations
@@ -43,7 +43,14 @@ import sys
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    from iiwa_comanip.layers.force import ForceProfile
+    from iiwa_comanip.layers.path import Path
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.daemon import Daemon, Runtime
+    from iiwa_comanip.sim.operator import NominalOperator
 
 HELP = ("record a path by guiding the robot (force control without a lane, positioning profile) and "
         "write a path file; --hw real (default) or mock run the daemon, sim is a fast simulation")
@@ -103,8 +110,8 @@ class Recording:
     faults: list[str] = field(default_factory=list)
 
 
-def teacher_operator(reference: Any, profile: Any, seed: int = 0,
-                     grip_offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
+def teacher_operator(reference: Path, profile: ForceProfile, seed: int = 0,
+                     grip_offset_m: tuple[float, float] = (0.0, 0.0)) -> NominalOperator:
     """A careful simulated teacher following ``reference`` (a ``layers.path.Path``): slow (0.9 of
     the profile's top speed), little wander, small corner cutting; it lets go at the end."""
     from iiwa_comanip.sim.operator import NominalOperator, Subject
@@ -118,7 +125,7 @@ def teacher_operator(reference: Any, profile: Any, seed: int = 0,
     return NominalOperator(subject, reference, 0.1, admittance_m_s_per_n=admittance, grip_offset_m=grip_offset_m)
 
 
-def teach_sim(reference: Any, *, profile: Any, seed: int = 0, slip: float = 0.05, record_hz: float = 20.0,
+def teach_sim(reference: Path, *, profile: ForceProfile, seed: int = 0, slip: float = 0.05, record_hz: float = 20.0,
               dt: float = 0.005, t_max_s: float = 200.0, loc_rate_hz: float = 20.0,
               loc_latency_s: float = 0.1, loc_sigma_xy_m: float = 0.02,
               loc_sigma_yaw_rad: float = math.radians(1.0)) -> Recording:
@@ -149,7 +156,8 @@ def teach_sim(reference: Any, *, profile: Any, seed: int = 0, slip: float = 0.05
     tools = {"left": ToolParams(2.0, (0.0, 0.01, 0.08)), "right": ToolParams(2.0, (0.0, -0.01, 0.08))}
     model = RobotModel.from_urdf()
     arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=0.3, torque_bias_nm=0.1, rng=rng)
-    op = teacher_operator(reference, profile, seed, grip_offset_m=tuple(arms.grip_offset_m[:2]))
+    grip = arms.grip_offset_m
+    op = teacher_operator(reference, profile, seed, grip_offset_m=(grip[0], grip[1]))
     force = ForceLayer(tools, profile)
     filt = MovingAverage(profile.filter_size)
     limiter = MotionLimiter(dt, MotionLimits.from_profile(profile))
@@ -208,7 +216,7 @@ class TeachSession:
     """
 
     def __init__(self, profile: str | None, record_hz: float, *, end_request: threading.Event | None = None,
-                 operator: Any = None) -> None:
+                 operator: NominalOperator | None = None) -> None:
         if not (math.isfinite(record_hz) and 0.0 < record_hz <= 1000.0):
             from iiwa_comanip.errors import ConfigError
 
@@ -229,7 +237,7 @@ class TeachSession:
         self._t0 = 0.0
         self._next_t = 0.0
 
-    def on_cycle(self, runtime: Any, t: float) -> None:
+    def on_cycle(self, runtime: Runtime, t: float) -> None:
         from iiwa_comanip.errors import StartRefused
         from iiwa_comanip.runtime.controller import ControllerState
 
@@ -273,7 +281,9 @@ class TeachSession:
                 self._next_t = t + self.period_s
             self._record(runtime, t)
 
-    def _record(self, runtime: Any, t: float) -> None:
+    def _record(self, runtime: Runtime, t: float) -> None:
+        from iiwa_comanip.sim.mock_hardware import MockWorld
+
         # the pose the controller used in this cycle
         x, y, yaw = (float(v) for v in runtime.controller.pose)
         if not (math.isfinite(x) and math.isfinite(y)):
@@ -282,19 +292,21 @@ class TeachSession:
         if samples:
             self.distance_m += math.hypot(x - samples[-1][1], y - samples[-1][2])
         samples.append((t - self._t0, x, y, yaw))
-        world = getattr(runtime.hw, "world", None)
-        if world is not None:
-            self.rec.truth.append(tuple(world.plant.true_pose))
+        world = runtime.hw.world
+        if isinstance(world, MockWorld):
+            self.rec.truth.append(world.plant.true_pose)
 
     @staticmethod
-    def _mock_still(runtime: Any) -> bool:
-        world = getattr(runtime.hw, "world", None)
-        if world is None:
+    def _mock_still(runtime: Runtime) -> bool:
+        from iiwa_comanip.sim.mock_hardware import MockWorld
+
+        world = runtime.hw.world
+        if not isinstance(world, MockWorld):
             return True
         vx, vy, _ = world.plant.true_twist
         return math.hypot(vx, vy) < 1e-3
 
-    def stop_when(self, runtime: Any, t: float) -> bool:
+    def stop_when(self, runtime: Runtime, t: float) -> bool:
         """The daemon's ``stop_when``: true once the teach-in has ended."""
         return self.ended is not None
 
@@ -345,10 +357,10 @@ class ProgressPrinter:
         self._thread.join(timeout=1.0)
 
 
-def teach_daemon(config: Any, hw: str, *, profile: str | None = "positioning", record_hz: float = 20.0,
-                 operator: Any = None, end_request: threading.Event | None = None,
+def teach_daemon(config: Config, hw: str, *, profile: str | None = "positioning", record_hz: float = 20.0,
+                 operator: NominalOperator | None = None, end_request: threading.Event | None = None,
                  max_time_s: float | None = None, ui: bool | None = None, realtime: bool | None = None,
-                 run_dir: FsPath | None = None, progress: TextIO | None = None) -> tuple[TeachSession, Any]:
+                 run_dir: FsPath | None = None, progress: TextIO | None = None) -> tuple[TeachSession, Daemon]:
     """``--hw real|mock``: run the daemon with the controller in TEACHING until the teach-in ends.
 
     Returns the session (recording, how it ended) and the daemon (``exit_reason``, ``summary``).
@@ -401,11 +413,12 @@ def show(poses: list[tuple[float, float, float]], max_dev_m: float, n_samples: i
         if k:
             length += math.hypot(x - poses[k - 1][0], y - poses[k - 1][1])
         lines.append(f"{k:3d}  {x:10.3f}{y:10.3f}{math.degrees(yaw):12.1f}{turn:13.1f}")
-    lines.append(f"length {length:.2f} m, start-end {math.hypot(poses[-1][0] - poses[0][0], poses[-1][1] - poses[0][1]):.2f} m")
+    start_end_m = math.hypot(poses[-1][0] - poses[0][0], poses[-1][1] - poses[0][1])
+    lines.append(f"length {length:.2f} m, start-end {start_end_m:.2f} m")
     return "\n".join(lines)
 
 
-def pose_source_warning(config: Any) -> str | None:
+def pose_source_warning(config: Config) -> str | None:
     """What to tell the integrator about the recorded pose of ``config``'s ``[pose] source``."""
     if config.pose.source == "odometry":
         return (f"[pose] source = \"odometry\" in {config.file}: the recording is wheel odometry and drifts "
@@ -414,7 +427,7 @@ def pose_source_warning(config: Any) -> str | None:
     return None
 
 
-def _mock_config(config: Any, name: str, reference: Any) -> Any:
+def _mock_config(config: Config, name: str, reference: Path) -> Config:
     """``config`` with ``reference`` as its only path: the daemon's mock platform starts at its first pose."""
     import dataclasses
     import types
@@ -426,7 +439,7 @@ def _mock_config(config: Any, name: str, reference: Any) -> Any:
 def run(args: argparse.Namespace) -> int:
     from iiwa_comanip.errors import ConfigError, TeachInError
     from iiwa_comanip.layers.path import Path
-    from iiwa_comanip.pathfile import load_path, save_path
+    from iiwa_comanip.pathfile import PathFile, load_path, save_path
     from iiwa_comanip.resources import config_dir
     from iiwa_comanip.runtime.config import load_config
 
@@ -447,14 +460,15 @@ def run(args: argparse.Namespace) -> int:
     if args.profile not in profiles:
         raise ConfigError(str(config.profiles.file), "--profile", args.profile, f"one of {', '.join(sorted(profiles))}")
     profile = profiles[args.profile]
-    reference = None
+    ref: PathFile | None = None
     if args.hw != "real":
         ref_file = args.reference or (config_dir() / "paths" / "paper_route.toml")
         ref = load_path(ref_file)
-        reference = ref.path
         print(f"teach-path: simulated operator guiding along the hidden route {ref_file} ({args.profile} profile)")
     if args.hw == "sim":
-        rec = teach_sim(reference, profile=profile, seed=args.seed, slip=args.slip, record_hz=args.record_hz,
+        if ref is None or max_time is None:         # both set for --hw sim above
+            raise AssertionError("teach-path --hw sim: reference and time limit")
+        rec = teach_sim(ref.path, profile=profile, seed=args.seed, slip=args.slip, record_hz=args.record_hz,
                         t_max_s=max_time)
         if not rec.finished:
             print(f"teach-path: warning: the operator had not finished after {max_time:g} s")
@@ -464,9 +478,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"teach-path: warning: {warning}")
         enter = threading.Event()
         operator = None
-        if args.hw == "mock":
-            operator = teacher_operator(reference, profile, args.seed)
-            config = _mock_config(config, ref.name, reference)
+        if args.hw == "mock" and ref is not None:
+            operator = teacher_operator(ref.path, profile, args.seed)
+            config = _mock_config(config, ref.name, ref.path)
         ends = []
         if args.hw == "real" or sys.stdin.isatty():
             watch_enter(sys.stdin, enter)

@@ -53,7 +53,8 @@ drives' deceleration (the limiter lags behind ``V_p``, so the twist actually sen
 
 Invariants (tested with hypothesis): ``dist(p + map_R_base V_p dt, P) <= max(d, dist(p, P))``, at bends
 too; ``|V_p| <= |V_f|``; a platform that follows the guarded command with a finite deceleration
-and a lag known to the braking model stays within ``d + eps`` (tests/unit/test_path_ahead.py) (the layer never adds motion the operator did not ask for); ``wz`` unchanged.
+and a lag known to the braking model stays within ``d + eps`` (tests/unit/test_path_ahead.py) (the
+layer never adds motion the operator did not ask for); ``wz`` unchanged.
 A platform already outside the lane (e.g. after a localisation jump) may only move so that its
 distance to the path does not grow.
 
@@ -79,10 +80,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from iiwa_comanip.errors import PathError, StartRefused
 from iiwa_comanip.limiter import max_speed_for_distance, stopping_distance_m
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "MIN_SEGMENT_M",
@@ -178,7 +182,7 @@ class Path:
                 raise PathError(f"same position as pose {i - 1} ({values[0]!r}, {values[1]!r}): "
                                 f"consecutive poses must be at least {MIN_SEGMENT_M} m apart",
                                 pose_index=i)
-            out.append(values)  # type: ignore[arg-type]
+            out.append((values[0], values[1], values[2]))
         if len(out) < 2:
             raise PathError(f"a path needs at least 2 poses, got {len(out)}")
         return cls(tuple(out))
@@ -465,7 +469,7 @@ class Lane:
 
     # -- the cycle ------------------------------------------------------------------------------
 
-    def step(self, map_pose: Sequence[float], V_f: Sequence[float], dt_s: float) -> PathStep:
+    def step(self, map_pose: Sequence[float], V_f: Sequence[float] | np.ndarray, dt_s: float) -> PathStep:
         """One cycle: ``V_p`` (eq. 27) from the pose ``(x, y, yaw)`` in the map frame, ``V_f = (vx, vy, wz)``
         in the base frame and the period ``dt_s`` [s].
 
@@ -559,8 +563,8 @@ class Lane:
                     # non-convex corner: project onto the convex capsule of p's segment instead
                     qx, qy = self._project_capsule(k0, px, py, r)
         if braking is not None and braking.ahead_tolerance_m is not None:
-            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r, self._ahead_radius(dev, braking.ahead_tolerance_m),
-                                               k0, braking)
+            qx, qy, slowed = self._brake_ahead(x, y, qx, qy, dt_s, r,
+                                               self._ahead_radius(dev, braking.ahead_tolerance_m), k0, braking)
             limited = limited or slowed
         if not limited:
             return vx, vy, False

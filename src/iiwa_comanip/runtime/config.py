@@ -13,8 +13,9 @@ Relative paths resolve against the directory of the file that names them.
 
 Files read besides the main one: the profiles file (``[profile.<name>]`` tables, built with
 :meth:`iiwa_comanip.layers.force.ForceProfile.from_mapping`), each arm's tool file (:class:`ToolFile`),
-its arm-parameter file (:func:`iiwa_comanip.arm_params.load_arm_params`) and the path directory (:func:`iiwa_comanip.pathfile.load_paths`, which raises its own
-:class:`~iiwa_comanip.errors.PathError` naming file, pose and key).
+its arm-parameter file (:func:`iiwa_comanip.arm_params.load_arm_params`) and the path directory
+(:func:`iiwa_comanip.pathfile.load_paths`, which raises its own :class:`~iiwa_comanip.errors.PathError`
+naming file, pose and key).
 
 ``IIWA_COMANIP_UI_TOKEN`` in the environment overrides ``ui.token``.
 """
@@ -34,7 +35,8 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
+from collections.abc import Mapping
 
 from iiwa_comanip import resources
 from iiwa_comanip.errors import ConfigError, FieldError
