@@ -549,6 +549,7 @@ def test_cli_robot_mode_check_over_the_arm_link(tmp_path: Path, capsys: pytest.C
     def stream() -> None:
         with ArmLinkSender("127.0.0.1", port) as tx:
             seq, start = 0, time.monotonic()
+            t0 = start
             while not stop.is_set():
                 for q in poses:
                     t1, q1, tau1 = sim.move(q)
@@ -559,8 +560,11 @@ def test_cli_robot_mode_check_over_the_arm_link(tmp_path: Path, capsys: pytest.C
                         delay = start + t - time.monotonic()
                         if delay > 0:
                             time.sleep(delay)
-                        tx.send("left", seq, float(t), qq, tau)
-                        tx.send("right", seq, float(t), hold_r, g_r)
+                        elif delay < -0.01:
+                            start -= delay      # behind schedule (a loaded machine): shift it, never burst
+                        # stamped when sent, as a robot does (the receiver drops samples older than max_age_s)
+                        tx.send("left", seq, time.monotonic() - t0, qq, tau)
+                        tx.send("right", seq, time.monotonic() - t0, hold_r, g_r)
                         seq += 1
 
     th = threading.Thread(target=stream, daemon=True)
@@ -572,8 +576,9 @@ def test_cli_robot_mode_check_over_the_arm_link(tmp_path: Path, capsys: pytest.C
     finally:
         stop.set()
         th.join(timeout=5)
-    text = capsys.readouterr().out
-    assert rc == 0, text
+    captured = capsys.readouterr()
+    text = captured.out
+    assert rc == 0, text + captured.err
     assert text.count("recorded") == 3 and "verdict: calibrate the arm" in text
     # the printed residual is the simulated arm's, read with the URDF's model (the oracle: the truth's torques)
     expected = [np.linalg.norm(MODEL.estimate_tcp_wrench("left", q, sim.static_torque(q))[:3]) for q in poses]

@@ -412,6 +412,7 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.Capture
     def stream() -> None:
         with ArmLinkSender("127.0.0.1", port) as tx:
             seq, start = 0, time.monotonic()
+            t0 = start
             pose_q = [np.radians(np.round(np.degrees(q), 6)) for q in poses]
             while not stop.is_set():
                 for q in pose_q:
@@ -423,8 +424,11 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.Capture
                         delay = start + t - time.monotonic()
                         if delay > 0:
                             time.sleep(delay)
-                        tx.send("left", seq, float(t), qq, tau)
-                        tx.send("right", seq, float(t), MODEL.hold_q("right"), np.zeros(7))
+                        elif delay < -0.01:
+                            start -= delay      # behind schedule (a loaded machine): shift it, never burst
+                        # stamped when sent, as a robot does (the receiver drops samples older than max_age_s)
+                        tx.send("left", seq, time.monotonic() - t0, qq, tau)
+                        tx.send("right", seq, time.monotonic() - t0, MODEL.hold_q("right"), np.zeros(7))
                         seq += 1
 
     th = threading.Thread(target=stream, daemon=True)

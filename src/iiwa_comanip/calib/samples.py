@@ -97,13 +97,15 @@ def measure_window(t: np.ndarray, q: np.ndarray, tau: np.ndarray, *, max_joint_s
 def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: float = 1.0,
                  settle_s: float = 0.25, max_joint_speed_rad_s: float = 0.01,
                  target_q: Sequence[float] | None = None, pose_tolerance_rad: float = math.radians(3.0),
-                 timeout_s: float = 120.0, outlier_sigma: float = 5.0, label: str = "pose") -> PoseMeasurement:
+                 timeout_s: float = 120.0, outlier_sigma: float = 5.0, label: str = "pose",
+                 min_samples: int = 20) -> PoseMeasurement:
     """Consume ``(t, q, tau)`` samples until the arm has been still for ``settle_s + window_s``.
 
     Still: every joint speed between successive samples at most ``max_joint_speed_rad_s`` and, with
     ``target_q``, every joint within ``pose_tolerance_rad`` of it. Any moving sample restarts the
-    wait; the first ``settle_s`` of a still stretch are dropped, the next ``window_s`` are averaged
-    with :func:`measure_window`. Raises :class:`CalibrationError` if ``timeout_s`` of sample time
+    wait; the first ``settle_s`` of a still stretch are dropped, the next ``window_s`` (and at least
+    ``min_samples`` samples: a source that yields only the newest sample per poll skips some on a
+    loaded machine) are averaged with :func:`measure_window`. Raises :class:`CalibrationError` if ``timeout_s`` of sample time
     pass without such a window, or the source ends.
     """
     target = None if target_q is None else np.asarray(target_q, dtype=float)
@@ -145,8 +147,10 @@ def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: floa
         ts.append(t)
         qs.append(q)
         taus.append(np.asarray(tau, dtype=float))
-        if ts[-1] - ts[0] + (t - last_dt_t) >= window_s - 1e-9:
+        # the window is time, but at least min_samples long: a source that delivers only the latest
+        # sample per poll (a loaded machine) may skip many
+        if ts[-1] - ts[0] + (t - last_dt_t) >= window_s - 1e-9 and len(ts) >= min_samples:
             return measure_window(np.array(ts), np.array(qs), np.array(taus),
                                   max_joint_speed_rad_s=max_joint_speed_rad_s, outlier_sigma=outlier_sigma,
-                                  n_moving=n_moving)
+                                  n_moving=n_moving, min_samples=min_samples)
     raise CalibrationError(f"{label}: the sample source ended before a still window")
