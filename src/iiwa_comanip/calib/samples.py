@@ -105,8 +105,8 @@ def collect_pose(samples: Iterable[Sample] | Iterator[Sample], *, window_s: floa
     ``target_q``, every joint within ``pose_tolerance_rad`` of it. Any moving sample restarts the
     wait; the first ``settle_s`` of a still stretch are dropped, the next ``window_s`` (and at least
     ``min_samples`` samples: a source that yields only the newest sample per poll skips some on a
-    loaded machine) are averaged with :func:`measure_window`. Raises :class:`CalibrationError` if ``timeout_s`` of sample time
-    pass without such a window, or the source ends.
+    loaded machine) are averaged with :func:`measure_window`. Raises :class:`CalibrationError` if
+    ``timeout_s`` of sample time pass without such a window, or the source ends.
     """
     target = None if target_q is None else np.asarray(target_q, dtype=float)
     ts: list[float] = []
