@@ -441,8 +441,9 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, capsys: pytest.Capture
     finally:
         stop.set()
         th.join(timeout=5)
-    text = capsys.readouterr().out
-    assert rc == 0, text
+    captured = capsys.readouterr()
+    text = captured.out
+    assert rc == 0, text + captured.err
     assert text.count("recorded") == 4
     tf = load_tool_file(out)
     assert tf.mass_kg == pytest.approx(1.5, rel=0.02)

@@ -34,7 +34,12 @@ if TYPE_CHECKING:
     from iiwa_comanip.hw.armlink import ArmLinkReceiver
     from iiwa_comanip.model import RobotModel, ToolLoad
 
-__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm"]
+__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm", "CALIBRATION_MAX_AGE_S"]
+
+#: transit delay [s] up to which the calibration commands accept an arm-link sample. They time the
+#: samples by the sender's stamps, so delay does not matter to them; only the control loop needs the
+#: link's 50 ms (a calibration PC that polls late, being loaded, must not turn every sample stale)
+CALIBRATION_MAX_AGE_S = 1.0
 
 
 def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: npt.ArrayLike,

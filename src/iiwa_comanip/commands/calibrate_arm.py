@@ -225,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
 def _measure_on_robot(args: argparse.Namespace, cfg: Config, model: RobotModel, arm: str, poses: np.ndarray,
                       collect: dict[str, Any]) -> list[PoseMeasurement]:
     from iiwa_comanip.calib.samples import collect_pose
-    from iiwa_comanip.calib.sources import ArmLinkSource
+    from iiwa_comanip.calib.sources import CALIBRATION_MAX_AGE_S, ArmLinkSource
     from iiwa_comanip.commands.calibrate_tool import _fmt_q
     from iiwa_comanip.hw.armlink import ArmLinkReceiver
 
@@ -233,7 +233,7 @@ def _measure_on_robot(args: argparse.Namespace, cfg: Config, model: RobotModel, 
     bind = args.arm_link_bind or link.bind_host
     port = args.arm_link_port or link.port
     out = []
-    with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names)) as rx:
+    with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names), max_age_s=CALIBRATION_MAX_AGE_S) as rx:
         source = ArmLinkSource(rx, arm, timeout_s=5.0)
         for i, q in enumerate(poses):
             label = f"pose {i + 1}/{len(poses)}"

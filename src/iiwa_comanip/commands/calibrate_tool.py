@@ -177,13 +177,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"pose {i + 1:2d}/{len(poses)}: {m.n_used} samples, {m.n_moving} moving and "
                   f"{m.n_outliers} outliers rejected")
     else:
-        from iiwa_comanip.calib.sources import ArmLinkSource
+        from iiwa_comanip.calib.sources import CALIBRATION_MAX_AGE_S, ArmLinkSource
         from iiwa_comanip.hw.armlink import ArmLinkReceiver
 
         link = cfg.arm_link
         bind = args.arm_link_bind or link.bind_host
         port = args.arm_link_port or link.port
-        with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names)) as rx:
+        with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names), max_age_s=CALIBRATION_MAX_AGE_S) as rx:
             source = ArmLinkSource(rx, arm, timeout_s=5.0)
             for i, q in enumerate(poses):
                 label = f"pose {i + 1}/{len(poses)}"
