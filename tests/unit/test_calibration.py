@@ -393,9 +393,9 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, run_cli) -> None:
     """--external-motion against simulated samples streamed over the real UDP arm link (loopback):
     the command waits for each pose, records it when the arm is still there, writes the file.
 
-    The simulated arm paces its samples on the trajectory's time but stamps each with the time it
-    sends it, as a real arm stamps its measurement: a sender that a loaded machine holds back does
-    not make its samples look delayed in transit (the receiver drops those as stale)."""
+    The simulated arm paces its samples on the trajectory's time (shifting the schedule when a loaded
+    machine held it back, never bursting) and stamps each with the time it sends it, as a real arm
+    stamps its measurement: late samples do not look delayed in transit (the receiver drops those)."""
     import socket
     import threading
     import time
@@ -418,6 +418,7 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, run_cli) -> None:
     def stream() -> None:
         with ArmLinkSender("127.0.0.1", port) as tx:
             seq, start = 0, time.monotonic()
+            t0 = start
             pose_q = [np.radians(np.round(np.degrees(q), 6)) for q in poses]
             while not stop.is_set():
                 for q in pose_q:
@@ -429,9 +430,11 @@ def test_cli_robot_mode_over_the_arm_link(tmp_path: Path, run_cli) -> None:
                         delay = start + t - time.monotonic()
                         if delay > 0:
                             time.sleep(delay)
-                        stamp = time.monotonic() - start
-                        tx.send("left", seq, stamp, qq, tau)
-                        tx.send("right", seq, stamp, MODEL.hold_q("right"), np.zeros(7))
+                        elif delay < -0.01:
+                            start -= delay      # behind schedule (a loaded machine): shift it, never burst
+                        # stamped when sent, as a robot does (the receiver drops samples older than max_age_s)
+                        tx.send("left", seq, time.monotonic() - t0, qq, tau)
+                        tx.send("right", seq, time.monotonic() - t0, MODEL.hold_q("right"), np.zeros(7))
                         seq += 1
 
     th = threading.Thread(target=stream, daemon=True)
