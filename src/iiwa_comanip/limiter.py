@@ -2,10 +2,25 @@
 
 :class:`MotionLimiter` runs ruckig's *velocity* control interface over three DoF ``(v_x, v_y, ω_z)``
 with ``Synchronization.Phase``: all axes reach their target at the same time along a straight
-line in velocity space, so starting from rest (or from any state whose velocity and acceleration
-are collinear with the change asked for) the commanded twist stays parallel to the target and the
-direction of motion never bends. When phase synchronization is impossible (e.g. a new target
-while accelerating in another direction), ruckig falls back to time synchronization.
+line in velocity space, so starting from rest (or from any state whose acceleration is collinear
+with the change asked for) the commanded twist stays parallel to the target and the direction of
+motion never bends. When phase synchronization is impossible (e.g. a new target while
+accelerating in another direction), ruckig falls back to time synchronization.
+
+*Direction keeping.* Phase synchronization scales the profile of the slowest axis onto the others,
+which is only possible when the scaled profile respects every axis's own limits. With per-axis
+limits ``a_i``, ``j_i`` and the change ``Δv`` that is not always so: for ``Δv = (0, 0.5, 0.65625)``
+(``a = (0.8, 0.8, 1.0)``, ``j = (3, 3, 4)``) ω_z is the slowest axis, but its profile scaled onto
+v_y needs a jerk of ``4·0.5/0.65625 = 3.05 > 3``; ruckig then falls back to time synchronization
+and the direction bends (1 %). So when the current acceleration is collinear with ``Δv`` (from rest
+in particular) the limits handed to ruckig are made proportional to ``|Δv_i|``: with the straight
+line ``v(λ) = v_0 + λ·Δv``, ``λ`` from 0 to 1, its largest common acceleration and jerk are
+``A = min_i a_i/|Δv_i|``, ``J = min_i j_i/|Δv_i|`` (over the axes that move), and axis ``i`` gets
+``A·|Δv_i| <= a_i`` and ``J·|Δv_i| <= j_i``. Every axis then has the same normalized profile (the
+one-dimensional jerk-limited profile of ``λ`` under ``A``, ``J``), phase synchronization always
+succeeds, and the trajectory is the straight line for any combination of limiting axes. Axes that
+do not move keep their own limits. The scaled limits are recomputed only when the target (or the
+set of limits) changes, so a constant target is one plan.
 
 Limits per axis (from the active :class:`~iiwa_comanip.layers.force.ForceProfile`): acceleration
 ``a`` and jerk ``j`` for v_x and v_y (the same), angular ones for ω_z. ``step(..., emergency=True)``
@@ -93,6 +108,7 @@ class MotionLimiter:
         self._inp.synchronization = Synchronization.Phase
         self._target = [0.0, 0.0, 0.0]        # reused for every update
         self._emergency: bool | None = None   # which limits are loaded in _inp (None: none yet)
+        self._planned: tuple[float, float, float] | None = None   # target the loaded limits were scaled for
         self.last_result: Result = Result.Finished
         self.set_limits(limits)
         self.reset()
@@ -121,6 +137,7 @@ class MotionLimiter:
         self._estop_acc = [limits.estop_decel_m_s2, limits.estop_decel_m_s2, limits.estop_angular_decel_rad_s2]
         self._estop_jerk = [limits.estop_jerk_m_s3, limits.estop_jerk_m_s3, limits.estop_angular_jerk_rad_s3]
         self._emergency = None
+        self._planned = None
 
     def reset(self, current_twist: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """Restart from ``current_twist`` at zero acceleration (e.g. the measured twist after a fault)."""
@@ -131,6 +148,7 @@ class MotionLimiter:
         self._inp.current_position = [0.0, 0.0, 0.0]
         self._inp.current_velocity = v
         self._inp.current_acceleration = [0.0, 0.0, 0.0]
+        self._planned = None
         self.last_result = Result.Finished
 
     def step(self, target_twist: Sequence[float], emergency: bool = False) -> Twist:
@@ -148,11 +166,16 @@ class MotionLimiter:
                 raise LimiterError(f"non-finite target twist {tuple(target_twist)!r}")
             t[0], t[1], t[2] = tx, ty, tz
         inp = self._inp
-        if emergency is not self._emergency:
-            emergency = bool(emergency)
-            inp.max_acceleration = self._estop_acc if emergency else self._normal_acc
-            inp.max_jerk = self._estop_jerk if emergency else self._normal_jerk
+        emergency = bool(emergency)
+        planned = (t[0], t[1], t[2])
+        if emergency is not self._emergency or planned != self._planned:
             self._emergency = emergency
+            self._planned = planned
+            acc, jerk = _line_limits(inp.current_velocity, inp.current_acceleration, t,
+                                     self._estop_acc if emergency else self._normal_acc,
+                                     self._estop_jerk if emergency else self._normal_jerk)
+            inp.max_acceleration = acc
+            inp.max_jerk = jerk
         inp.target_velocity = t
         try:
             result = self._otg.update(inp, self._out)
@@ -164,6 +187,37 @@ class MotionLimiter:
         self._out.pass_to_input(inp)
         v = self._out.new_velocity
         return (v[0], v[1], v[2])
+
+
+def _line_limits(v0: Sequence[float], a0: Sequence[float], target: Sequence[float], acc: list[float],
+                 jerk: list[float]) -> tuple[list[float], list[float]]:
+    """Per-axis limits for a straight line from ``v0`` to ``target`` (module docstring, "Direction keeping").
+
+    ``(acc, jerk)`` unchanged when the current acceleration ``a0`` is not collinear with
+    ``Δv = target - v0`` (no straight line exists; ruckig's time synchronization then decides).
+    """
+    dv = [target[i] - v0[i] for i in range(3)]
+    n2 = dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]
+    if not n2 > 0.0:
+        return acc, jerk
+    a2 = a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2]
+    if a2 > 0.0:
+        # collinear iff |a0 x dv| <= tiny |a0| |dv| (any sign: braking along the line is fine)
+        cx = a0[1] * dv[2] - a0[2] * dv[1]
+        cy = a0[2] * dv[0] - a0[0] * dv[2]
+        cz = a0[0] * dv[1] - a0[1] * dv[0]
+        if cx * cx + cy * cy + cz * cz > 1e-18 * a2 * n2:
+            return acc, jerk
+    floor = 1e-9 * math.sqrt(n2)             # axes that barely move keep their own limits
+    moving = [i for i in range(3) if abs(dv[i]) > floor]
+    A = min(acc[i] / abs(dv[i]) for i in moving)
+    J = min(jerk[i] / abs(dv[i]) for i in moving)
+    out_a = list(acc)
+    out_j = list(jerk)
+    for i in moving:
+        out_a[i] = min(acc[i], A * abs(dv[i]))
+        out_j[i] = min(jerk[i], J * abs(dv[i]))
+    return out_a, out_j
 
 
 # --------------------------------------------------------------------------- braking distance

@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from iiwa_comanip.errors import FieldError, LimiterError
@@ -57,20 +57,55 @@ def test_respects_accel_and_jerk_for_any_target_sequence(segments: list[tuple[fl
     check_limits(run(lim, targets), np.zeros(3), np.zeros(3), A_MAX, J_MAX)
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8))
-def test_keeps_direction_from_rest(vx: float, vy: float, wz: float) -> None:
-    target = np.array([vx, vy, wz])
-    n2 = float(target @ target)
-    if n2 < 1e-6:
-        return
-    lim = MotionLimiter(DT, LIM)
-    out = run(lim, [tuple(target)] * 500)
-    lam = out @ target / n2                   # projection on the target direction
-    np.testing.assert_allclose(out, np.outer(lam, target), atol=1e-9)
+def assert_on_the_line(out: np.ndarray, v0: np.ndarray, target: np.ndarray) -> None:
+    """Every output lies on the segment v0 -> target, monotonically, and ends at the target."""
+    dv = target - v0
+    n2 = float(dv @ dv)
+    lam = (out - v0) @ dv / n2                # projection on the direction of the change
+    np.testing.assert_allclose(out, v0 + np.outer(lam, dv), atol=1e-9)
     assert np.all(lam >= -1e-12) and np.all(lam <= 1 + 1e-12)
     assert np.all(np.diff(lam) >= -1e-12)     # monotone: never overshoots nor backs up
     np.testing.assert_allclose(out[-1], target, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8))
+@example(0.0, 0.5, 0.65625)     # found by hypothesis: omega_z the slowest axis, v_y the jerk-limited one
+@example(0.5, 0.0, 0.65625)     # the same with v_x
+@example(1.2, -0.3, 0.1)        # v_x slowest, v_y and omega_z follow
+@example(0.3, 0.3, -0.8)        # omega_z both slowest and limiting
+@example(0.0, 0.0, 0.4)         # a single axis
+def test_keeps_direction_from_rest(vx: float, vy: float, wz: float) -> None:
+    target = np.array([vx, vy, wz])
+    if float(target @ target) < 1e-6:
+        return
+    lim = MotionLimiter(DT, LIM)
+    out = run(lim, [tuple(target)] * 500)
+    assert_on_the_line(out, np.zeros(3), target)
+    check_limits(out, np.zeros(3), np.zeros(3), A_MAX, J_MAX)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8)),
+       st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8)), st.booleans())
+@example((0.0, 0.0, 0.0), (0.0, 0.5, 0.65625), False)
+@example((0.0, 0.5, 0.65625), (0.0, 0.0, 0.0), True)      # e-stop along the line
+def test_keeps_direction_from_any_steady_twist(v0: tuple[float, float, float], target: tuple[float, float, float],
+                                               emergency: bool) -> None:
+    """From a steady twist (zero acceleration) to any other, or to zero with the e-stop limits: a straight
+    line in velocity space, whichever axes limit (every combination of the three)."""
+    v0a = np.array(v0)
+    goal = np.zeros(3) if emergency else np.array(target)
+    if float((goal - v0a) @ (goal - v0a)) < 1e-6:
+        return
+    lim = MotionLimiter(DT, LIM)
+    lim.reset(v0)
+    out = run(lim, [target] * 1000, emergency=emergency)   # 3 m/s at 0.8 m/s^2 and 3 m/s^3: 4.02 s
+    assert_on_the_line(out, v0a, goal)
+    if emergency:
+        check_limits(out, v0a, np.zeros(3), A_ESTOP, J_ESTOP)
+    else:
+        check_limits(out, v0a, np.zeros(3), A_MAX, J_MAX)
 
 
 def test_emergency_stops_faster_and_shorter() -> None:
