@@ -12,6 +12,7 @@ Format (all keys shown; ``description`` is optional)::
 
 Errors are :class:`~iiwa_comanip.errors.PathError` naming the file, the pose index and the key:
 unknown keys, missing keys, wrong types (booleans are not numbers), NaN/inf, fewer than 2 poses,
+more than ``max_poses`` poses (``[paths] max_poses``; checked before anything else is read),
 consecutive duplicate positions, duplicate names across a directory. The layers do no I/O; this
 module does it for them.
 """
@@ -47,8 +48,17 @@ class PathFile:
     file: str = ""
 
 
-def parse_path(data: dict[str, Any], file: str = "<memory>") -> PathFile:
-    """Validate an already parsed TOML document; ``file`` is only used in error messages."""
+def _check_size(n: int, max_poses: int | None, file: str) -> None:
+    if max_poses is not None and n > max_poses:
+        raise PathError(f"{n} poses, more than the maximum of {max_poses} ([paths] max_poses in the robot "
+                        "config): simplify the path (teach-path --tolerance) or raise the limit",
+                        file=file, key="pose")
+
+
+def parse_path(data: dict[str, Any], file: str = "<memory>", max_poses: int | None = None) -> PathFile:
+    """Validate an already parsed TOML document; ``file`` is only used in error messages.
+
+    ``max_poses``: refuse a path with more poses (``None``: no limit)."""
     for key in data:
         if key not in _TOP_KEYS:
             raise PathError(f"unknown key; allowed: {', '.join(_TOP_KEYS)}", file=file, key=key)
@@ -66,6 +76,7 @@ def parse_path(data: dict[str, Any], file: str = "<memory>") -> PathFile:
     raw = data["pose"]
     if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
         raise PathError("pose must be an array of tables ([[pose]])", file=file, key="pose")
+    _check_size(len(raw), max_poses, file)
     poses: list[tuple[float, float, float]] = []
     for i, entry in enumerate(raw):
         for key in entry:
@@ -90,8 +101,9 @@ def parse_path(data: dict[str, Any], file: str = "<memory>") -> PathFile:
     return PathFile(name=name, path=path, description=description, file=file)
 
 
-def load_path(file: str | os.PathLike[str]) -> PathFile:
-    """Read and validate one path file. Raises :class:`PathError` (file, pose index, key)."""
+def load_path(file: str | os.PathLike[str], max_poses: int | None = None) -> PathFile:
+    """Read and validate one path file. Raises :class:`PathError` (file, pose index, key); more than
+    ``max_poses`` poses (``None``: no limit) is refused naming the file and the limit."""
     fname = str(file)
     try:
         with open(fname, "rb") as fh:
@@ -100,26 +112,27 @@ def load_path(file: str | os.PathLike[str]) -> PathFile:
         raise PathError(f"cannot read: {exc.strerror or exc}", file=fname) from exc
     except tomllib.TOMLDecodeError as exc:
         raise PathError(f"not valid TOML: {exc}", file=fname) from exc
-    return parse_path(data, fname)
+    return parse_path(data, fname, max_poses)
 
 
-def load_path_files(directory: str | os.PathLike[str]) -> dict[str, PathFile]:
-    """Every ``*.toml`` in ``directory`` (sorted), by name. Duplicate names -> :class:`PathError`."""
+def load_path_files(directory: str | os.PathLike[str], max_poses: int | None = None) -> dict[str, PathFile]:
+    """Every ``*.toml`` in ``directory`` (sorted), by name. Duplicate names, or a file with more than
+    ``max_poses`` poses -> :class:`PathError`."""
     out: dict[str, PathFile] = {}
     d = FsPath(directory)
     if not d.is_dir():
         raise PathError("not a directory", file=str(d))
     for f in sorted(d.glob("*.toml")):
-        pf = load_path(f)
+        pf = load_path(f, max_poses)
         if pf.name in out:
             raise PathError(f"name = {pf.name!r} is already used by {out[pf.name].file}", file=str(f), key="name")
         out[pf.name] = pf
     return out
 
 
-def load_paths(directory: str | os.PathLike[str]) -> dict[str, Path]:
+def load_paths(directory: str | os.PathLike[str], max_poses: int | None = None) -> dict[str, Path]:
     """Every ``*.toml`` in ``directory`` as ``{name: Path}``. Duplicate names -> :class:`PathError`."""
-    return {name: pf.path for name, pf in load_path_files(directory).items()}
+    return {name: pf.path for name, pf in load_path_files(directory, max_poses).items()}
 
 
 def save_path(file: str | os.PathLike[str], name: str, path: Path, description: str = "") -> None:

@@ -172,7 +172,7 @@ def test_one_step_stays_in_lane_and_never_adds_motion(path: Path, d: float, s: f
     assert math.hypot(out.twist[0], out.twist[1]) <= math.hypot(V_f[0], V_f[1]) + 1e-12
     assert out.twist[2] == V_f[2]
     assert 0.0 <= out.progress <= 1.0 and out.next_index == out.segment + 1
-    assert out.deviation_m == pytest.approx(path.distance_to(x, y))
+    assert out.deviation_m == pytest.approx(path.distance_to(x, y), abs=lane.path.simplified.deviation_m + 1e-12)
     if not out.limited:
         assert out.twist == V_f
 
@@ -238,19 +238,23 @@ def test_bad_inputs_do_not_move() -> None:
 
 
 def push_along(lane: Lane, pose: tuple[float, float, float], speed: float, dt: float, max_steps: int):
-    """The operator pushes along the active segment's tangent; on the last segment toward the last pose."""
+    """The operator pushes toward a point of the path 0.8 d ahead of the progress (pure pursuit; a longer
+    look-ahead on a hairpin thinner than the lane aims at the return strand beside the platform),
+    and lets go within half the arrival radius of the last pose once at the end of the route (then the
+    platform stands: arrival)."""
     path = lane.path
+    fx, fy = path.poses[-1][:2]
     history = []
     for _ in range(max_steps):
-        k = lane.observe(pose).segment      # the segment for this pose (tracking is idempotent)
-        if k < path.num_segments - 1:
-            ux, uy = path.segment_direction(k)
-        else:
-            ex, ey = path.poses[-1][0] - pose[0], path.poses[-1][1] - pose[1]
-            n = math.hypot(ex, ey)
-            ux, uy = (ex / n, ey / n) if n > 0 else (0.0, 0.0)
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        V = (speed * (c * ux + s * uy), speed * (-s * ux + c * uy), 0.3)
+        s = lane.observe(pose).progress_m    # the tracking of step() sees the same pose again
+        tx, ty = path.point_at(s + 0.8 * lane.half_width_m)
+        ex, ey = tx - pose[0], ty - pose[1]
+        n = math.hypot(ex, ey)
+        ux, uy = (ex / n, ey / n) if n > 1e-9 else (0.0, 0.0)
+        c, si = math.cos(pose[2]), math.sin(pose[2])
+        at_end = path.length_m - s <= lane.half_width_m + 0.5 * lane.arrival_radius_m
+        v = 0.0 if at_end and math.hypot(fx - pose[0], fy - pose[1]) < 0.5 * lane.arrival_radius_m else speed
+        V = (v * (c * ux + si * uy), v * (-si * ux + c * uy), 0.3 if v else 0.0)
         out = lane.step(pose, V, dt)
         history.append(out)
         if out.arrived:
@@ -271,9 +275,12 @@ def test_pushing_along_the_path_makes_monotonic_progress_and_arrives(path: Path,
     steps = int(3 * (path.length_m + 2 * d) / (speed * dt)) + 200
     hist = push_along(lane, (x, y, yaw), speed, dt, steps)
     assert hist[-1].arrived, f"stalled at segment {hist[-1].segment}, progress {hist[-1].progress:.3f}"
+    assert hist[-1].progress == 1.0 and hist[-1].progress_m == path.length_m
     for prev, cur in zip(hist, hist[1:]):
-        assert cur.progress_m >= prev.progress_m - 1e-9, path.poses
-        assert cur.segment >= prev.segment, path.poses
+        assert cur.progress_m >= prev.progress_m, path.poses
+        assert cur.progress >= prev.progress, path.poses
+        # the projection moves with the platform: never more than the window per tracking (two a cycle here)
+        assert abs(cur.tracked_m - prev.tracked_m) <= 4 * d + 1e-9
 
 
 @settings(max_examples=40, deadline=None)
@@ -292,35 +299,107 @@ def test_tracking_never_skips_across_a_hairpin(w: float, frac: float, mode: str)
         out = lane.step(pose, (0.8, 0.0, 0.0), 0.01)
         if pose[0] < L - d:
             assert out.segment == 0, f"jumped to segment {out.segment} at x = {pose[0]:.3f}"
+            assert out.progress_m <= pose[0] + 1e-9
         pose = advance(pose, out.twist, 0.01)
     if mode == "projection":
         assert pose[0] > L - d    # reached the bottom of the U
+
+
+def walk(lane: Lane, a: tuple[float, float], b: tuple[float, float], step_m: float = 0.01):
+    """Observe the platform moving in a straight line from a to b; the last PathStep."""
+    n = max(1, int(math.hypot(b[0] - a[0], b[1] - a[1]) / step_m))
+    for k in range(1, n + 1):
+        out = lane.observe((a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n))
+    return out
+
+
+def test_tracking_is_local() -> None:
+    """A platform seen 3.5 m further at once (a localisation jump) is not tracked there in one cycle:
+    the projection moves at most the window (2 d) per cycle toward it."""
+    path = Path.from_poses([(0, 0, 0), (5, 0, 0), (5, 5, 0)])
+    lane = Lane(path, 0.5)
+    lane.reset((1.0, 0.4, 0.0))
+    assert lane.observe((4.5, 0.3)).tracked_m == pytest.approx(2.0)
+    assert lane.observe((4.5, 0.3)).tracked_m == pytest.approx(3.0)
+    assert lane.observe((4.5, 0.3)).tracked_m == pytest.approx(4.0)
+    assert lane.observe((4.5, 0.3)).tracked_m == pytest.approx(4.5)
 
 
 def test_inner_corner_advances_and_progress_jumps_forward() -> None:
     path = Path.from_poses([(0, 0, 0), (5, 0, 0), (5, 5, 0)])
     lane = Lane(path, 0.5)
     lane.reset((1.0, 0.4, 0.0))
-    out = lane.observe((4.5, 0.3))
+    out = walk(lane, (1.0, 0.4), (4.5, 0.3))
     assert out.segment == 0 and out.progress_m == pytest.approx(4.5)
-    out = lane.observe((4.7, 0.4))     # inside the bend, closer to segment 1: progress jumps forward
-    assert out.segment == 1 and out.progress_m == pytest.approx(5.4)
-    out = lane.observe((4.5, -0.2))    # pulled back: the segment never goes back, progress >= its start
-    assert out.segment == 1 and out.progress_m == pytest.approx(5.0)
+    out = walk(lane, (4.5, 0.3), (4.7, 0.4))    # inside the bend, closer to segment 1: progress jumps forward
+    assert out.segment == 1 and out.progress_m == pytest.approx(5.4) and out.tracked_m == pytest.approx(5.4)
+    out = walk(lane, (4.7, 0.4), (4.5, -0.2))   # pulled back: the projection goes back, the progress does not
+    assert out.segment == 0 and out.tracked_m == pytest.approx(4.5) and out.progress_m == pytest.approx(5.4)
     lane.reset((4.5, -0.2, 0.0))
     assert lane.segment == 0
-    out = lane.observe((5.3, -0.3))    # the outer wedge: past the end of 0, before the start of 1
-    assert out.segment == 1 and out.progress_m == pytest.approx(5.0)
+    out = lane.observe((5.3, -0.3))    # the outer wedge: past the end of 0, before the start of 1: the vertex
+    assert out.progress_m == pytest.approx(5.0)
 
 
-def test_arrival_only_on_the_last_segment() -> None:
+def test_arrival_needs_the_end_of_the_route_and_a_stop() -> None:
     loop = Path.from_poses([(0, 0, 0), (3, 0, 0), (3, 3, 0), (0.0, 0.3, 0)])
-    lane = Lane(loop, 0.4, arrival_radius_m=0.2)
+    lane = Lane(loop, 0.4, arrival_radius_m=0.2, arrival_speed_m_s=0.05)
     lane.reset((0.0, 0.1, 0.0))
-    out = lane.observe((0.0, 0.1))
+    out = lane.step((0.0, 0.1, 0.0), (0.0, 0.0, 0.0), 0.005)
     assert not out.arrived and out.segment == 0     # near the end pose, but at the start of the route
     lane.reset((1.5, 1.65, 0.0), segment=2)
-    assert lane.observe((0.05, 0.35)).arrived
+    out = lane.step((0.05, 0.35, 0.0), (0.3, 0.0, 0.0), 0.005)
+    assert not out.arrived                          # at the destination, but moving at 0.3 m/s
+    assert not lane.step((0.05, 0.35, 0.0), (0.0, 0.0, 0.0), 0.005, speed_m_s=0.2).arrived   # still rolling
+    out = lane.step((0.05, 0.35, 0.0), (0.0, 0.0, 0.0), 0.005, speed_m_s=0.04)
+    assert out.arrived and out.progress == 1.0 and out.progress_m == loop.length_m
+    # latched: moving off again keeps ARRIVED and 100 %
+    later = lane.observe((0.3, 0.3))
+    assert later.arrived and later.progress == 1.0
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.1, -0.3])
+def test_end_braking_stops_at_the_last_pose(offset: float) -> None:
+    """Pushed hard along the path at the destination, a platform that follows the command with the
+    braking's deceleration stops at the line through the last pose (not in the end cap d further);
+    then pushed toward the last pose it slides along that line and arrives there."""
+    b = Braking(0.64, 3.0, 0.03, ahead_tolerance_m=0.005)
+    lane = Lane(Path.from_poses([(0, 0, 0), (4, 0, 0)]), 0.5, braking=b, arrival_radius_m=0.1)
+    dt = 0.005
+    pose = (2.0, offset, 0.0)
+    lane.reset(pose)
+    vx = vy = 0.0
+    furthest = 0.0
+    for k in range(4000):
+        fx, fy = 4.0 - pose[0], -pose[1]
+        push = (1.0, 0.0) if k < 2000 else (fx / math.hypot(fx, fy) * 0.3, fy / math.hypot(fx, fy) * 0.3)
+        if math.hypot(fx, fy) < 0.05:
+            push = (0.0, 0.0)                                   # the operator lets go
+        out = lane.step(pose, (*push, 0.0), dt, speed_m_s=math.hypot(vx, vy))
+        if out.arrived:
+            break
+        # the drives follow with a finite deceleration (a vector limit)
+        ex, ey = out.twist[0] - vx, out.twist[1] - vy
+        n = math.hypot(ex, ey)
+        g = min(1.0, 0.64 * dt / n) if n > 0.0 else 0.0
+        vx, vy = vx + g * ex, vy + g * ey
+        pose = (pose[0] + vx * dt, pose[1] + vy * dt, 0.0)
+        furthest = max(furthest, pose[0])
+        if k == 1999:
+            assert abs(pose[0] - 4.0) < 0.01 and vx < 1e-3       # stopped at the line, not in the end cap
+    assert out.arrived and out.progress == 1.0
+    assert math.hypot(pose[0] - 4.0, pose[1]) <= 0.1
+    assert furthest <= 4.0 + 0.01
+
+
+def test_end_braking_leaves_motion_along_the_end_line_free() -> None:
+    lane = Lane(Path.from_poses([(0, 0, 0), (4, 0, 0)]), 0.5, braking=Braking(1.0, math.inf, 0.0))
+    lane.reset((3.9, 0.0, 0.0))
+    lane.observe((4.0, 0.3))
+    out = lane.step((4.0, 0.3, 0.0), (0.5, -0.3, 0.0), 0.005)   # at the line: forward removed, sideways kept
+    assert out.limited and out.twist == pytest.approx((0.0, -0.3, 0.0), abs=1e-9)
+    back = lane.step((4.0, 0.3, 0.0), (-0.5, 0.0, 0.0), 0.005)
+    assert not back.limited
 
 
 # --------------------------------------------------------------------------------- paper mode
@@ -330,16 +409,14 @@ def test_paper_mode_literal_defect_stops_progress_on_long_segments() -> None:
     """Eq. 23 read literally bounds the L-frame x by d: pushed along a 5 m segment, the platform
     stops d from the segment's first pose. The projection mode goes all the way."""
     path = Path.from_poses([(0, 0, 0), (5, 0, 0)])
-    for mode, expected in (("paper", 0.25), ("projection", 5.0)):
+    for mode, expected in (("paper", 0.25), ("projection", 5.25)):    # projection: up to the end cap
         lane = Lane(path, 0.25, mode=mode)  # type: ignore[arg-type]
         pose = (0.0, 0.0, 0.0)
         lane.reset(pose)
         for _ in range(2000):
             out = lane.step(pose, (1.0, 0.0, 0.0), 0.005)
-            if out.arrived:
-                break
             pose = advance(pose, out.twist, 0.005)
-        assert pose[0] == pytest.approx(expected, abs=0.16 if mode == "projection" else 0.006)
+        assert pose[0] == pytest.approx(expected, abs=0.006)
 
 
 def test_paper_mode_holds_the_offending_axis_only() -> None:

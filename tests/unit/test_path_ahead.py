@@ -81,14 +81,23 @@ AHEAD = Braking(1.0, math.inf, 0.0, ahead_tolerance_m=0.01)
 
 
 def test_braking_ahead_slows_the_approach_to_the_end_cap() -> None:
+    """Backward toward the start cap (no end braking there): the ray sees the cap 1.5 m (+ eps) away."""
+    lane = Lane(STRAIGHT, 0.5, braking=AHEAD)
+    lane.reset((1.0, 0.0, 0.0))
+    out = lane.step((1.0, 0.0, 0.0), (-2.0, 0.0, 0.0), 0.005)
+    # free way 1.5 + 0.01 m -> v <= sqrt(2 a L); the normal-only margin would let 2 m/s through
+    assert out.limited and out.twist[0] == pytest.approx(-math.sqrt(2.0 * 1.51), rel=1e-9)
+    normal_only = Lane(STRAIGHT, 0.5, braking=Braking(1.0, math.inf, 0.0))
+    normal_only.reset((1.0, 0.0, 0.0))
+    assert normal_only.step((1.0, 0.0, 0.0), (-2.0, 0.0, 0.0), 0.005).twist == (-2.0, 0.0, 0.0)
+
+
+def test_end_braking_stops_at_the_destination_before_the_end_cap() -> None:
+    """Toward the end, the end braking stops at the last pose (1 m), stricter than the end cap (1.51 m)."""
     lane = Lane(STRAIGHT, 0.5, braking=AHEAD)
     lane.reset((9.0, 0.0, 0.0))
     out = lane.step((9.0, 0.0, 0.0), (2.0, 0.0, 0.0), 0.005)
-    # free way 1.5 + 0.01 m -> v <= sqrt(2 a L); the normal-only margin would let 2 m/s through
-    assert out.limited and out.twist[0] == pytest.approx(math.sqrt(2.0 * 1.51), rel=1e-9)
-    normal_only = Lane(STRAIGHT, 0.5, braking=Braking(1.0, math.inf, 0.0))
-    normal_only.reset((9.0, 0.0, 0.0))
-    assert normal_only.step((9.0, 0.0, 0.0), (2.0, 0.0, 0.0), 0.005).twist == (2.0, 0.0, 0.0)
+    assert out.limited and out.twist[0] == pytest.approx(math.sqrt(2.0 * 1.0), rel=1e-9)
 
 
 def test_braking_ahead_lets_the_platform_slide_along_a_curved_wall() -> None:
@@ -106,9 +115,9 @@ def test_braking_ahead_lets_the_platform_slide_along_a_curved_wall() -> None:
 def test_braking_ahead_is_the_stopping_model_of_the_braking() -> None:
     b = Braking(0.64, 3.0, 0.03, ahead_tolerance_m=0.0)
     lane = Lane(STRAIGHT, 0.5, braking=b)
-    lane.reset((8.0, 0.0, 0.0))
-    v = lane.step((8.0, 0.0, 0.0), (3.0, 0.0, 0.0), 0.005).twist[0]
-    assert v < 3.0
+    lane.reset((2.0, 0.0, 0.0))
+    v = lane.step((2.0, 0.0, 0.0), (-3.0, 0.0, 0.0), 0.005).twist[0]    # toward the start cap, 2.5 m
+    assert -3.0 < v < 0.0
     assert b.stopping_distance_m(v) == pytest.approx(2.5, rel=1e-9)
 
 

@@ -502,6 +502,6 @@ def run(args: argparse.Namespace) -> int:
     name = args.name or out.stem
     save_path(out, name, Path.from_poses(poses),
               args.description or f"taught with teach-path --hw {args.hw} (tolerance {args.tolerance} m)")
-    load_path(out)   # what we wrote must load
+    load_path(out, config.paths.max_poses)   # what we wrote must load, here and by the daemon
     print(f"teach-path: wrote {out}")
     return 0

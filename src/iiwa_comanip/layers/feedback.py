@@ -8,6 +8,12 @@ Two cues (sec. 3.4):
       [dx, dy] = R(−yaw) · ([x_{i+1}, y_{i+1}] − [x, y])
 
   (``dz`` is 0 on the floor and dropped). The projector draws the arrow at ``atan2(dy, dx)``.
+  *Which* pose is "next" (:class:`LookAhead`, docs/architecture.md "The arrow"): on a taught path
+  with a pose every few centimetres the literal next pose is under the part and the arrow jitters,
+  so the next pose is read as a look-ahead target: the first vertex of the path at least
+  ``lookahead_m`` ahead of the progress, but never past the next sharp bend (the first vertex where
+  the path's heading has turned by ``sharp_bend_rad`` or more since the progress). The vertices are
+  those of the path without its collinear poses, so inserting collinear poses changes nothing.
 - *Movement direction*, from the twist ``V_p``: the LEDs at the front/rear blink while the platform
   moves forward/backward, the side ones while it moves left/right (sec. 4). Speeds within
   ``dead_band_m_s`` of zero light nothing; a pure rotation lights nothing (the paper has no cue for it).
@@ -19,9 +25,10 @@ and cancel) and :class:`EventEdges` turns persistent conditions into one event p
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
-from typing import Sequence
 
 
 # --------------------------------------------------------------------------- eq. 28
@@ -48,6 +55,64 @@ def direction_to_next(map_pose: Sequence[float], map_next_xy: Sequence[float]) -
     dx = c * ex + s * ey
     dy = -s * ex + c * ey
     return Direction(dx, dy, math.atan2(dy, dx), math.hypot(dx, dy))
+
+
+class LookAhead:
+    """The target of eq. 28's arrow: the index of the vertex to point at, from the progress.
+
+    ``vertex_arc_m``: arc length of each vertex of the polyline (``M >= 2``, increasing) [m];
+    ``segment_heading_rad``: heading of each of its ``M - 1`` segments, unwrapped (the difference of
+    two is the turn between them) [rad] (``layers.path.Simplified.arc_m`` and ``.heading_rad``).
+    :meth:`update` with the progress ``s`` [m] (monotone during a run) returns the first vertex
+    ``j`` after the segment ``k`` holding ``s`` such that
+
+    - ``arc[j] - s >= lookahead_m`` (far enough ahead), or
+    - ``|heading[j] - heading[k]| >= sharp_bend_rad`` (the path leaves vertex ``j`` turned sharply
+      from the direction at ``s``: the arrow never points past the next sharp bend), or
+    - ``j`` is the last vertex.
+
+    The answer is kept while the segment and the target stay valid, so the cost per cycle is O(1)
+    except when the target moves on (then the vertices up to the new one are visited).
+    """
+
+    __slots__ = ("lookahead_m", "sharp_bend_rad", "_arc", "_heading", "_k", "_j", "_stop")
+
+    def __init__(self, vertex_arc_m: Sequence[float], segment_heading_rad: Sequence[float], lookahead_m: float,
+                 sharp_bend_rad: float) -> None:
+        if len(vertex_arc_m) < 2 or len(segment_heading_rad) != len(vertex_arc_m) - 1:
+            raise ValueError(f"LookAhead: {len(vertex_arc_m)} vertices need {len(vertex_arc_m) - 1} headings, "
+                             f"got {len(segment_heading_rad)}")
+        if not (math.isfinite(lookahead_m) and lookahead_m >= 0.0):
+            raise ValueError(f"LookAhead lookahead_m = {lookahead_m!r}: a finite number >= 0 [m]")
+        if not (sharp_bend_rad > 0.0):
+            raise ValueError(f"LookAhead sharp_bend_rad = {sharp_bend_rad!r}: a number > 0 [rad]")
+        self.lookahead_m = float(lookahead_m)
+        self.sharp_bend_rad = float(sharp_bend_rad)
+        self._arc = vertex_arc_m
+        self._heading = segment_heading_rad
+        self._k = -1          # segment of the last update
+        self._j = 1           # its target
+        self._stop = False    # the target is a sharp bend (valid until the segment changes)
+
+    def update(self, s_m: float) -> int:
+        """The target vertex for the progress ``s_m`` [m] (class docstring)."""
+        arc, heading = self._arc, self._heading
+        last = len(arc) - 1
+        k = bisect_right(arc, s_m) - 1
+        k = 0 if k < 0 else (last - 1 if k > last - 1 else k)
+        j = self._j
+        if k == self._k and (j == last or self._stop or arc[j] - s_m >= self.lookahead_m):
+            return j
+        h0 = heading[k]
+        j = k + 1
+        stop = False
+        while j < last and arc[j] - s_m < self.lookahead_m:
+            if abs(heading[j] - h0) >= self.sharp_bend_rad:
+                stop = True
+                break
+            j += 1
+        self._k, self._j, self._stop = k, j, stop
+        return j
 
 
 # --------------------------------------------------------------------------- LEDs

@@ -278,6 +278,15 @@ class PathsSection:
     pose_margin_m: float = opt(0.0, doc="taken off d before the lane is enforced on the estimated pose; set "
                                "it to the localization's worst error so the true platform stays within d",
                                unit="m", lo=0.0, hi=1.0)
+    arrival_speed_m_s: float = opt(0.05, doc="ARRIVED only once the platform is this slow within the arrival "
+                                   "radius (it brakes to a stop at the last pose first)", unit="m/s", lo=0.0,
+                                   hi=0.5, lo_open=True)
+    lookahead_m: float = opt(1.0, doc="the arrow (eq. 28) points at the first path pose at least this far "
+                             "ahead of the progress ...", unit="m", lo=0.0, hi=20.0)
+    sharp_bend_deg: float = opt(45.0, doc="... but never past a bend of at least this heading change",
+                                unit="deg", lo=0.0, hi=180.0, lo_open=True)
+    max_poses: int = opt(10000, doc="path files with more poses are refused (the loop's cost does not grow with "
+                         "it; memory and the load time do)", lo=2, hi=1000000)
     paths: Mapping[str, Any] = derived(factory=lambda: types.MappingProxyType({}))
 
 
@@ -716,7 +725,8 @@ def load_config(path: str | os.PathLike[str] | None = None, *, env: Mapping[str,
     if load_paths:
         from iiwa_comanip.pathfile import load_paths as _load_paths
         sections["paths"] = dataclasses.replace(
-            sections["paths"], paths=types.MappingProxyType(_load_paths(sections["paths"].directory)))
+            sections["paths"], paths=types.MappingProxyType(_load_paths(sections["paths"].directory,
+                                                                        max_poses=sections["paths"].max_poses)))
     cfg = Config(**sections, file=file)
     _cross_checks(cfg, ctx)
     return cfg

@@ -11,7 +11,7 @@ inputs from whatever backends it has and sends the outputs to them. The controll
 
 State machine::
 
-    IDLE ──start──► COMANIPULATING ──destination reached──► ARRIVED
+    IDLE ──start──► COMANIPULATING ──destination reached (and stopped)──► ARRIVED
       ▲                 │  └──cancel──► CANCELLED
       │                 └──any fault──► FAULT (latched) ──reset (conditions cleared)──► IDLE
       └── start is accepted from IDLE, ARRIVED and CANCELLED
@@ -20,7 +20,15 @@ State machine::
                                 │ ──finish_teaching / cancel──► IDLE;  any fault ──► FAULT
 
 Outside COMANIPULATING the limiter brings the commanded twist to zero with the profile's limits;
-in FAULT it uses its emergency-stop profile and asks the drives for a quick stop.
+in FAULT it uses its emergency-stop profile and asks the drives for a quick stop. ARRIVED is
+declared by the lane (within the arrival radius of the last pose, at the end of the route, the
+platform's commanded speed at most ``arrival_speed_m_s``: ``Lane.step(..., speed_m_s=...)``), and
+from that cycle the drives are commanded zero (the limiter restarts from rest: no coasting past).
+
+The arrow (eq. 28) points at :class:`~iiwa_comanip.layers.feedback.LookAhead`'s target on the
+path without its collinear poses: the first vertex at least ``lookahead_m`` ahead of the progress,
+never past the next bend of ``sharp_bend_deg`` or more; ``CycleOutputs.next_index`` is its index
+among the path's poses.
 """
 
 from __future__ import annotations
@@ -36,7 +44,7 @@ import numpy as np
 from iiwa_comanip.errors import ModelError, StartRefused
 from iiwa_comanip.kinematics import mecanum
 from iiwa_comanip.layers import feedback
-from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState
+from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState, LookAhead
 from iiwa_comanip.layers.filter import MovingAverage
 from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.path import Braking, Lane, Path
@@ -71,6 +79,12 @@ class ControllerParams:
     safety: SafetyLimits = SafetyLimits()
     lane_mode: str = "projection"
     arrival_radius_m: float = 0.15
+    #: ARRIVED only when the platform's commanded speed is at most this [m/s] (it stopped there)
+    arrival_speed_m_s: float = 0.05
+    #: the arrow's target: the first path pose at least this far ahead of the progress [m] ...
+    lookahead_m: float = 1.0
+    #: ... but never past a bend of at least this much [deg] (heading change since the progress)
+    sharp_bend_deg: float = 45.0
     #: taken off the operator's d before the lane is enforced [m]: the lane lives on the *estimated*
     #: pose, so a localization error e lets the true platform reach d + e; a margin >= e keeps it in d
     pose_margin_m: float = 0.0
@@ -143,6 +157,7 @@ class _Mission:
     path: Path
     lane: Lane
     lane_half_width_m: float
+    arrow: LookAhead
 
 
 class Controller:
@@ -160,6 +175,8 @@ class Controller:
         self.tools = dict(tools)
         self.profiles = dict(profiles)
         self.paths = dict(paths)
+        for path in self.paths.values():
+            path.prepare()            # the lane's index for both routes, now rather than at a Start
         self.params = params
         self.profile_name = default_profile or next(iter(self.profiles))
         if self.profile_name not in self.profiles:
@@ -181,6 +198,7 @@ class Controller:
         self._events: list[FeedbackEvent] = []
         self.last_output: CycleOutputs | None = None
         self._conditions_clear = True
+        self._speed_m_s = 0.0              # linear speed of the last commanded twist [m/s]
 
     # ------------------------------------------------------------------ commands
     def start(self, path_name: str, route: str = "forward", profile: str | None = None,
@@ -231,7 +249,8 @@ class Controller:
         if route == "reverse":
             path = path.reversed()
         lane = Lane(path, enforced, mode=self.params.lane_mode, arrival_radius_m=self.params.arrival_radius_m,
-                    braking=self._braking(self.profiles[self.profile_name]))
+                    braking=self._braking(self.profiles[self.profile_name]),
+                    arrival_speed_m_s=self.params.arrival_speed_m_s)
         x, y, _ = self._pose
         if not lane.contains(x, y):
             dev = lane.distance_to_path(x, y)
@@ -239,7 +258,10 @@ class Controller:
             raise StartRefused(f"the platform is {dev:.2f} m from path {path_name!r} ({route}), "
                                f"outside the lane of half-width {within}: bring it into the lane first")
         lane.reset(self._pose)
-        self.mission = _Mission(path_name, route, path, lane, float(d))
+        corners = path.simplified
+        arrow = LookAhead(corners.arc_m, corners.heading_rad, self.params.lookahead_m,
+                          math.radians(self.params.sharp_bend_deg))
+        self.mission = _Mission(path_name, route, path, lane, float(d), arrow)
         self.filter.reset()
         self._transition(ControllerState.COMANIPULATING,
                          f"start: path {path_name} {route}, profile {self.profile_name}, d = {d:.2f} m")
@@ -364,18 +386,22 @@ class Controller:
         if mission is not None and pose_finite:
             if comanip:
                 V_f = self.filter.update(V)
-                ps = mission.lane.step(inp.pose, V_f, p.dt_s)
+                ps = mission.lane.step(inp.pose, V_f, p.dt_s, speed_m_s=self._speed_m_s)
                 V_p = ps.twist
             else:
                 ps = mission.lane.observe(inp.pose) if hasattr(mission.lane, "observe") else None
             if ps is not None:
-                progress, deviation, next_index = ps.progress, ps.deviation_m, ps.next_index
-                nx, ny = mission.path.poses[next_index][:2]
-                arrow = feedback.direction_to_next(inp.pose, (nx, ny))
+                progress, deviation = ps.progress, ps.deviation_m
+                corners = mission.path.simplified
+                ahead = mission.arrow.update(ps.progress_m)       # eq. 28: the look-ahead pose
+                next_index = corners.pose_index[ahead]
+                arrow = feedback.direction_to_next(inp.pose, corners.path.poses[ahead][:2])
                 if comanip and ps.arrived:
-                    self._transition(ControllerState.ARRIVED, f"destination of {mission.path_name} reached")
+                    self._transition(ControllerState.ARRIVED, f"destination of {mission.path_name} reached "
+                                     f"({self.final_distance_m():.3f} m from its last pose)")
                     self._events.append(FeedbackEvent.DESTINATION_REACHED)
                     V_p = ZERO3
+                    self.limiter.reset()          # stopped there: the drives are commanded zero from now
 
         fault = self.supervisor.check(SafetyInputs(
             t_s=inp.t_s, arms=arm_checks, malformed_packets=inp.malformed_packets,
@@ -403,6 +429,7 @@ class Controller:
                     self.limiter.reset(current_twist=cmd)    # no wind-up: restart from what was sent
         if not all(math.isfinite(c) for c in cmd):
             cmd = ZERO3
+        self._speed_m_s = math.hypot(cmd[0], cmd[1])
         wheels = mecanum.ik(p.geometry, *cmd)
         wheels, _scale = mecanum.saturate(p.geometry, wheels)
         wheel_t = (float(wheels[0]), float(wheels[1]), float(wheels[2]), float(wheels[3]))
@@ -415,6 +442,15 @@ class Controller:
         return out
 
     # ------------------------------------------------------------------ status
+    def final_distance_m(self) -> float | None:
+        """Distance [m] of the last cycle's pose to the last pose of the mission's path (its route);
+        ``None`` without a mission (the recorder's ``final_distance_m``)."""
+        m = self.mission
+        if m is None:
+            return None
+        fx, fy, _ = m.path.poses[-1]
+        return math.hypot(self._pose[0] - fx, self._pose[1] - fy)
+
     @property
     def pose(self) -> tuple[float, float, float]:
         """``map_H_base`` as ``(x [m], y [m], yaw [rad])``: the pose of the last cycle's inputs."""
@@ -520,6 +556,8 @@ def build_controller(config: Any, model: Any | None = None) -> Controller:
                             arm_disagreement_n=s.arm_disagreement_n, min_conditioning=s.min_conditioning,
                             overrun_streak=s.overrun_streak, lane_tolerance_m=s.lane_tolerance_m),
         lane_mode=config.paths.lane_mode, arrival_radius_m=config.paths.arrival_radius_m,
+        arrival_speed_m_s=config.paths.arrival_speed_m_s, lookahead_m=config.paths.lookahead_m,
+        sharp_bend_deg=config.paths.sharp_bend_deg,
         pose_margin_m=config.paths.pose_margin_m,
         drive_decel_rad_s2=config.can.profile_decel_rad_s2,
         led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s)

@@ -71,7 +71,8 @@ the same for odometry alone; ``max_pose_yaw_error_deg``.
 Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
 the 15 Hz samples from Start to ARRIVED (``mean``, population ``std``); ``max_deviation_m`` is the
 maximum over EVERY cycle of the run (including the stop after ARRIVED), so the lane check
-``max_deviation_m <= d + 0.01`` is not blind between samples.
+``max_deviation_m <= d + 0.01`` is not blind between samples. ``final_distance_m``: distance of the
+TRUE position at the end of the run (``settle_s`` after ARRIVED) to the last pose of the route.
 """
 
 from __future__ import annotations
@@ -375,6 +376,7 @@ class SimResult:
     max_pose_yaw_error_deg: float = 0.0
     max_odometry_drift_m: float = 0.0
     final_odometry_drift_m: float = 0.0
+    final_distance_m: float = math.nan
     deviation_samples_m: list[float] = field(default_factory=list)
     samples: list[tuple[float, float, float, float, float, str]] = field(default_factory=list)
     path_xy: list[tuple[float, float]] = field(default_factory=list)
@@ -394,6 +396,7 @@ class SimResult:
             "max_pose_yaw_error_deg": self.max_pose_yaw_error_deg,
             "max_odometry_drift_m": self.max_odometry_drift_m,
             "final_odometry_drift_m": self.final_odometry_drift_m,
+            "final_distance_m": self.final_distance_m,
         }
 
 
@@ -405,7 +408,7 @@ def _resolve_path(config: Any, spec: str | FsPath) -> tuple[str, Any]:
     known = config.paths.paths
     if text in known and not FsPath(text).suffix:
         return text, known[text]
-    pf = load_path(text)                 # PathError naming the file, pose and key
+    pf = load_path(text, config.paths.max_poses)     # PathError naming the file, pose and key
     return pf.name, pf.path
 
 
@@ -745,6 +748,8 @@ class Simulation:
                 max_pose_error_m=float(max_pose_err), max_pose_error_t_s=float(max_pose_err_tau),
                 max_pose_yaw_error_deg=math.degrees(max_yaw_err),
                 max_odometry_drift_m=float(max_odom), final_odometry_drift_m=float(odom_drift),
+                final_distance_m=math.hypot(plant.true_pose[0] - self.path.poses[-1][0],
+                                            plant.true_pose[1] - self.path.poses[-1][1]),
                 deviation_samples_m=list(devs), samples=samples,
                 path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
                 run_dir=str(out_dir) if out_dir is not None else None)
