@@ -26,8 +26,15 @@ Three measurements, made in one run on one machine (``iiwa-comanip bench``):
    for the virtual bus and the result says so.
 3. **Bus load** (:func:`bus_load_of`): :func:`~iiwa_comanip.hw.busload.bus_load` of the shipped
    config's drive cycle (worst-case bit stuffing) at the configured rate and bitrate.
+4. **Lane step** (:func:`bench_lane`): what the controller does with the path every cycle --
+   :meth:`Lane.step` (tracking, braking margins, projection, ray cast), :meth:`Lane.guard` with the
+   drives' braking, :meth:`LookAhead.update` and eq. 28's direction -- on paths of 10, 1 000 and
+   100 000 poses with the same local geometry (:func:`lane_bench_path`: a serpentine with a pose
+   every 0.5 m), the platform walking back and forth in the middle of each, pushed toward the walls.
+   The sizes are timed interleaved in blocks (a change of machine load hits all alike); the target
+   is the 100 000-pose median within 1.5x of the 10-pose one (the cost does not grow with the path).
 
-:func:`run_bench` runs all three and returns one JSON-ready dict (schema in its docstring).
+:func:`run_bench` runs all four and returns one JSON-ready dict (schema in its docstring).
 Nothing here asserts a number: the targets are reported with ``pass`` flags, the caller decides.
 """
 
@@ -55,8 +62,9 @@ from iiwa_comanip.errors import BenchError
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "LoopResult", "StepResult", "TARGETS", "bench_loop", "bench_step", "bus_load_of", "format_report",
-    "machine_info", "raw_model_calls", "run_bench", "run_loop_child",
+    "LANE_POSES", "LaneResult", "LoopResult", "StepResult", "TARGETS", "bench_lane", "bench_loop", "bench_step",
+    "bus_load_of", "format_report", "lane_bench_path", "machine_info", "raw_model_calls", "run_bench",
+    "run_loop_child",
 ]
 
 #: The issue's targets on the 2-core development machine.
@@ -66,7 +74,13 @@ TARGETS: dict[str, float] = {
     "skipped_200hz": 0,
     "p99_500hz_us": 300.0,
     "bus_load_fraction": 0.30,
+    "lane_step_ratio": 1.5,
 }
+
+#: path sizes of the lane benchmark [poses]
+LANE_POSES: tuple[int, ...] = (10, 1_000, 100_000)
+DEFAULT_LANE_CYCLES = 6_000
+QUICK_LANE_CYCLES = 2_000
 
 DEFAULT_RATES_HZ: tuple[float, ...] = (200.0, 500.0, 1000.0)
 DEFAULT_LOOP_S = 20.0
@@ -258,6 +272,119 @@ def _to_model(v: np.ndarray, perm: np.ndarray) -> np.ndarray:
     out = np.empty(len(v))
     out[perm] = v
     return out
+
+
+# --------------------------------------------------------------------------- lane
+@dataclass(frozen=True)
+class LaneResult:
+    """The lane benchmark, per path size [poses]: median and p99 of one cycle [us], preparation [s]."""
+
+    poses: tuple[int, ...]
+    median_us: dict[int, float]
+    p99_us: dict[int, float]
+    prepare_s: dict[int, float]
+    cycles: int
+
+    @property
+    def ratio(self) -> float:
+        """Median at the most poses over the median at the fewest."""
+        lo, hi = min(self.poses), max(self.poses)
+        return self.median_us[hi] / self.median_us[lo] if self.median_us[lo] > 0 else math.inf
+
+
+def lane_bench_path(n_poses: int, spacing_m: float = 0.5, amplitude_m: float = 1.0, wavelength_m: float = 8.0) -> Any:
+    """A serpentine ``y = A sin(2 pi x / wavelength)`` with a pose every ``spacing_m`` in x: the same
+    local geometry (a bend at every pose, the tightest of 1.6 m radius) whatever ``n_poses``."""
+    from iiwa_comanip.layers.path import Path
+
+    if n_poses < 2:
+        raise ValueError(f"lane_bench_path: n_poses = {n_poses}: at least 2")
+    k = 2.0 * math.pi / wavelength_m
+    xy = [(i * spacing_m, amplitude_m * math.sin(k * i * spacing_m)) for i in range(n_poses)]
+    poses = []
+    for i, (x, y) in enumerate(xy):
+        a, b = (xy[i], xy[i + 1]) if i + 1 < n_poses else (xy[i - 1], xy[i])
+        poses.append((x, y, math.atan2(b[1] - a[1], b[0] - a[0])))
+    return Path.from_poses(poses)
+
+
+def bench_lane(config: Any, pose_counts: Sequence[int] = LANE_POSES, cycles: int = DEFAULT_LANE_CYCLES,
+               blocks: int = 10, ring: int = 600) -> LaneResult:
+    """Time the lane's work per cycle on paths of ``pose_counts`` poses (module docstring, item 4).
+
+    Per size: :func:`lane_bench_path`, its index built first (``prepare_s``: the simplified polyline
+    and its grid), a :class:`Lane` of the config's default half-width with the controller's braking
+    models, a :class:`LookAhead`. A ring of ``ring`` cycles walks the platform 1.2 m forward and back in
+    the middle of the path at 0.8 m/s (5 ms cycles), offset up to 0.8 d toward the walls and pushed
+    toward them; ``cycles`` timed cycles per size, in ``blocks`` interleaved blocks, GC off.
+    """
+    from iiwa_comanip.layers.feedback import LookAhead, direction_to_next
+    from iiwa_comanip.layers.path import Lane
+    from iiwa_comanip.runtime.controller import build_controller
+
+    counts = tuple(int(n) for n in pose_counts)
+    if not counts or min(counts) < 10 or cycles < 1 or blocks < 1 or ring < 2:
+        raise ValueError("bench_lane: pose counts >= 10, cycles >= 1, blocks >= 1, ring >= 2")
+    ctl = build_controller(config)
+    lane_braking = ctl._braking(ctl.profiles[ctl.profile_name])
+    guard_braking = ctl._guard_braking
+    p = ctl.params
+    d = float(config.paths.lane_half_width_m)
+    dt = p.dt_s
+    period = 16                      # poses per wavelength (8 m / 0.5 m): the walk starts at the same phase
+    setups = []
+    prepare_s: dict[int, float] = {}
+    for n in counts:
+        t0 = time.perf_counter()
+        path = lane_bench_path(n)
+        corners = path.simplified
+        corners.path._index()
+        prepare_s[n] = time.perf_counter() - t0
+        lane = Lane(path, d, mode=p.lane_mode, arrival_radius_m=p.arrival_radius_m, braking=lane_braking,
+                    arrival_speed_m_s=p.arrival_speed_m_s)
+        arrow = LookAhead(corners.arc_m, corners.heading_rad, p.lookahead_m, math.radians(p.sharp_bend_deg))
+        mid = path.pose_arc_m((n // 2) // period * period + 4 if n >= 2 * period else min(4, n - 2))
+        cyc = []
+        half = ring // 2
+        for i in range(ring):
+            u = i if i < half else ring - i
+            s = mid - 0.6 + 1.2 * u / half
+            x, y = path.point_at(s)
+            tx, ty = path.segment_direction(path.locate(s)[0])
+            off = 0.8 * d * math.sin(s / 0.7)
+            x, y = x - ty * off, y + tx * off
+            yaw = 0.3 * math.sin(s)
+            sign = 1.0 if i < half else -1.0
+            mx = sign * 0.8 * tx - ty * 0.4 * math.cos(s / 0.7)
+            my = sign * 0.8 * ty + tx * 0.4 * math.cos(s / 0.7)
+            c, sn = math.cos(yaw), math.sin(yaw)
+            cyc.append(((x, y, yaw), (c * mx + sn * my, -sn * mx + c * my, 0.1)))
+        lane.reset(cyc[0][0])
+        setups.append((n, lane, arrow, corners.path.poses, cyc, np.empty(cycles, dtype=np.int64)))
+    clock = time.perf_counter_ns
+    per_block = -(-cycles // blocks)
+    gc.collect()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        i = 0
+        while i < cycles:
+            end = min(i + per_block, cycles)
+            for _n, lane, arrow, vertices, cyc, out in setups:
+                step, guard, update = lane.step, lane.guard, arrow.update
+                for k in range(i, end):
+                    pose, V = cyc[k % ring]
+                    t0 = clock()
+                    ps = step(pose, V, dt, 0.8)
+                    guard(pose, ps.twist, dt, guard_braking)
+                    direction_to_next(pose, vertices[update(ps.progress_m)][:2])
+                    out[k] = clock() - t0
+            i = end
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return LaneResult(poses=counts, median_us={n: _pct_us(out, 50) for n, *_, out in setups},
+                      p99_us={n: _pct_us(out, 99) for n, *_, out in setups}, prepare_s=prepare_s, cycles=cycles)
 
 
 # --------------------------------------------------------------------------- loop
@@ -496,8 +623,9 @@ def _rate_key(rate_hz: float) -> str:
 def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Sequence[float] = DEFAULT_RATES_HZ,
               loop_s: float = DEFAULT_LOOP_S, step_iterations: int = DEFAULT_STEP_ITERATIONS,
               realtime: bool | None = None, baseline_s: float = 0.0,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Step, loop (one child per rate) and bus load; one JSON-ready dict.
+              progress: Callable[[str], None] | None = None, lane_poses: Sequence[int] = LANE_POSES,
+              lane_cycles: int = DEFAULT_LANE_CYCLES) -> dict[str, Any]:
+    """Step, loop (one child per rate), bus load and lane step; one JSON-ready dict.
 
     Keys: ``step_median_us``, ``step_p99_us``, ``pinocchio_median_us``, ``pinocchio_p99_us``,
     ``step_to_pinocchio_ratio``, ``step_iterations``, ``loop`` (rate in Hz as a string ->
@@ -506,7 +634,10 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
     ``state``, ``fault``, ``exceptions``, ``baseline``, ``bus_load_fraction``,
     ``bus_load_limit_lifted``), ``bus_load_fraction``, ``bus_load`` (``rate_hz``, ``bitrate``,
     ``summary``), ``machine`` (:func:`machine_info` at the start, plus ``load_avg_end``, ``realtime``
-    = the RT steps applied in the loop children), ``targets`` (each with ``limit``, ``value``, ``pass``).
+    = the RT steps applied in the loop children), ``lane_step_us`` / ``lane_step_p99_us`` /
+    ``lane_prepare_s`` (path size in poses as a string -> median / p99 [us], preparation [s]),
+    ``lane_step_ratio`` (median at the most poses over the fewest), ``lane_cycles``, ``targets``
+    (each with ``limit``, ``value``, ``pass``).
     """
     from iiwa_comanip.runtime.config import load_config
 
@@ -515,6 +646,8 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
     config = load_config(config_path)
     say(f"step: {step_iterations} iterations of the controller step and of the raw model calls")
     step = bench_step(config, iterations=step_iterations)
+    say(f"lane: {lane_cycles} cycles on paths of {', '.join(str(n) for n in lane_poses)} poses")
+    lane = bench_lane(config, lane_poses, cycles=lane_cycles)
     loops: dict[str, dict[str, Any]] = {}
     for rate in rates_hz:
         say(f"loop: {rate:g} Hz for {loop_s:g} s with mock hardware")
@@ -539,6 +672,11 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
         "bus_load_fraction": round(load.fraction, 4),
         "bus_load": {"rate_hz": float(config.loop.rate_hz), "bitrate": load.bitrate, "summary": load.summary()},
         "machine": machine,
+        "lane_step_us": {str(n): round(v, 2) for n, v in lane.median_us.items()},
+        "lane_step_p99_us": {str(n): round(v, 2) for n, v in lane.p99_us.items()},
+        "lane_prepare_s": {str(n): round(v, 3) for n, v in lane.prepare_s.items()},
+        "lane_step_ratio": round(lane.ratio, 3),
+        "lane_cycles": lane.cycles,
     }
     out["targets"] = _targets(out)
     return out
@@ -554,6 +692,8 @@ def _targets(r: dict[str, Any]) -> dict[str, dict[str, Any]]:
         t["skipped_200hz"] = {"limit": TARGETS["skipped_200hz"], "value": r["loop"]["200"]["skipped"]}
     if "500" in r["loop"]:
         t["p99_500hz_us"] = {"limit": TARGETS["p99_500hz_us"], "value": round(r["loop"]["500"]["p99_us"], 1)}
+    if "lane_step_ratio" in r:
+        t["lane_step_ratio"] = {"limit": TARGETS["lane_step_ratio"], "value": r["lane_step_ratio"]}
     for v in t.values():
         v["pass"] = bool(v["value"] <= v["limit"])
     return t
@@ -582,6 +722,13 @@ def format_report(r: dict[str, Any]) -> str:
         f"| full step (controller + RPDO encoding) | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f} |",
         f"| raw Pinocchio + SVD calls of the step | {r['pinocchio_median_us']:.1f} | {r['pinocchio_p99_us']:.1f} |",
         f"| ratio step / raw | {r['step_to_pinocchio_ratio']:.2f} | |",
+    ]
+    for n, med in r.get("lane_step_us", {}).items():
+        size = f"{int(n):,}".replace(",", " ")
+        lines.append(f"| lane step (step + guard + arrow), {size} poses | {med:.1f} | {r['lane_step_p99_us'][n]:.1f} |")
+    if "lane_step_ratio" in r:
+        lines.append(f"| ratio lane step most / fewest poses | {r['lane_step_ratio']:.2f} | |")
+    lines += [
         "",
         "| loop rate | duration | ticks | lateness p50 [us] | p99 [us] | max [us] | overruns | skipped | "
         "work p99 [us] |",

@@ -58,6 +58,28 @@ def test_step_bench_reports_both_sides(config) -> None:
     assert r.ratio == pytest.approx(r.step_median_us / r.pinocchio_median_us)
 
 
+def test_lane_bench_smoke(config) -> None:
+    """The lane benchmark runs on every size and reports each (a smoke run: no time is asserted)."""
+    r = bench.bench_lane(config, (10, 200), cycles=40, blocks=2, ring=20)
+    assert r.poses == (10, 200) and r.cycles == 40
+    for n in (10, 200):
+        assert math.isfinite(r.median_us[n]) and r.median_us[n] > 0.0
+        assert r.p99_us[n] >= r.median_us[n] and r.prepare_s[n] >= 0.0
+    assert r.ratio == pytest.approx(r.median_us[200] / r.median_us[10])
+    with pytest.raises(ValueError):
+        bench.bench_lane(config, (2,), cycles=10)
+
+
+def test_lane_bench_paths_share_their_local_geometry() -> None:
+    """The sizes differ only in length: the poses of the short path are those of the long one."""
+    short, long = bench.lane_bench_path(10), bench.lane_bench_path(1000)
+    assert short.num_poses == 10 and long.num_poses == 1000
+    for a, b in zip(short.poses[:-1], long.poses):
+        assert a == pytest.approx(b, abs=1e-12)
+    # a pose every 0.5 m in x, a bend at almost every pose (only the inflections are straight)
+    assert long.simplified.path.num_poses > 0.85 * long.num_poses
+
+
 def test_step_bench_rejects_bad_counts(config) -> None:
     with pytest.raises(ValueError):
         bench.bench_step(config, iterations=0)
@@ -96,7 +118,7 @@ def test_loop_child_failure_is_a_bench_error(tmp_path) -> None:
 
 def test_cli_json_schema(capsys) -> None:
     rc = main(["bench", "--json", "--rates", "200", "--loop-seconds", "0.1", "--step-iterations", "40",
-               "--no-realtime"])
+               "--no-realtime", "--lane-poses", "10,300", "--lane-cycles", "30"])
     assert rc == 0
     out = capsys.readouterr().out
     data = json.loads(out)                                   # stdout is exactly one JSON object
@@ -112,6 +134,9 @@ def test_cli_json_schema(capsys) -> None:
         assert key in data["machine"]
     assert data["targets"]["skipped_200hz"]["limit"] == 0
     assert isinstance(data["targets"]["bus_load_fraction"]["pass"], bool)
+    assert set(data["lane_step_us"]) == set(data["lane_step_p99_us"]) == set(data["lane_prepare_s"]) == {"10", "300"}
+    assert data["lane_step_ratio"] == pytest.approx(data["lane_step_us"]["300"] / data["lane_step_us"]["10"], rel=0.01)
+    assert data["targets"]["lane_step_ratio"]["limit"] == 1.5 and data["lane_cycles"] == 30
 
 
 def test_format_report_lists_every_rate_and_the_machine() -> None:
@@ -124,10 +149,14 @@ def test_format_report_lists_every_rate_and_the_machine() -> None:
          "bus_load_fraction": 0.198, "bus_load": {"rate_hz": 200.0, "bitrate": 1_000_000, "summary": ""},
          "machine": {"cpu": "Test CPU", "cores": 2, "cpus_allowed": 2, "kernel": "Linux x", "python": "3.11",
                      "numpy": "2", "pinocchio": "4", "load_avg": [0.5, 0.4, 0.3], "load_avg_end": [0.6, 0.4, 0.3],
-                     "realtime": {"enabled": True, "applied": ["sched_fifo"], "degraded": ["mlockall"]}}}
+                     "realtime": {"enabled": True, "applied": ["sched_fifo"], "degraded": ["mlockall"]}},
+         "lane_step_us": {"10": 20.0, "100000": 26.0}, "lane_step_p99_us": {"10": 40.0, "100000": 50.0},
+         "lane_step_ratio": 1.3}
     r["targets"] = bench._targets(r)
     text = bench.format_report(r)
     assert "| 200 Hz | 20 s | 4000 |" in text and "| 500 Hz, no work | 3 s | 1500 |" in text
     assert "Test CPU" in text and "19.8 %" in text and "refused: mlockall" in text
     assert r["targets"]["skipped_200hz"]["pass"] and r["targets"]["p99_500hz_us"]["pass"]
     assert r["targets"]["step_median_us"]["pass"] and r["targets"]["step_to_pinocchio_ratio"]["pass"]
+    assert "| lane step (step + guard + arrow), 100 000 poses | 26.0 | 50.0 |" in text
+    assert r["targets"]["lane_step_ratio"]["pass"] and "lane_step_ratio 1.3 <= 1.5: pass" in text

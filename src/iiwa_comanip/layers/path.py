@@ -71,7 +71,8 @@ model stays within ``d + eps`` (tests/unit/test_path_ahead.py). A platform alrea
 
 *The polyline, not its sampling.* Everything the lane computes is a property of the polyline as a
 curve: the lane works on :attr:`Path.simplified`, the polyline with every pose dropped that lies
-within :data:`SIMPLIFY_TOLERANCE_M` (1 um) of the chord of its neighbours (Douglas-Peucker): inserting
+within :data:`SIMPLIFY_TOLERANCE_M` (1 um) of the chord of the kept poses around it (one pass, the
+sector method): inserting
 collinear poses, or resampling a straight stretch, gives the same simplified polyline, so the same
 lane, tracking, arrival and arrow. The enforced half-width is ``d - delta`` with ``delta <= 1 um`` the
 simplification's largest deviation, so the lane is never wider than ``d`` around the given poses.
@@ -132,7 +133,7 @@ MIN_SEGMENT_M = 1e-6
 #: A pose within this distance of the chord of its neighbours is dropped from the lane's polyline [m].
 SIMPLIFY_TOLERANCE_M = 1e-6
 #: Side of the cells of the spatial index [m].
-GRID_CELL_M = 0.5
+GRID_CELL_M = 0.75
 #: The projection aims this fraction of the radius inside the wall, so rounding never lands outside.
 _INSIDE = 1.0 - 1e-12
 #: Up to this many segments a nearest-point query looks at all of them (no index).
@@ -175,7 +176,7 @@ class _Grid:
     rectangle of cells, memoized by the rectangle.
     """
 
-    __slots__ = ("h", "inv", "x0", "y0", "cells", "i_lo", "i_hi", "j_lo", "j_hi", "n", "_memo")
+    __slots__ = ("h", "inv", "x0", "y0", "cells", "i_lo", "i_hi", "j_lo", "j_hi", "n", "_memo", "_blocks")
 
     def __init__(self, ax: Sequence[float], ay: Sequence[float], bx: Sequence[float], by: Sequence[float],
                  h: float) -> None:
@@ -215,6 +216,18 @@ class _Grid:
         self.j_lo = min(r for _, r in cells)
         self.j_hi = max(r for _, r in cells)
         self._memo: dict[tuple[int, int, int, int], list[int]] = {}
+        self._blocks: dict[tuple[int, int], list[int]] = {}
+
+    def block(self, i: int, j: int) -> list[int]:
+        """Sorted segments of the 3 x 3 cells around cell ``(i, j)``: every segment that comes within
+        ``h`` of a point of that cell (memoized per cell: one look-up while the platform stays in it)."""
+        out = self._blocks.get((i, j))
+        if out is None:
+            out = self.segments(i - 1, i + 1, j - 1, j + 1)
+            if len(self._blocks) >= _MEMO_MAX:
+                self._blocks.clear()
+            self._blocks[(i, j)] = out
+        return out
 
     def covers_all(self, i0: int, i1: int, j0: int, j1: int) -> bool:
         return i0 <= self.i_lo and i1 >= self.i_hi and j0 <= self.j_lo and j1 >= self.j_hi
@@ -247,11 +260,6 @@ class _Grid:
         self._memo[key] = out
         return out
 
-    def box(self, x_lo: float, y_lo: float, x_hi: float, y_hi: float) -> list[int]:
-        """Sorted indices of the segments that may have a point in the rectangle (a superset)."""
-        inv, x0, y0 = self.inv, self.x0, self.y0
-        return self.segments(math.floor((x_lo - x0) * inv), math.floor((x_hi - x0) * inv),
-                             math.floor((y_lo - y0) * inv), math.floor((y_hi - y0) * inv))
 
 
 # --------------------------------------------------------------------------------------------- path
@@ -389,7 +397,14 @@ class Path:
         i = math.floor((x - g.x0) * g.inv)
         j = math.floor((y - g.y0) * g.inv)
         h = g.h
-        r = 1
+        cand = g.block(i, j)
+        if cand:
+            best = self._closest_among(cand, x, y)
+            bx0 = g.x0 + (i - 1) * h
+            by0 = g.y0 + (j - 1) * h
+            if best[3] < min(x - bx0, bx0 + 3 * h - x, y - by0, by0 + 3 * h - y):
+                return best
+        r = 2
         while True:
             cand = g.segments(i - r, i + r, j - r, j + r)
             if cand:
@@ -434,13 +449,19 @@ class Path:
             self._grid = _Grid(self._ax, self._ay, self._bx, self._by, GRID_CELL_M)
         return self._grid
 
-    def _near(self, x_lo: float, y_lo: float, x_hi: float, y_hi: float) -> Sequence[int]:
-        """Segments that may come within the rectangle (a superset; all of them for a short path)."""
+    def _around(self, x: float, y: float, radius: float) -> Sequence[int]:
+        """Sorted segments that may come within ``radius`` of ``(x, y)`` (a superset; all of them for a
+        short path or an infinite radius)."""
         n = len(self._len)
-        if n <= _BRUTE_MAX:
+        if n <= _BRUTE_MAX or not radius < 1e9:
             return range(n)
         g = self._grid if self._grid is not None else self._index()
-        return g.box(x_lo, y_lo, x_hi, y_hi)
+        i = math.floor((x - g.x0) * g.inv)
+        j = math.floor((y - g.y0) * g.inv)
+        if radius <= g.h:
+            return g.block(i, j)
+        r = math.ceil(radius * g.inv)
+        return g.segments(i - r, i + r, j - r, j + r)
 
     @property
     def simplified(self) -> Simplified:
@@ -499,22 +520,74 @@ class Simplified:
         n = p.num_poses
         keep = list(range(n))
         deviation = 0.0
-        if n > 2:
-            from iiwa_comanip.pathsimplify import douglas_peucker
-
-            kept = douglas_peucker([q[:2] for q in p.poses], SIMPLIFY_TOLERANCE_M)
-            poses = p.poses
-            if len(kept) < n and all(math.hypot(poses[b][0] - poses[a][0], poses[b][1] - poses[a][1])
-                                      >= MIN_SEGMENT_M for a, b in zip(kept, kept[1:])):
+        other = p._reversed._simplified if p._reversed is not None else None
+        if other is not None:           # the reverse route's, read backwards (the same polyline)
+            keep = [n - 1 - i for i in reversed(other.pose_index)]
+            deviation = other.deviation_m
+        elif n > 2:
+            kept = _collinear_runs(p, SIMPLIFY_TOLERANCE_M)
+            if len(kept) < n:
                 keep = kept
                 deviation = _max_deviation(p, kept)
-        q = p if len(keep) == n else Path(tuple(p.poses[i] for i in keep))
+        if len(keep) == n:
+            q = p
+        elif other is not None:
+            q = other.path.reversed()
+        else:
+            q = Path(tuple(p.poses[i] for i in keep))
         arc = tuple(p.pose_arc_m(i) for i in keep)
         headings: list[float] = []
         for k in range(q.num_segments):
             a = math.atan2(q._uy[k], q._ux[k])
             headings.append(a if not headings else headings[-1] + _wrap(a - headings[-1]))
         return cls(q, tuple(keep), arc, tuple(headings), deviation)
+
+
+def _collinear_runs(p: Path, tol: float) -> list[int]:
+    """Indices of the poses to keep so that every dropped one is within ``tol`` of the chord of the
+    kept poses around it (one pass, O(M): the sector method).
+
+    From an anchor ``a`` the run grows while the next pose ``i`` lies in the *cone* of directions
+    from ``a`` that keeps every pose of the run within ``tol`` of the ray (pose ``k`` at distance
+    ``r_k`` and bearing ``b_k`` allows ``|theta - b_k| <= asin(tol / r_k)``), and farther from ``a``
+    than the previous one (so each dropped pose projects inside the chord, and a path that turns
+    back is never merged). When pose ``i`` does not fit, the previous pose is kept and becomes the
+    anchor. Collinear poses inserted into a segment fit, so they never change the result.
+    """
+    poses = p.poses
+    n = len(poses)
+    keep = [0]
+    a = 0
+    ax, ay = poses[0][0], poses[0][1]
+    lo, hi = -math.inf, math.inf
+    base = 0.0
+    last_r = 0.0
+    i = 1
+    while i < n:
+        dx = poses[i][0] - ax
+        dy = poses[i][1] - ay
+        r = math.hypot(dx, dy)
+        bearing = math.atan2(dy, dx)
+        if i == a + 1:
+            base = bearing
+        rel = _wrap(bearing - base)
+        if i == a + 1 or (lo <= rel <= hi and r >= last_r):
+            half = math.asin(min(1.0, tol / r)) if r > 0.0 else math.pi
+            if rel - half > lo:
+                lo = rel - half
+            if rel + half < hi:
+                hi = rel + half
+            last_r = r
+            i += 1
+            continue
+        a = i - 1                       # pose i does not fit: the run ends at the previous pose
+        keep.append(a)
+        ax, ay = poses[a][0], poses[a][1]
+        lo, hi = -math.inf, math.inf
+        last_r = 0.0
+    if keep[-1] != n - 1:
+        keep.append(n - 1)
+    return keep
 
 
 def _max_deviation(p: Path, kept: Sequence[int]) -> float:
@@ -708,7 +781,7 @@ class Lane:
         else:
             r = self._r
             r2 = r * r
-            k = next((k for k in q._near(x - r, y - r, x + r, y + r) if self._proj(k, x, y)[1] <= r2),
+            k = next((k for k in q._around(x, y, r) if self._proj(k, x, y)[1] <= r2),
                      self._nearest(x, y)[0])
         t = min(max(self._proj(k, x, y)[0], 0.0), q._len[k])
         self._k = self._k_max = k
@@ -1002,7 +1075,7 @@ class Lane:
             return qx, qy, False
         nx = x + ux * new_step
         ny = y + uy * new_step
-        if new_step > 0.0 and self._q.closest(nx, ny)[3] > r:
+        if new_step > 0.0 and dev + new_step > r and self._q.closest(nx, ny)[3] > r:
             return x, y, True
         return nx, ny, True
 
@@ -1035,7 +1108,8 @@ class Lane:
         x_hi = (ex if x < ex else x) + R
         y_lo = (y if y < ey else ey) - R
         y_hi = (ey if y < ey else y) + R
-        ks = q._near(x_lo, y_lo, x_hi, y_hi) if horizon < 1e9 else range(len(ln))
+        half = 0.5 * reach_max
+        ks = q._around(x + ux * half, y + uy * half, half + R)      # around the middle of the ray
         R2 = R * R
         inf = math.inf
         spans: list[tuple[float, float]] = []
