@@ -329,9 +329,11 @@ def test_inner_corner_advances_and_progress_jumps_forward() -> None:
     path = Path.from_poses([(0, 0, 0), (5, 0, 0), (5, 5, 0)])
     lane = Lane(path, 0.5)
     lane.reset((1.0, 0.4, 0.0))
-    out = walk(lane, (1.0, 0.4), (4.5, 0.3))
-    assert out.segment == 0 and out.progress_m == pytest.approx(4.5)
-    out = walk(lane, (4.5, 0.3), (4.7, 0.4))    # inside the bend, closer to segment 1: progress jumps forward
+    out = walk(lane, (1.0, 0.4), (4.4, 0.3))
+    assert out.segment == 0 and out.progress_m == pytest.approx(4.4)     # 0.6 m from segment 1: not in its lane
+    out = walk(lane, (4.4, 0.3), (4.6, 0.3))    # inside the bend, in the lane of segment 1: progress jumps forward
+    assert out.segment == 1 and out.progress_m == pytest.approx(5.3) and out.tracked_m == pytest.approx(5.3)
+    out = walk(lane, (4.6, 0.3), (4.7, 0.4))
     assert out.segment == 1 and out.progress_m == pytest.approx(5.4) and out.tracked_m == pytest.approx(5.4)
     out = walk(lane, (4.7, 0.4), (4.5, -0.2))   # pulled back: the projection goes back, the progress does not
     assert out.segment == 0 and out.tracked_m == pytest.approx(4.5) and out.progress_m == pytest.approx(5.4)

@@ -15,8 +15,10 @@ period ``dt``, and returns the corrected twist ``V_p`` (eq. 27):
    - toward the nearest wall: the velocity component along the outward normal
      ``n = (p - c) / |p - c|`` (``c`` the nearest point of the path) is limited to the largest speed
      whose stopping distance fits in the margin to the wall ``d - dist(p, P)``;
-   - toward the destination (*end braking*): once the end of the path is within the tracking window
-     plus the stopping distance (along the path, from the progress), the velocity component along the
+   - toward the destination (*end braking*): on the final approach (the rest of the route, from the
+     progress, is shorter than the tracking window plus the stopping distance, and than the window plus
+     the straight distance to the last pose ``F``: a route that passes near its end before reaching
+     it is not braked there), the velocity component along the
      path's final direction ``t`` is limited so that it stops at the line through the last pose ``F``
      across ``t``: ``v·t <= v_max((F - p)·t)`` (0 past the line), a virtual wall at the destination
      along which the platform can still slide to ``F`` (if the excess removed along ``t`` pushed the
@@ -79,12 +81,20 @@ simplification's largest deviation, so the lane is never wider than ``d`` around
 
 *Tracking* (the path frame L of eq. 14-20 and the progress): the tracked position is the arc length
 ``s`` of the platform's projection on the path, searched among the points of the path whose arc length
-is within ``W = 2 d`` of the previous ``s`` (the nearest of them): it follows the platform continuously
-along the path, moves back when the operator pulls back, and jumps forward at the inside of a bend
-(the operator took the shortcut) but never to a part of the path that is merely close in the plane: a
-hairpin's return strand, or a route that comes back by itself, is only reached where it is within
-``2 d`` along the path (where the two capsules meet through the path anyway). A very short segment
-at a sharp bend cannot strand it (the window is in metres of path, not in segments). *Progress* is
+is within ``W = 2 d`` of the previous ``s``. The candidates are the local minima of the distance
+along the path in that window (the foot of the perpendicular inside a segment, a vertex at an
+outer corner, an end of the path); the projection is the most advanced of them whose capsule holds
+the platform (distance <= d); if there is none, the window's far end when it is inside the lane and
+the distance still falls beyond it (the platform ran ahead of the window: catch up), else the nearest
+point of the window. So it follows the platform continuously along the
+path, moves back when the operator pulls back, and moves on at the inside of a bend as soon as the
+platform is in the lane of the next part (the operator takes the shortcut); where the path doubles
+back on itself within the lane (a hairpin narrower than 2 d), the platform that has come round is
+on the way out, not back on the way in. It never jumps to a part of the path that is merely close
+in the plane: a hairpin's return strand, or a route that comes back by itself, is only reached
+where it is within ``2 d`` along the path (where the two capsules meet through the path anyway). A
+very short segment at a sharp bend cannot strand it (the window is in metres of path, not in
+segments). *Progress* is
 the largest tracked arc length so far (monotone during a run), as a fraction of the length, at most
 99.9 % until arrived and exactly 100 % once arrived (latched).
 
@@ -805,7 +815,10 @@ class Lane:
         return t, ex * ex + ey * ey
 
     def _track(self, x: float, y: float) -> None:
-        """The nearest point of the path among those within the window ``[s - W, s + W]`` of arc length."""
+        """The projection among the points within the window ``[s - W, s + W]`` of arc length (module
+        docstring, "Tracking"): the most advanced local minimum of the distance that lies inside the
+        lane, else the window's far end if it lies inside the lane and the distance still falls there,
+        else the nearest point of the window."""
         q = self._q
         s0, ln, ax, ay, ux, uy = q._s0, q._len, q._ax, q._ay, q._ux, q._uy
         s = self._s
@@ -815,28 +828,48 @@ class Lane:
         if k < 0:
             k = 0
         last = len(ln) - 1
-        best = math.inf
-        bs, bk = s, self._k
+        r2 = self._r * self._r
+        inf = math.inf
+        any_d2, any_s, any_k = inf, s, self._k          # nearest point of the window
+        fwd_s, fwd_k = -inf, -1                         # most advanced local minimum inside the lane
+        catch_s, catch_k = -inf, -1                     # the window's far end, inside the lane
+        prev_end = False
         while k <= last and s0[k] <= hi:
             a = s0[k]
+            length = ln[k]
             t_lo = lo - a if lo > a else 0.0
             t_hi = hi - a
-            if t_hi > ln[k]:
-                t_hi = ln[k]
+            if t_hi > length:
+                t_hi = length
             if t_lo <= t_hi:
                 dx = x - ax[k]
                 dy = y - ay[k]
-                t = dx * ux[k] + dy * uy[k]
-                if t < t_lo:
-                    t = t_lo
-                elif t > t_hi:
-                    t = t_hi
+                t_raw = dx * ux[k] + dy * uy[k]
+                t = t_lo if t_raw < t_lo else (t_hi if t_raw > t_hi else t_raw)
                 ex = dx - ux[k] * t
                 ey = dy - uy[k] * t
                 d2 = ex * ex + ey * ey
-                if d2 < best:
-                    best, bs, bk = d2, a + t, k
+                if d2 < any_d2:
+                    any_d2, any_s, any_k = d2, a + t, k
+                at_end = t_raw >= length and t_hi == length
+                if d2 <= r2:
+                    # a local minimum: the foot inside the segment, a vertex both neighbours clamp to
+                    # (an outer corner), an end of the path
+                    if (t_lo < t_raw < t_hi or (t_raw <= 0.0 and t_lo == 0.0 and (k == 0 or prev_end))
+                            or (at_end and k == last)):
+                        fwd_s, fwd_k = a + t, k
+                    elif t_raw > t_hi and t_hi < length:      # the window's far end, still falling beyond
+                        catch_s, catch_k = a + t, k
+                prev_end = at_end
+            else:
+                prev_end = False
             k += 1
+        if fwd_k >= 0:
+            bs, bk = fwd_s, fwd_k
+        elif catch_k >= 0:      # in no capsule of the window's local minima: the platform ran ahead of it
+            bs, bk = catch_s, catch_k
+        else:
+            bs, bk = any_s, any_k
         self._s, self._k = bs, bk
         if bs > self._s_max:
             self._s_max, self._k_max = bs, bk
@@ -967,9 +1000,11 @@ class Lane:
                 mx -= excess * nx
                 my -= excess * ny
                 limited = True
-            # end braking: a wall through the last pose, across the path's final direction
+            # end braking: a wall through the last pose, across the path's final direction (on the
+            # final approach only: the rest of the route is short, and not much longer than the way to F)
             remaining = q._length - self._s_max
-            if remaining <= self._window + braking.stopping_distance_m(math.hypot(mx, my)):
+            if (remaining <= self._window + braking.stopping_distance_m(math.hypot(mx, my))
+                    and remaining <= self._window + math.hypot(q._bx[-1] - x, q._by[-1] - y)):
                 tx, ty = q._ux[-1], q._uy[-1]
                 v_t = mx * tx + my * ty
                 v_ok = braking.max_speed_m_s((q._bx[-1] - x) * tx + (q._by[-1] - y) * ty)
