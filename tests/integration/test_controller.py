@@ -194,6 +194,38 @@ def test_arrival_on_the_short_path(rig, config) -> None:
     assert FeedbackEvent.DESTINATION_REACHED in events
 
 
+def test_arrival_is_a_stop_at_the_destination(rig, config) -> None:
+    """Pushed hard toward the arrow to the end: the platform brakes to a stop at the last pose, ARRIVED
+    comes only then (slower than [paths] arrival_speed_m_s, within the radius), the drives are commanded
+    zero from that cycle, and the progress shows 100 % from then on (never before)."""
+    ctl, plant, arms = rig
+    path = config.paths.paths["straight_demo"]
+    plant.__init__(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+    run(ctl, plant, arms, 0.05)
+    ctl.start("straight_demo", "forward", "transit", 0.25)
+    outs: list = []
+    t = 0.0
+    for _ in range(600):
+        out = ctl.last_output
+        a = out.arrow.angle_rad if out is not None and out.arrow is not None else 0.0
+        outs += run(ctl, plant, arms, 0.1, wrench=(80.0 * math.cos(a), 80.0 * math.sin(a), 0.0), t0=t)
+        t += 0.1
+        if ctl.state is not ControllerState.COMANIPULATING:
+            break
+    assert ctl.state is ControllerState.ARRIVED, (ctl.state, ctl.fault)
+    k = next(i for i, o in enumerate(outs) if o.state is ControllerState.ARRIVED)
+    assert math.hypot(*outs[k - 1].twist_cmd[:2]) <= config.paths.arrival_speed_m_s
+    assert all(o.wheel_rad_s == (0.0, 0.0, 0.0, 0.0) for o in outs[k:])      # commanded zero: no coasting
+    assert all(o.progress < 1.0 for o in outs[:k]) and all(o.progress == 1.0 for o in outs[k:])
+    fx, fy, _ = path.poses[-1]
+    assert math.hypot(plant.true_pose[0] - fx, plant.true_pose[1] - fy) <= config.paths.arrival_radius_m
+    assert ctl.final_distance_m() == pytest.approx(math.hypot(plant.true_pose[0] - fx, plant.true_pose[1] - fy))
+    assert ctl.status()["progress_pct"] == 100.0
+    # the arrow points at a pose at least lookahead_m ahead (or the last one), never behind
+    for o in outs[:k]:
+        assert o.next_index >= 1 and o.arrow is not None
+
+
 def test_vacuum_inputs_gate_start(config) -> None:
     import dataclasses
 

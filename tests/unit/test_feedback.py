@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from iiwa_comanip.layers.feedback import (LEDS_OFF, EventEdges, FeedbackEvent, LedPattern, LedState,
+from iiwa_comanip.layers.feedback import (LEDS_OFF, EventEdges, FeedbackEvent, LedPattern, LedState, LookAhead,
                                           direction_to_next)
 
 E = FeedbackEvent
@@ -118,3 +118,69 @@ def test_events_emitted_once_per_transition() -> None:
 
 def test_event_values() -> None:
     assert [e.value for e in FeedbackEvent] == ["start", "destination_reached", "fault", "cancelled"]
+
+
+# ----------------------------------------------------------------------------- eq. 28's target
+def lookahead_for(poses: list[tuple[float, float]], lookahead_m: float = 1.0, sharp_deg: float = 45.0):
+    from iiwa_comanip.layers.path import Path
+
+    path = Path.from_poses([(x, y, 0.0) for x, y in poses])
+    corners = path.simplified
+    return path, corners, LookAhead(corners.arc_m, corners.heading_rad, lookahead_m, math.radians(sharp_deg))
+
+
+def test_lookahead_skips_close_poses_on_a_dense_straight() -> None:
+    """A pose every 5 cm on a 6 m straight: the target is the end of the straight, not the pose 5 cm
+    ahead (the straight is one segment of the polyline without its collinear poses)."""
+    path, corners, la = lookahead_for([(0.05 * k, 0.0) for k in range(121)])
+    assert corners.path.num_poses == 2
+    for s in (0.0, 1.3, 5.5):
+        assert corners.pose_index[la.update(s)] == 120
+
+
+def test_lookahead_distance_and_sharp_bends() -> None:
+    # a gentle zigzag, a pose every 0.4 m (3 deg turns), then a 90 deg corner at x = 4
+    pts = [(0.4 * k, 0.01 * (k % 2)) for k in range(11)] + [(4.0, 0.5 * k) for k in range(1, 7)]
+    path, corners, la = lookahead_for(pts)
+    arc = corners.arc_m
+    j = la.update(0.0)
+    assert arc[j] >= 1.0 and arc[j - 1] < 1.0                       # the first pose at least 1 m ahead
+    j = la.update(3.5)
+    assert corners.path.poses[j][:2] == pytest.approx((4.0, 0.0))   # never past the 90 deg corner
+    j = la.update(4.1)                                              # past it: 1 m ahead on the new leg
+    assert arc[j] >= 5.1 and arc[j - 1] < 5.1
+    assert la.update(path.length_m) == corners.path.num_poses - 1   # at the end: the last pose
+
+
+def test_lookahead_cumulative_turn_is_a_sharp_bend() -> None:
+    """A 90 deg bend made of six 15 deg turns 10 cm apart (an arc as a planner exports it) stops the
+    target at the vertex where the heading has turned 45 deg since the progress."""
+    h, x, y = 0.0, 2.0, 0.0
+    pts = [(0.0, 0.0), (x, y)]
+    for _ in range(6):
+        h += math.radians(15)
+        x, y = x + 0.1 * math.cos(h), y + 0.1 * math.sin(h)
+        pts.append((x, y))
+    pts.append((x + 3 * math.cos(h), y + 3 * math.sin(h)))
+    path, corners, la = lookahead_for(pts, lookahead_m=1.5)
+    j = la.update(1.2)
+    turned = corners.heading_rad[j] - corners.heading_rad[0]
+    assert turned >= math.radians(45) - 1e-9 and corners.heading_rad[j - 1] - corners.heading_rad[0] < math.radians(45)
+
+
+@given(st.lists(st.floats(0.0, 30.0), min_size=1, max_size=30))
+def test_lookahead_target_is_ahead(ss: list[float]) -> None:
+    path, corners, la = lookahead_for([(0, 0), (2, 0), (2, 0.1), (4, 0.1), (4, 3), (8, 3), (8, 3.3)])
+    for s in sorted(ss):
+        j = la.update(s)
+        assert 1 <= j <= corners.path.num_poses - 1
+        assert corners.arc_m[j] > min(s, path.length_m) or j == corners.path.num_poses - 1
+
+
+def test_lookahead_rejects_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="headings"):
+        LookAhead((0.0, 1.0, 2.0), (0.0,), 1.0, 0.5)
+    with pytest.raises(ValueError, match="lookahead_m"):
+        LookAhead((0.0, 1.0), (0.0,), -1.0, 0.5)
+    with pytest.raises(ValueError, match="sharp_bend_rad"):
+        LookAhead((0.0, 1.0), (0.0,), 1.0, 0.0)

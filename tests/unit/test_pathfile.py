@@ -165,3 +165,36 @@ def test_straight_demo_geometry() -> None:
     bends = bends_deg(path, 1.0)
     assert len(bends) == 1 and abs(bends[0]) < 30.0
     assert path.length_m == pytest.approx(7.16, abs=0.01)
+
+
+def test_too_many_poses_refused_naming_the_file_and_the_limit(tmp_path: FsPath) -> None:
+    text = 'name = "long"\n' + "".join(f"[[pose]]\nx = {0.1 * k}\ny = 0.0\nyaw_deg = 0.0\n" for k in range(12))
+    f = write(tmp_path, text, "long.toml")
+    assert load_path(f, max_poses=12).path.num_poses == 12
+    with pytest.raises(PathError) as exc:
+        load_path(f, max_poses=11)
+    assert str(f) in str(exc.value) and "12 poses" in str(exc.value) and "maximum of 11" in str(exc.value)
+    assert "max_poses" in str(exc.value) and exc.value.file == str(f)
+    with pytest.raises(PathError, match="maximum of 11"):
+        load_path_files(tmp_path, max_poses=11)
+    assert load_paths(tmp_path)["long"].num_poses == 12          # no limit given: none
+
+
+def test_the_configured_limit_applies_to_the_path_directory(tmp_path: FsPath) -> None:
+    from iiwa_comanip.resources import config_dir
+    from iiwa_comanip.runtime.config import load_config
+
+    robot = (config_dir() / "robot.toml").read_text()
+    assert "max_poses = 10000" in robot
+    paths = tmp_path / "paths"
+    paths.mkdir()
+    write(paths, 'name = "p"\n' + "".join(f"[[pose]]\nx = {k}.0\ny = 0.0\nyaw_deg = 0.0\n" for k in range(4)))
+    cfg = tmp_path / "robot.toml"
+    for extra in ("profiles.toml", "tools"):
+        src = config_dir() / extra
+        (tmp_path / extra).symlink_to(src, target_is_directory=src.is_dir())
+    cfg.write_text(robot.replace("max_poses = 10000", "max_poses = 3"))
+    with pytest.raises(PathError, match="4 poses, more than the maximum of 3"):
+        load_config(cfg)
+    cfg.write_text(robot.replace("max_poses = 10000", "max_poses = 4"))
+    assert load_config(cfg).paths.paths["p"].num_poses == 4
