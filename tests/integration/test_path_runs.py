@@ -123,3 +123,23 @@ def test_collinear_poses_time_sweep(config, dense_files, d: float, seed: int) ->
         base = check_arrives(config, name, d, seed=seed)
         dense = check_arrives(config, dense_files[(name, "keep")], d, seed=seed)
         assert abs(dense.time_s - base.time_s) <= 0.02 * base.time_s, (name, base.time_s, dense.time_s)
+
+
+@pytest.mark.slow
+def test_demo_stops_at_the_destination_and_says_how_far(tmp_path: FsPath, capsys: pytest.CaptureFixture[str]) -> None:
+    """`demo` (the daemon in real time, mock drives, the nominal operator): ARRIVED, and the final distance to
+    the last pose in its summary line and in summary.json, both within the arrival radius (it used to roll
+    on 0.34-0.46 m after ARRIVED and stop 0.27-0.39 m away)."""
+    import json
+    import re
+
+    run_dir = tmp_path / "demo"
+    assert main(["demo", "--no-ui", "--max-time", "80", "--run-dir", str(run_dir)]) == 0
+    out = capsys.readouterr().out
+    m = re.search(r"summary: ARRIVED in [0-9.]+ s;.* final distance to the destination ([0-9.]+) m", out)
+    assert m is not None, out[-2000:]
+    radius = load_config(None).paths.arrival_radius_m
+    assert float(m.group(1)) <= radius
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["completed"] is True and summary["state"] == "ARRIVED"
+    assert 0.0 <= summary["final_distance_m"] <= radius

@@ -8,7 +8,9 @@ operator interface on localhost, a Start issued once the daemon is READY, a live
 end. It ends a second after ARRIVED (or after a fault / cancel), or at ``--max-time``.
 
 Unlike ``simulate``, this runs in real time on the wall clock: it is the daemon itself.
-Deviation in the status and the summary is the TRUE platform position's distance to the path.
+Deviation in the status and the summary is the TRUE platform position's distance to the path; the
+final distance is the TRUE position's distance to the path's last pose at the end (``summary.json``
+holds the controller's, from the pose it was given).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ class StatusLine:
         self.t_arrived: float | None = None
         self.t_end: float | None = None
         self.end_state = ""
+        self.final_distance_m = math.nan        #: TRUE position to the last pose of the path [m], latest
         self.stop_requested = False
         self.ui_url_shown = False
         self.width = 0
@@ -93,6 +96,7 @@ class StatusLine:
         if world is not None:
             x, y, _ = world.plant.true_pose
             dev = self.path.distance_to(x, y)
+            self.final_distance_m = math.hypot(x - self.path.poses[-1][0], y - self.path.poses[-1][1])
             if self.t_start is not None and self.t_end is None:
                 self.max_dev = max(self.max_dev, dev)
                 if t >= self._next_sample:
@@ -195,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
         outcome = f"not finished within {args.max_time:g} s"
     fault_text = "; ".join(f"{f.get('code')}: {f.get('message')}" for f in faults) or "none"
     print(f"summary: {outcome}; deviation of the true platform position: max {status.max_dev:.3f} m, "
-          f"mean {mean:.3f} m (d = {d:g} m); faults: {fault_text}")
+          f"mean {mean:.3f} m (d = {d:g} m); final distance to the destination {status.final_distance_m:.3f} m "
+          f"(arrival radius {config.paths.arrival_radius_m:g} m); faults: {fault_text}")
     print(f"run directory: {run_dir}  ({wall:.0f} s)")
     if rc != 0:
         return rc

@@ -399,6 +399,7 @@ class Daemon:
                     ctl = self.runtime.controller
                     extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
                              "faults": [ctl.fault.as_dict()] if ctl.fault else []}
+                    extra["final_distance_m"] = ctl.final_distance_m()  # to the route's last pose; None: no run
                 self.summary = recorder.close(**extra)
             if ui is not None:
                 ui.stop()
