@@ -28,7 +28,7 @@ targets zero with the emergency-stop limits (higher deceleration and jerk). If t
 acceleration exceeds the limits just switched to (e.g. leaving an e-stop), ruckig first brings it
 back inside them at the new jerk limit.
 
-Braking distance (used by the path layer's wall margin, DESIGN.md): a jerk-limited stop from speed
+Braking distance (used by the path layer's wall margin, docs/architecture.md): a jerk-limited stop from speed
 ``v`` at constant speed (zero acceleration), with deceleration ``a``, jerk ``j`` and a command
 latency ``t_l`` before braking starts, covers at most::
 
@@ -40,7 +40,7 @@ largest speed that can still stop within ``d``::
 
     v(d) = a·(√(b² + 2d/a) − b),  b = t_l + a/(2j)                      (max_speed_for_distance)
 
-With ``j = ∞`` and ``t_l = 0`` this is DESIGN.md's ``√(2·a·d)``. If braking may start while the
+With ``j = ∞`` and ``t_l = 0`` this is the design's ``√(2·a·d)``. If braking may start while the
 platform still accelerates toward the wall, add that margin to the latency.
 """
 

@@ -110,7 +110,7 @@ ray cast use a uniform grid of :data:`GRID_CELL_M` cells over the segments (each
 every cell it passes through; the candidate lists of the cell blocks around the platform are memoized,
 so a query is one dictionary look-up and the distance computations to the few segments there). The
 index is built once per path (:meth:`Path.prepare`, done for every configured path and its reverse
-when the controller is built: about 1 s per 100 000 poses), never during a cycle. ``bench`` reports
+when the controller is built: about 0.5 s per 10 000 poses), never during a cycle. ``bench`` reports
 ``lane_step_us`` at 10, 1 000 and 100 000 poses.
 """
 

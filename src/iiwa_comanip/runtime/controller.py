@@ -513,7 +513,7 @@ class Controller:
         return MotionLimits.from_profile(profile)
 
     def _braking(self, profile: ForceProfile) -> Braking:
-        """The lane's wall margin on V_p: what the motion limiter can brake (DESIGN.md, "Drive
+        """The lane's wall margin on V_p: what the motion limiter can brake (docs/architecture.md, "Drive
         deceleration is finite": ``v_toward_wall <= sqrt(2 a_brake distance_to_wall)``, here with the
         limiter's jerk and a latency, toward the nearest wall and along the motion to the walls ahead)."""
         return Braking(decel_m_s2=self.params.brake_fraction * profile.max_accel_m_s2,
