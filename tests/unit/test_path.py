@@ -172,7 +172,8 @@ def test_one_step_stays_in_lane_and_never_adds_motion(path: Path, d: float, s: f
     assert math.hypot(out.twist[0], out.twist[1]) <= math.hypot(V_f[0], V_f[1]) + 1e-12
     assert out.twist[2] == V_f[2]
     assert 0.0 <= out.progress <= 1.0 and out.next_index == out.segment + 1
-    assert out.deviation_m == pytest.approx(path.distance_to(x, y), abs=lane.path.simplified.deviation_m + 1e-12)
+    # the deviation is measured to the walls' polyline, within its deviation (<= 1 mm) of the poses'
+    assert out.deviation_m == pytest.approx(path.distance_to(x, y), abs=path.walls.deviation_m + 1e-12)
     if not out.limited:
         assert out.twist == V_f
 
@@ -208,7 +209,8 @@ def test_outside_the_lane_distance_does_not_grow(path: Path, d: float, s: float,
     lane = Lane(path, d, mode=mode)  # type: ignore[arg-type]
     out = lane.step((x, y, yaw), V_f, dt)
     nx, ny, _ = advance((x, y, yaw), out.twist, dt)
-    assert path.distance_to(nx, ny) <= max(d, dev) + 1e-9
+    # held against the walls' polyline (within delta <= 1 mm of the poses', so 2 delta here)
+    assert path.distance_to(nx, ny) <= max(d, dev) + 2 * path.walls.deviation_m + 1e-9
     assert math.hypot(out.twist[0], out.twist[1]) <= math.hypot(V_f[0], V_f[1]) + 1e-12
 
 

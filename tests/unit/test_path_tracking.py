@@ -262,3 +262,22 @@ def test_a_hundred_thousand_poses() -> None:
         x, y = serp.point_at(mid + 0.005 * k)
         out = lane.step((x, y, 0.0), (0.0, 0.0, 0.0), 0.005)
         assert out.tracked_m == pytest.approx(mid + 0.005 * k, abs=1e-6)
+
+
+def test_the_walls_follow_the_curvature_not_the_sampling() -> None:
+    """A curve with a pose every 2 cm: the walls' polyline keeps a vertex about every 10 cm (1 mm
+    tolerance on a 1.6 m radius), the tracked one keeps them all; the lane is never wider than d."""
+    from iiwa_comanip.bench import lane_bench_path
+
+    dense = lane_bench_path(2000, spacing_m=0.02)
+    walls = dense.walls
+    assert dense.simplified.path.num_poses > 0.9 * dense.num_poses
+    assert walls.path.num_poses < 0.3 * dense.num_poses
+    assert 0.0 < walls.deviation_m <= 1e-3
+    lane = Lane(dense, 0.25)
+    assert lane.contains(*dense.point_at(10.0))
+    rng = random.Random(1)
+    for _ in range(200):
+        x, y = point_in_lane(dense, 0.25, rng.random(), rng.random(), rng.uniform(-3, 3))
+        if lane.contains(x, y):
+            assert dense.distance_to(x, y) <= 0.25 + 1e-12

@@ -72,12 +72,15 @@ model stays within ``d + eps`` (tests/unit/test_path_ahead.py). A platform alrea
 (e.g. after a localisation jump) may only move so that its distance to the path does not grow.
 
 *The polyline, not its sampling.* Everything the lane computes is a property of the polyline as a
-curve: the lane works on :attr:`Path.simplified`, the polyline with every pose dropped that lies
-within :data:`SIMPLIFY_TOLERANCE_M` (1 um) of the chord of the kept poses around it (one pass, the
-sector method): inserting
-collinear poses, or resampling a straight stretch, gives the same simplified polyline, so the same
-lane, tracking, arrival and arrow. The enforced half-width is ``d - delta`` with ``delta <= 1 um`` the
-simplification's largest deviation, so the lane is never wider than ``d`` around the given poses.
+curve: tracking, progress, arrival and the arrow work on :attr:`Path.simplified`, the polyline with
+every pose dropped that lies within :data:`SIMPLIFY_TOLERANCE_M` (1 um) of the chord of the kept poses
+around it (one pass, the sector method); the walls (nearest points, projection, ray casts) on
+:attr:`Path.walls`, that polyline simplified again to :data:`LANE_TOLERANCE_M` (1 mm: a curve taught
+with a pose every 2 cm keeps a vertex every ~10 cm, so the cost follows the curvature, not the
+sampling). Inserting collinear poses, or resampling a straight stretch, gives the same two polylines,
+so the same lane, tracking, arrival and arrow. The enforced half-width is ``d - delta`` with
+``delta <= 1 mm`` the walls' largest deviation from the given poses, so the lane is never wider than
+``d`` around them.
 
 *Tracking* (the path frame L of eq. 14-20 and the progress): the tracked position is the arc length
 ``s`` of the platform's projection on the path, searched among the points of the path whose arc length
@@ -127,6 +130,7 @@ from iiwa_comanip.limiter import max_speed_for_distance, stopping_distance_m
 
 __all__ = [
     "GRID_CELL_M",
+    "LANE_TOLERANCE_M",
     "MIN_SEGMENT_M",
     "SIMPLIFY_TOLERANCE_M",
     "Braking",
@@ -140,8 +144,11 @@ __all__ = [
 
 #: Two consecutive path positions closer than this are a duplicate [m].
 MIN_SEGMENT_M = 1e-6
-#: A pose within this distance of the chord of its neighbours is dropped from the lane's polyline [m].
+#: A pose within this distance of the chord of its neighbours is dropped from the tracked polyline [m].
 SIMPLIFY_TOLERANCE_M = 1e-6
+#: ... and within this distance from the polyline of the lane's walls [m] (the enforced half-width is
+#: reduced by the actual deviation, so the lane is never wider than d around the poses).
+LANE_TOLERANCE_M = 1e-3
 #: Side of the cells of the spatial index [m].
 GRID_CELL_M = 0.75
 #: The projection aims this fraction of the radius inside the wall, so rounding never lands outside.
@@ -284,7 +291,7 @@ class Path:
     """
 
     __slots__ = ("_poses", "_ax", "_ay", "_bx", "_by", "_ux", "_uy", "_len", "_s0", "_length", "_grid",
-                 "_simplified", "_reversed")
+                 "_simplified", "_walls", "_reversed")
 
     def __init__(self, poses: tuple[tuple[float, float, float], ...]) -> None:
         # Private: use Path.from_poses, which validates.
@@ -311,6 +318,7 @@ class Path:
         self._length = s
         self._grid: _Grid | None = None
         self._simplified: Simplified | None = None
+        self._walls: Simplified | None = None
         self._reversed: Path | None = None
 
     @classmethod
@@ -480,13 +488,21 @@ class Path:
             self._simplified = Simplified.of(self)
         return self._simplified
 
+    @property
+    def walls(self) -> Simplified:
+        """The polyline of the lane's walls: :attr:`simplified` further simplified to
+        :data:`LANE_TOLERANCE_M` (module docstring); ``deviation_m`` is against this path's poses. Cached."""
+        if self._walls is None:
+            self._walls = Simplified.walls_of(self)
+        return self._walls
+
     def prepare(self) -> Path:
-        """Build now what the lane needs (the simplified polyline and its index), for this path and its
-        reverse, so that a Start never waits for it. Returns ``self``."""
+        """Build now what the lane needs (the simplified polylines and the walls' index), for this path
+        and its reverse, so that a Start never waits for it. Returns ``self``."""
         for p in (self, self.reversed()):
-            q = p.simplified.path
-            if q.num_segments > _BRUTE_MAX:
-                q._index()
+            g = p.walls.path
+            if g.num_segments > _BRUTE_MAX:
+                g._index()
         return self
 
     def reversed(self) -> Path:
@@ -545,6 +561,30 @@ class Simplified:
             q = other.path.reversed()
         else:
             q = Path(tuple(p.poses[i] for i in keep))
+        return cls._make(p, q, keep, deviation)
+
+    @classmethod
+    def walls_of(cls, p: Path) -> Simplified:
+        """:attr:`Path.walls`: the sector method at :data:`LANE_TOLERANCE_M` on ``p.simplified`` (so
+        collinear poses inserted into ``p`` change nothing here either), mapped back to ``p``'s poses."""
+        base = p.simplified
+        other = p._reversed._walls if p._reversed is not None else None
+        n = p.num_poses
+        if other is not None:
+            keep = [n - 1 - i for i in reversed(other.pose_index)]
+            deviation = other.deviation_m
+            q = base.path if len(keep) == len(base.pose_index) else other.path.reversed()
+        else:
+            kept = _collinear_runs(base.path, LANE_TOLERANCE_M) if base.path.num_poses > 2 else [0, 1]
+            if len(kept) == base.path.num_poses:
+                return base
+            keep = [base.pose_index[j] for j in kept]
+            deviation = _max_deviation(p, keep)
+            q = Path(tuple(p.poses[i] for i in keep))
+        return cls._make(p, q, keep, deviation)
+
+    @classmethod
+    def _make(cls, p: Path, q: Path, keep: Sequence[int], deviation: float) -> Simplified:
         arc = tuple(p.pose_arc_m(i) for i in keep)
         headings: list[float] = []
         for k in range(q.num_segments):
@@ -693,7 +733,7 @@ class Lane:
     """
 
     __slots__ = ("path", "half_width_m", "mode", "arrival_radius_m", "arrival_speed_m_s", "braking", "_simp",
-                 "_q", "_r", "_window", "_paper", "_s", "_k", "_s_max", "_k_max", "_arrived", "_last",
+                 "_q", "_g", "_r", "_window", "_paper", "_s", "_k", "_s_max", "_k_max", "_arrived", "_last",
                  "_near_xy", "_near")
 
     def __init__(self, path: Path, half_width_m: float, mode: LaneMode = "projection",
@@ -724,9 +764,11 @@ class Lane:
         self.arrival_speed_m_s = v
         self.braking = braking
         self._simp = path.simplified
-        self._q = self._simp.path
-        #: the enforced radius around the simplified polyline: never wider than d around the poses
-        self._r = d - self._simp.deviation_m
+        self._q = self._simp.path          # tracking, progress, arrival (exact to 1 um)
+        walls = path.walls
+        self._g = walls.path               # the walls: nearest points, projection, ray casts
+        #: the enforced radius around the walls' polyline: never wider than d around the poses
+        self._r = d - walls.deviation_m
         self._window = 2.0 * d
         self._paper = mode == "paper"
         self._s = self._s_max = 0.0
@@ -741,7 +783,7 @@ class Lane:
     def _nearest(self, x: float, y: float) -> tuple[int, float, float, float]:
         """Nearest point of the lane's polyline, remembered for the same position (step, then guard)."""
         if self._near_xy != (x, y):
-            self._near = self._q.closest(x, y)
+            self._near = self._g.closest(x, y)
             self._near_xy = (x, y)
         return self._near
 
@@ -788,24 +830,36 @@ class Lane:
         if segment is not None:
             kp = min(max(int(segment), 0), self.path.num_segments - 1)
             k = min(max(bisect_right(self._simp.pose_index, kp) - 1, 0), q.num_segments - 1)
-        else:
-            r = self._r
+            t = min(max(self._proj(q, k, x, y)[0], 0.0), q._len[k])
+            s = q._s0[k] + t
+        else:   # on the walls' polyline, then the same arc length on the tracked one
+            g, r = self._g, self._r
             r2 = r * r
-            k = next((k for k in q._around(x, y, r) if self._proj(k, x, y)[1] <= r2),
-                     self._nearest(x, y)[0])
-        t = min(max(self._proj(k, x, y)[0], 0.0), q._len[k])
+            j = next((j for j in g._around(x, y, r) if self._proj(g, j, x, y)[1] <= r2), self._nearest(x, y)[0])
+            t = min(max(self._proj(g, j, x, y)[0], 0.0), g._len[j])
+            walls = self.path.walls
+            a0, a1 = walls.arc_m[j], walls.arc_m[j + 1]
+            k, s = self._q_arc(a0 + t * (a1 - a0) / g._len[j])
         self._k = self._k_max = k
-        self._s = self._s_max = q._s0[k] + t
+        self._s = self._s_max = s
         self._arrived = False
         self._track(x, y)
         self._s_max, self._k_max = self._s, self._k
         self._report(x, y, (0.0, 0.0, 0.0), False, dev)
         return self.segment
 
-    def _proj(self, k: int, x: float, y: float) -> tuple[float, float]:
-        """Unclamped parameter ``t`` [m] of ``(x, y)`` along segment ``k`` of the lane's polyline and
-        squared distance to the segment."""
-        q = self._q
+    def _q_arc(self, s_p: float) -> tuple[int, float]:
+        """Segment and arc length on the tracked polyline of the point at arc length ``s_p`` of ``path``."""
+        simp, q = self._simp, self._q
+        k = min(max(bisect_right(simp.arc_m, s_p) - 1, 0), q.num_segments - 1)
+        a0, a1 = simp.arc_m[k], simp.arc_m[k + 1]
+        t = min(max((s_p - a0) * q._len[k] / (a1 - a0), 0.0), q._len[k])
+        return k, q._s0[k] + t
+
+    @staticmethod
+    def _proj(q: Path, k: int, x: float, y: float) -> tuple[float, float]:
+        """Unclamped parameter ``t`` [m] of ``(x, y)`` along segment ``k`` of ``q`` and squared distance
+        to the segment."""
         dx = x - q._ax[k]
         dy = y - q._ay[k]
         t = dx * q._ux[k] + dy * q._uy[k]
@@ -975,7 +1029,7 @@ class Lane:
     def _correct(self, x: float, y: float, yaw: float, vx: float, vy: float, dt_s: float,
                  near: tuple[int, float, float, float], braking: Braking | None) -> tuple[float, float, bool]:
         """Steps 1-5 of the module docstring on the base-frame linear velocity; ``(vx', vy', limited)``."""
-        q = self._q
+        q, walls = self._q, self._g
         k0, cx, cy, dev = near
         r = dev if dev > self._r else self._r   # outside: distance must not grow
 
@@ -993,7 +1047,7 @@ class Lane:
                 vn = mx * nx + my * ny
                 excess = vn - vmax if vn > vmax else 0.0
             else:  # on the centre line both walls are d away: limit |v . B|
-                nx, ny = -q._uy[k0], q._ux[k0]
+                nx, ny = -walls._uy[k0], walls._ux[k0]
                 vn = mx * nx + my * ny
                 excess = vn - vmax if vn > vmax else (vn + vmax if vn < -vmax else 0.0)
             if excess != 0.0:
@@ -1035,7 +1089,7 @@ class Lane:
         elif dev + math.hypot(mx, my) * dt_s <= r:     # cannot have left: |p' - p| + dist(p) <= r
             qx, qy = px, py
         else:
-            _, c1x, c1y, dist1 = q.closest(px, py)
+            _, c1x, c1y, dist1 = walls.closest(px, py)
             if dist1 <= r:
                 qx, qy = px, py
             else:
@@ -1110,7 +1164,7 @@ class Lane:
             return qx, qy, False
         nx = x + ux * new_step
         ny = y + uy * new_step
-        if new_step > 0.0 and dev + new_step > r and self._q.closest(nx, ny)[3] > r:
+        if new_step > 0.0 and dev + new_step > r and self._g.closest(nx, ny)[3] > r:
             return x, y, True
         return nx, ny, True
 
@@ -1134,7 +1188,7 @@ class Lane:
         the intervals of its rectangle (slab clipping) and its two end disks. The intervals are
         merged from ``t = 0`` in order of ``t_in``; the end of the merged run is the first exit.
         """
-        q = self._q
+        q = self._g
         ax, ay, bx_, by_, sx, sy, ln = q._ax, q._ay, q._bx, q._by, q._ux, q._uy, q._len
         reach_max = horizon if horizon < 1e9 else 1e9
         ex = x + ux * reach_max
@@ -1222,8 +1276,8 @@ class Lane:
         return reach
 
     def _project_capsule(self, k: int, px: float, py: float, r: float) -> tuple[float, float]:
-        """Projection of ``(px, py)`` onto the capsule of radius ``r`` around segment ``k`` (convex)."""
-        q = self._q
+        """Projection of ``(px, py)`` onto the capsule of radius ``r`` around segment ``k`` of the walls' polyline."""
+        q = self._g
         dx = px - q._ax[k]
         dy = py - q._ay[k]
         t = dx * q._ux[k] + dy * q._uy[k]
@@ -1261,6 +1315,6 @@ class Lane:
             held = True
         qx = ox + nx * ax - ny * ay
         qy = oy + nx * ay + ny * ax
-        if q.closest(qx, qy)[3] > r:
+        if self._g.closest(qx, qy)[3] > r:
             return x, y, True
         return qx, qy, held
