@@ -208,7 +208,8 @@ def drive(path: Path, d: float, seed: int = 0):
 
 @pytest.mark.parametrize("d", [0.25, 0.5])
 @pytest.mark.parametrize("path", [bend_route(107, 0.1), resample(PAPER, random.Random(0), 0.1),
-                                  resample(PAPER, random.Random(0), 0.02), resample(STRAIGHT_DEMO, random.Random(0), 0.1)],
+                                  resample(PAPER, random.Random(0), 0.02),
+                                  resample(STRAIGHT_DEMO, random.Random(0), 0.1)],
                          ids=["bend107-0.1m", "paper-0.1m", "paper-0.02m", "straight_demo-0.1m"])
 def test_dense_routes_arrive_with_full_progress(path: Path, d: float) -> None:
     """The issue's cases: with a pose every 0.1 m (or 0.02 m) progress no longer freezes (67 %, 85 %)."""
