@@ -340,7 +340,8 @@ def bench_lane(config: Any, pose_counts: Sequence[int] = LANE_POSES, cycles: int
         corners = path.simplified
         corners.path._index()
         prepare_s[n] = time.perf_counter() - t0
-        lane = Lane(path, d, mode=p.lane_mode, arrival_radius_m=p.arrival_radius_m, braking=lane_braking,
+        lane = Lane(path, d, mode="paper" if p.lane_mode == "paper" else "projection",
+                    arrival_radius_m=p.arrival_radius_m, braking=lane_braking,
                     arrival_speed_m_s=p.arrival_speed_m_s)
         arrow = LookAhead(corners.arc_m, corners.heading_rad, p.lookahead_m, math.radians(p.sharp_bend_deg))
         mid = path.pose_arc_m((n // 2) // period * period + 4 if n >= 2 * period else min(4, n - 2))
