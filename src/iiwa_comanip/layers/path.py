@@ -109,7 +109,7 @@ pushed to the destination stops there.
 
 *Cost* (independent of the number of poses): the tracking visits the segments within the window
 (``O(W / segment length)``, found by bisection of the arc lengths); the nearest-point queries and the
-ray cast use a uniform grid of :data:`GRID_CELL_M` cells over the segments (each segment listed in
+ray cast use a uniform grid of :data:`GRID_CELL_M` cells over the walls' segments (each segment listed in
 every cell it passes through; the candidate lists of the cell blocks around the platform are memoized,
 so a query is one dictionary look-up and the distance computations to the few segments there). The
 index is built once per path (:meth:`Path.prepare`, done for every configured path and its reverse
@@ -528,9 +528,9 @@ class Simplified:
     """A :class:`Path` without its redundant poses, and how it maps back (:attr:`Path.simplified`).
 
     ``path``: the polyline ``Q`` whose vertices are the poses ``pose_index`` of the original ``P``
-    (the first and the last always), every dropped pose within ``deviation_m`` (<=
-    :data:`SIMPLIFY_TOLERANCE_M`) of ``Q``, so the Hausdorff distance between the two is at most
-    ``deviation_m``. ``arc_m[j]``: arc length along ``P`` of vertex ``j`` [m]; ``heading_rad[j]``:
+    (the first and the last always), every dropped pose within ``deviation_m`` of ``Q`` (<=
+    :data:`SIMPLIFY_TOLERANCE_M` for :attr:`Path.simplified`, <= :data:`LANE_TOLERANCE_M` for
+    :attr:`Path.walls`), so the Hausdorff distance between the two is at most ``deviation_m``. ``arc_m[j]``: arc length along ``P`` of vertex ``j`` [m]; ``heading_rad[j]``:
     heading of segment ``j`` of ``Q``, unwrapped (``heading_rad[j] - heading_rad[i]`` is the turn
     from segment ``i`` to segment ``j``, counter-clockwise positive) [rad].
     """
