@@ -123,10 +123,13 @@ import math
 from bisect import bisect_right
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from iiwa_comanip.errors import PathError, StartRefused
 from iiwa_comanip.limiter import max_speed_for_distance, stopping_distance_m
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "GRID_CELL_M",
@@ -530,8 +533,9 @@ class Simplified:
     ``path``: the polyline ``Q`` whose vertices are the poses ``pose_index`` of the original ``P``
     (the first and the last always), every dropped pose within ``deviation_m`` of ``Q`` (<=
     :data:`SIMPLIFY_TOLERANCE_M` for :attr:`Path.simplified`, <= :data:`LANE_TOLERANCE_M` for
-    :attr:`Path.walls`), so the Hausdorff distance between the two is at most ``deviation_m``. ``arc_m[j]``: arc length along ``P`` of vertex ``j`` [m]; ``heading_rad[j]``:
-    heading of segment ``j`` of ``Q``, unwrapped (``heading_rad[j] - heading_rad[i]`` is the turn
+    :attr:`Path.walls`), so the Hausdorff distance between the two is at most ``deviation_m``.
+    ``arc_m[j]``: arc length along ``P`` of vertex ``j`` [m]; ``heading_rad[j]``: heading of segment
+    ``j`` of ``Q``, unwrapped (``heading_rad[j] - heading_rad[i]`` is the turn
     from segment ``i`` to segment ``j``, counter-clockwise positive) [rad].
     """
 
@@ -979,7 +983,7 @@ class Lane:
 
     # -- the cycle ------------------------------------------------------------------------------
 
-    def step(self, map_pose: Sequence[float], V_f: Sequence[float], dt_s: float,
+    def step(self, map_pose: Sequence[float], V_f: Sequence[float] | np.ndarray, dt_s: float,
              speed_m_s: float | None = None) -> PathStep:
         """One cycle: ``V_p`` (eq. 27) from the pose ``(x, y, yaw)`` in the map frame, ``V_f = (vx, vy, wz)``
         in the base frame and the period ``dt_s`` [s].

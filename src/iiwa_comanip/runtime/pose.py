@@ -65,11 +65,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from iiwa_comanip.kinematics.mecanum import MecanumGeometry, fk, integrate_odometry
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.config import PoseSection
+    from iiwa_comanip.runtime.interfaces import PoseReceiver, PoseSampleView
 
 __all__ = [
     "POSE_STALE", "POSE_JUMP", "POSE_NAN",
@@ -105,13 +110,22 @@ class ExternalMeasurement:
     quality: float = 1.0
 
     @classmethod
-    def from_sample(cls, sample: Any) -> ExternalMeasurement:
+    def from_sample(cls, sample: PoseSampleView) -> ExternalMeasurement:
         """From a :class:`~iiwa_comanip.hw.pose_stream.PoseSample` (its receiver-clock ``t_s``)."""
-        return cls(sample.t_s, sample.x, sample.y, sample.yaw, tuple(sample.cov), sample.quality)
+        c = sample.cov
+        return cls(sample.t_s, sample.x, sample.y, sample.yaw, (c[0], c[1], c[2], c[3]), sample.quality)
 
     @property
     def finite(self) -> bool:
         return all(math.isfinite(v) for v in (self.t_s, self.x, self.y, self.yaw, *self.cov))
+
+
+def _poll(receiver: PoseReceiver | None, t_s: float) -> ExternalMeasurement | None:
+    """The external pose ``receiver`` accepted in this poll at ``t_s``, if any."""
+    if receiver is None or not receiver.poll(t_s) or not receiver.new:
+        return None
+    sample = receiver.latest()
+    return ExternalMeasurement.from_sample(sample) if sample is not None else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,7 +153,7 @@ class PoseEstimate:
 class PoseSource(Protocol):
     """The interface the controller and the daemon use (see the module docstring)."""
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate: ...
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate: ...
 
     def add_measurement(self, m: ExternalMeasurement) -> None: ...
 
@@ -184,7 +198,7 @@ class FusionParams:
                 raise ValueError(f"FusionParams.{name} = {v!r}: a finite number > 0")
 
     @classmethod
-    def from_config(cls, section: Any, **overrides: Any) -> FusionParams:
+    def from_config(cls, section: PoseSection, **overrides: Any) -> FusionParams:
         """From a :class:`~iiwa_comanip.runtime.config.PoseSection`."""
         kw: dict[str, Any] = dict(
             max_age_s=section.external_max_age_s, required=section.external_required,
@@ -205,7 +219,7 @@ class _Wheels:
         self.last: tuple[float, float, float, float] | None = None
         self.fault = ""
 
-    def twist(self, wheel_rad_s: Sequence[float] | None) -> tuple[float, float, float]:
+    def twist(self, wheel_rad_s: Sequence[float] | np.ndarray | None) -> tuple[float, float, float]:
         """Mean odometric twist over the step that ends with ``wheel_rad_s``."""
         self.fault = ""
         if wheel_rad_s is None:
@@ -238,7 +252,7 @@ class OdometryPose:
     def add_measurement(self, m: ExternalMeasurement) -> None:
         """Ignored: odometry uses no external pose."""
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate:
         twist = self._wheels.twist(wheel_rad_s)
         dt = 0.0 if self._t is None else t_s - self._t
         self._t = t_s
@@ -252,7 +266,7 @@ class OdometryPose:
 class ExternalPose:
     """The external localization alone (see the module docstring)."""
 
-    def __init__(self, params: FusionParams | None = None, receiver: Any = None) -> None:
+    def __init__(self, params: FusionParams | None = None, receiver: PoseReceiver | None = None) -> None:
         self.params = params or FusionParams()
         self.receiver = receiver
         self._pose: Pose | None = None
@@ -278,14 +292,16 @@ class ExternalPose:
             if d > p.max_jump_m or dyaw > p.max_jump_rad:
                 self.refused += 1
                 self._pending_fault = (f"{POSE_JUMP}: external pose {d:.3f} m / {math.degrees(dyaw):.1f} deg from "
-                                       f"the last one (max {p.max_jump_m:.3f} m / {math.degrees(p.max_jump_rad):.1f} deg)")
+                                       f"the last one (max {p.max_jump_m:.3f} m / "
+                                       f"{math.degrees(p.max_jump_rad):.1f} deg)")
                 return
         self._pose = (m.x, m.y, _wrap(m.yaw))
         self._t_m = m.t_s
 
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None = None) -> PoseEstimate:
-        if self.receiver is not None and self.receiver.poll(t_s) and self.receiver.new:
-            self.add_measurement(ExternalMeasurement.from_sample(self.receiver.latest()))
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None = None) -> PoseEstimate:
+        m = _poll(self.receiver, t_s)
+        if m is not None:
+            self.add_measurement(m)
         age = t_s - self._t_m
         faults: list[str] = []
         if self._pending_fault:
@@ -301,7 +317,7 @@ class FusedPose:
     """Odometry at loop rate corrected by delayed external poses (EKF, see the module docstring)."""
 
     def __init__(self, geom: MecanumGeometry, params: FusionParams | None = None,
-                 pose: Sequence[float] | None = None, receiver: Any = None) -> None:
+                 pose: Sequence[float] | None = None, receiver: PoseReceiver | None = None) -> None:
         self.params = p = params or FusionParams()
         self.receiver = receiver
         self._wheels = _Wheels(geom)
@@ -485,7 +501,7 @@ class FusedPose:
         self.accepted += 1
 
     # ---- cycle -------------------------------------------------------------------------------
-    def update(self, t_s: float, wheel_rad_s: Sequence[float] | None) -> PoseEstimate:
+    def update(self, t_s: float, wheel_rad_s: Sequence[float] | np.ndarray | None) -> PoseEstimate:
         p = self.params
         twist = self._wheels.twist(wheel_rad_s)
         faults: list[str] = []
@@ -497,8 +513,9 @@ class FusedPose:
                 self._predict(twist, dt)
             self._t = t_s
             self._push(t_s, twist)
-        if self.receiver is not None and self.receiver.poll(t_s) and self.receiver.new:
-            self.add_measurement(ExternalMeasurement.from_sample(self.receiver.latest()))
+        m = _poll(self.receiver, t_s)
+        if m is not None:
+            self.add_measurement(m)
         # rate-limited release of the correction
         o = self._offset
         if dt > 0.0:
@@ -524,7 +541,7 @@ class FusedPose:
                             tuple(faults), age, math.hypot(o[0], o[1]))
 
 
-def make_pose_source(section: Any, geom: MecanumGeometry, receiver: Any = None,
+def make_pose_source(section: PoseSection, geom: MecanumGeometry, receiver: PoseReceiver | None = None,
                      **overrides: Any) -> OdometryPose | ExternalPose | FusedPose:
     """The source named by ``[pose] source`` of the config (a ``PoseSection``), at its initial pose.
 
