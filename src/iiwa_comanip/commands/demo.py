@@ -63,10 +63,11 @@ class StatusLine:
     a cancel.
     """
 
-    def __init__(self, path: RoutePath, stream: TextIO = sys.stdout, settle_s: float = 1.0) -> None:
+    def __init__(self, path: RoutePath, stream: TextIO | None = None, settle_s: float = 1.0) -> None:
         self.path = path
-        self.stream = stream
-        self.tty = stream.isatty()
+        # sys.stdout now, not when the module was imported (a test's captured stream may be closed since)
+        self.stream = stream if stream is not None else sys.stdout
+        self.tty = self.stream.isatty()
         self.period_s = 0.1 if self.tty else 1.0
         self.settle_s = settle_s
         self._next_print = 0.0
