@@ -12,15 +12,22 @@ which is only possible when the scaled profile respects every axis's own limits.
 limits ``a_i``, ``j_i`` and the change ``Δv`` that is not always so: for ``Δv = (0, 0.5, 0.65625)``
 (``a = (0.8, 0.8, 1.0)``, ``j = (3, 3, 4)``) ω_z is the slowest axis, but its profile scaled onto
 v_y needs a jerk of ``4·0.5/0.65625 = 3.05 > 3``; ruckig then falls back to time synchronization
-and the direction bends (1 %). So when the current acceleration is collinear with ``Δv`` (from rest
-in particular) the limits handed to ruckig are made proportional to ``|Δv_i|``: with the straight
+and the direction bends (1 %). So from rest, and for every emergency stop when the current
+acceleration is collinear with ``Δv`` (a steady twist, for instance), the limits handed to ruckig are
+made proportional to ``|Δv_i|``: with the straight
 line ``v(λ) = v_0 + λ·Δv``, ``λ`` from 0 to 1, its largest common acceleration and jerk are
 ``A = min_i a_i/|Δv_i|``, ``J = min_i j_i/|Δv_i|`` (over the axes that move), and axis ``i`` gets
 ``A·|Δv_i| <= a_i`` and ``J·|Δv_i| <= j_i``. Every axis then has the same normalized profile (the
 one-dimensional jerk-limited profile of ``λ`` under ``A``, ``J``), phase synchronization always
 succeeds, and the trajectory is the straight line for any combination of limiting axes. Axes that
 do not move keep their own limits. The scaled limits are recomputed only when the target (or the
-set of limits) changes, so a constant target is one plan.
+set of limits) changes, so a constant target is one plan. From rest the operator's push starts the
+platform in the pushed direction; an emergency stop stops it along its direction of motion. While
+moving, ruckig's own phase synchronization decides (falling back to time
+synchronization where the phase is impossible): the lane's wall margins assume the limiter brakes the
+component toward a wall at the axis's own limit, and a straight line would slow the minor component
+of a change (cutting the speed along a wall while turning away from it: in the simulated experiment
+the true platform then left the lane by 10.2 mm at an inner corner, against 0.006 mm).
 
 Limits per axis (from the active :class:`~iiwa_comanip.layers.force.ForceProfile`): acceleration
 ``a`` and jerk ``j`` for v_x and v_y (the same), angular ones for ω_z. ``step(..., emergency=True)``
@@ -175,9 +182,12 @@ class MotionLimiter:
         if emergency is not self._emergency or planned != self._planned:
             self._emergency = emergency
             self._planned = planned
-            acc, jerk = _line_limits(inp.current_velocity, inp.current_acceleration, t,
-                                     self._estop_acc if emergency else self._normal_acc,
-                                     self._estop_jerk if emergency else self._normal_jerk)
+            acc = self._estop_acc if emergency else self._normal_acc
+            jerk = self._estop_jerk if emergency else self._normal_jerk
+            v0 = inp.current_velocity
+            if emergency or (v0[0] == 0.0 and v0[1] == 0.0 and v0[2] == 0.0):
+                # from rest, and every stop: a straight line whichever axes limit (module docstring)
+                acc, jerk = _line_limits(v0, inp.current_acceleration, t, acc, jerk)
             inp.max_acceleration = acc
             inp.max_jerk = jerk
         inp.target_velocity = t

@@ -86,26 +86,21 @@ def test_keeps_direction_from_rest(vx: float, vy: float, wz: float) -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8)),
-       st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8)), st.booleans())
-@example((0.0, 0.0, 0.0), (0.0, 0.5, 0.65625), False)
-@example((0.0, 0.5, 0.65625), (0.0, 0.0, 0.0), True)      # e-stop along the line
-def test_keeps_direction_from_any_steady_twist(v0: tuple[float, float, float], target: tuple[float, float, float],
-                                               emergency: bool) -> None:
-    """From a steady twist (zero acceleration) to any other, or to zero with the e-stop limits: a straight
-    line in velocity space, whichever axes limit (every combination of the three)."""
+@given(st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8)))
+@example((0.0, 0.5, 0.65625))
+@example((0.5, 0.0, 0.65625))
+@example((1.5, -1.5, 0.8))
+def test_emergency_stop_keeps_the_direction_of_motion(v0: tuple[float, float, float]) -> None:
+    """From any steady twist, the e-stop brakes along a straight line to zero (the platform stops along its
+    direction of motion), whichever axes limit, within the e-stop limits."""
     v0a = np.array(v0)
-    goal = np.zeros(3) if emergency else np.array(target)
-    if float((goal - v0a) @ (goal - v0a)) < 1e-6:
+    if float(v0a @ v0a) < 1e-6:
         return
     lim = MotionLimiter(DT, LIM)
     lim.reset(v0)
-    out = run(lim, [target] * 1000, emergency=emergency)   # 3 m/s at 0.8 m/s^2 and 3 m/s^3: 4.02 s
-    assert_on_the_line(out, v0a, goal)
-    if emergency:
-        check_limits(out, v0a, np.zeros(3), A_ESTOP, J_ESTOP)
-    else:
-        check_limits(out, v0a, np.zeros(3), A_MAX, J_MAX)
+    out = run(lim, [(0.0, 0.0, 0.0)] * 400, emergency=True)
+    assert_on_the_line(out, v0a, np.zeros(3))
+    check_limits(out, v0a, np.zeros(3), A_ESTOP, J_ESTOP)
 
 
 def test_emergency_stops_faster_and_shorter() -> None:
