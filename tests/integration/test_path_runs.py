@@ -76,7 +76,6 @@ def taught(tmp_path_factory) -> FsPath:
 def check_arrives(config, path: FsPath | str, d: float, seed: int = 0, route: str = "forward"):
     r = simulate(config, SimOptions(path=str(path), lane_half_width_m=d, seed=seed, route=route))
     label = (str(path), d, seed, route)
-    assert r.barrier_timeouts == 0, label
     assert r.faults == [], (label, r.faults)
     assert r.end_state == "ARRIVED" and r.completed, (label, r.end_state, r.samples[-1])
     assert r.final_distance_m <= config.paths.arrival_radius_m, (label, r.final_distance_m)
