@@ -3,6 +3,8 @@
 * :class:`SimulatedToolArm`: one simulated arm carrying a known tool (the ground truth of a
   test), with white torque noise and constant joint torque offsets; it moves itself through the
   poses (:meth:`SimulatedToolArm.move_to` yields the motion, then still samples forever).
+* :func:`simulated_arm`: the same with an arm whose *own* inertials are not the model's (drawn
+  errors, or another URDF's): the rehearsal of ``calibrate-arm``.
 * :class:`ArmLinkSource`: the real arm's stream from :class:`iiwa_comanip.hw.armlink.ArmLinkReceiver`.
 
 Simulated torques::
@@ -19,22 +21,28 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from iiwa_comanip.calib.tool import GRAVITY_M_S2, Sample
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
 
 if TYPE_CHECKING:
-    from iiwa_comanip.model import RobotModel
     from iiwa_comanip.hw.armlink import ArmLinkReceiver
+    from iiwa_comanip.model import RobotModel, ToolLoad
 
-__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench"]
+__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm", "CALIBRATION_MAX_AGE_S"]
+
+#: transit delay [s] up to which the calibration commands accept an arm-link sample. They time the
+#: samples by the sender's stamps, so delay does not matter to them; only the control loop needs the
+#: link's 50 ms (a calibration PC that polls late, being loaded, must not turn every sample stale)
+CALIBRATION_MAX_AGE_S = 1.0
 
 
-def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: Sequence[float] | np.ndarray,
+def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: npt.ArrayLike,
                 gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(6,) ``[F; T]`` the tool's weight applies at the TCP, TCP frame [N, Nm]."""
     g_t = np.asarray(base_R_tcp, dtype=float).T @ np.array((0.0, 0.0, -gravity_m_s2))
@@ -74,15 +82,14 @@ class SimulatedToolArm:
         self.rng = rng or np.random.default_rng(0)
         q_start = np.asarray(q0 if q0 is not None else model.hold_q(arm), dtype=float)
         self.n = q_start.shape[0]
-        self.offsets_nm: np.ndarray = np.asarray(offsets_nm if offsets_nm is not None
-                                                 else self.rng.uniform(-max_offset_nm, max_offset_nm, self.n),
-                                                 dtype=float)
+        self.offsets_nm = (np.asarray(offsets_nm, dtype=float) if offsets_nm is not None
+                           else np.asarray(self.rng.uniform(-max_offset_nm, max_offset_nm, self.n), dtype=float))
         self.q = q_start
         self.t_s = 0.0
         self.max_speed_rad_s = float(max_speed_rad_s)
         self.gravity_m_s2 = gravity_m_s2
 
-    def static_torque(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
+    def static_torque(self, q: npt.ArrayLike) -> np.ndarray:
         """(n,) noise-free torque at rest at ``q``, offsets included [Nm]."""
         R = self.model.tcp_rotation(self.arm, q)
         W = tool_wrench(R, self.mass_kg, self.com_m, self.gravity_m_s2)
@@ -125,6 +132,39 @@ class SimulatedToolArm:
         while True:
             for row in zip(*self.still(chunk)):
                 yield row
+
+
+def simulated_arm(model: RobotModel, arm: str, *, seed: int, truth_urdf: str | None = None,
+                  mounts: Mapping[str, Sequence[float]] | None = None, mass_error: float = 0.2,
+                  com_error_m: float = 0.03, max_offset_nm: float = 1.0, tool: ToolLoad | None = None,
+                  torque_noise_nm: float = 0.5, rate_hz: float = 200.0) -> SimulatedToolArm:
+    """A simulated arm whose true gravity differs from ``model``'s (deterministic for a ``seed``).
+
+    The truth is a copy of ``model`` whose links' masses and centres of mass are drawn around the
+    model's (:func:`iiwa_comanip.calib.arm.perturbed_parameters`: each mass times ``1 + U(±mass_error)``,
+    each CoM coordinate ``+ U(±com_error_m)`` [m]) or, with ``truth_urdf``, that URDF's arm (same
+    joint and TCP names, ``mounts`` as for ``model``). The sensors get constant offsets
+    ``U(±max_offset_nm)`` [Nm] per joint and white noise ``torque_noise_nm``. ``tool``: a load the
+    arm carries at the TCP (``mass_kg``, ``com_m``; None: no tool). Draw order from
+    ``numpy.random.default_rng(seed)``: the inertial errors, then the offsets, then the noise. The
+    returned arm's ``model`` is the truth.
+    """
+    from iiwa_comanip.calib.arm import perturbed_parameters
+    from iiwa_comanip.model import RobotModel
+
+    rng = np.random.default_rng(seed)
+    a = model.arm(arm)
+    if truth_urdf is not None:
+        truth = RobotModel.from_urdf(truth_urdf, arms={arm: a.spec},
+                                     mounts={arm: mounts[arm]} if mounts and arm in mounts else None)
+    else:
+        truth = model.copy()
+        truth.arm(arm).set_gravity_parameters(perturbed_parameters(model, arm, rng, mass_error=mass_error,
+                                                                   com_error_m=com_error_m))
+    mass = float(tool.mass_kg) if tool is not None else 0.0
+    com = tuple(tool.com_m) if tool is not None else (0.0, 0.0, 0.0)
+    return SimulatedToolArm(truth, arm, mass, com, rate_hz=rate_hz, torque_noise_nm=torque_noise_nm,
+                            max_offset_nm=max_offset_nm, rng=rng)
 
 
 class ArmLinkSource:
