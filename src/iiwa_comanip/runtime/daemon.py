@@ -477,6 +477,7 @@ class Daemon:
                 extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
                          "faults": [ctl.fault.as_dict()] if ctl.fault else [],
                          "arm_residual": ctl.rest_residual.summary()}
+                extra["final_distance_m"] = ctl.final_distance_m()  # to the route's last pose; None: no run
             self.summary = self.recorder.close(**extra)
         if self.ui is not None:
             self.ui.stop()
