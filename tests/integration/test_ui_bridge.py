@@ -134,3 +134,76 @@ def test_server_exits_when_the_daemon_is_killed() -> None:
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+# ------------------------------------------------------------------ every error of the real server is JSON
+def _raw(url: str, data: bytes, timeout_s: float = 10.0) -> bytes:
+    """Send ``data`` on a new connection and read the answer until the server closes (or ``timeout_s``)."""
+    import socket
+
+    host, port = url.removeprefix("http://").rsplit(":", 1)
+    with socket.create_connection((host, int(port)), timeout=timeout_s) as s:
+        s.sendall(data)
+        out = b""
+        try:
+            while chunk := s.recv(65536):
+                out += chunk
+        except (TimeoutError, ConnectionResetError):
+            pass
+    return out
+
+
+def _json_error(resp: bytes) -> tuple[int, str]:
+    head, _, body = resp.partition(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    assert b"content-type: application/json" in head.lower(), head
+    return status, json.loads(body)["error"]
+
+
+@pytest.mark.parametrize("name,request_bytes,status", [
+    ("garbage", b"NOT HTTP AT ALL\r\n\r\n", 400),
+    ("header too large", b"GET /api/status HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 400_000 + b"\r\n\r\n", 400),
+    ("content-length of 5000 digits", b"POST /api/cancel HTTP/1.1\r\nHost: x\r\nContent-Length: " + b"9" * 5000
+     + b"\r\n\r\n", 400),
+    ("content-length of 400 digits", b"POST /api/cancel HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
+     + ENV_TOKEN.encode() + b"\r\nContent-Length: " + b"9" * 400 + b"\r\n\r\n", 400),   # h11 refuses it
+    ("content-length over the body limit", b"POST /api/cancel HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
+     + ENV_TOKEN.encode() + b"\r\nContent-Length: " + b"9" * 15 + b"\r\n\r\n", 413),
+    ("unknown path", b"GET /nope HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", 404),
+    ("method", b"DELETE /api/status HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", 405),
+])
+def test_protocol_errors_of_the_real_server_are_json(bridge: UiBridge, name: str, request_bytes: bytes,
+                                                     status: int) -> None:
+    got, message = _json_error(_raw(bridge.url, request_bytes))
+    assert got == status and message, (name, message)
+
+
+def test_a_full_status_stream_refuses_with_json_503() -> None:
+    b = UiBridge()
+    b.start(UiConfig(token="t", port=0, max_stream_clients=1, stream_proven_s=0.01), [], [])
+    try:
+        b.publish({"state": "IDLE", "stamp": 0.0})
+        ws_url = b.url.replace("http://", "ws://") + "/api/stream"
+        with connect(ws_url, open_timeout=10) as first:
+            first.recv(timeout=10)                     # streaming, and proven after 10 ms
+            time.sleep(0.05)
+            host, port = b.url.removeprefix("http://").rsplit(":", 1)
+            resp = _raw(b.url, f"GET /api/stream HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                               "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                               "Sec-WebSocket-Version: 13\r\n\r\n".encode())
+            status, message = _json_error(resp)
+            assert status == 503 and "1 clients" in message
+            b.publish({"state": "IDLE", "stamp": 1.0})
+            assert json.loads(first.recv(timeout=10))["stamp"] == 1.0   # the first client is unaffected
+    finally:
+        b.stop()
+
+
+def test_the_server_ignores_a_terminals_sigint_and_sighup(bridge: UiBridge) -> None:
+    """Ctrl-C or a closed terminal reaches the whole process group: the daemon stops in order, the UI
+    serves until the daemon stops it (SIGTERM from UiBridge.stop)."""
+    for sig in (signal.SIGINT, signal.SIGHUP):
+        os.kill(bridge.pid, sig)
+    time.sleep(0.5)
+    assert bridge.is_alive()
+    assert httpx.get(bridge.url + "/api/paths").json() == {"paths": ["hall-a"]}

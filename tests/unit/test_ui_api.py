@@ -152,7 +152,20 @@ BAD_REQUESTS = [
     ("not utf-8", AUTH, b"\xff\xfe{}", 400),
     ("array", AUTH, b"[1, 2]", 400),
     ("empty", AUTH, b"", 400),
-    ("NaN lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": NaN}', 400),
+    ("NaN lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": NaN}', 422),
+    ("Infinity lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": Infinity}', 422),
+    ("-Infinity lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": -Infinity}', 422),
+    ("1e999 lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": 1e999}', 422),
+    ("400-digit lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": 1' + b"0" * 399 + b"}", 422),
+    ("5000-digit lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": 9' + b"9" * 4999 + b"}",
+     413),
+    ("400-digit float lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": 1' + b"0" * 399
+     + b".5}", 422),
+    ("huge negative lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": -' + b"7" * 300 + b"}",
+     422),
+    ("2^63 lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": 9223372036854775808}', 422),
+    ("tiny lane", AUTH, b'{"path": "hall-a", "route": "forward", "lane_half_width_m": 1e-400}', 422),
+    ("huge int elsewhere", AUTH, b'{"path": "hall-a", "route": "forward", "x": ' + b"1" * 400 + b"}", 400),
     ("missing path", AUTH, b'{"route": "forward"}', 400),
     ("extra key", AUTH, json.dumps({**GOOD_START, "speed": 9}).encode(), 400),
     ("path type", AUTH, json.dumps({**GOOD_START, "path": 3}).encode(), 400),
@@ -237,6 +250,33 @@ def test_any_start_body_is_either_a_valid_command_or_a_json_error(body: object) 
 
 
 _SHARED: dict[str, Harness] = {}
+
+#: JSON number texts of every kind: huge integers, NaN / Infinity (Python's JSON extension), long
+#: mantissas, exponents far beyond a double's range
+number_texts = st.one_of(
+    st.integers(min_value=-10**600, max_value=10**600).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(json.dumps),
+    st.builds(lambda m, e: f"{m}e{e}", st.integers(-10**20, 10**20), st.integers(-9999, 9999)),
+    st.from_regex(r"-?(0|[1-9][0-9]{0,400})(\.[0-9]{1,60})?([eE][+-]?[0-9]{1,4})?", fullmatch=True),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(text=number_texts)
+def test_any_number_for_the_lane_width_is_queued_in_range_or_a_json_422(text: str) -> None:
+    """#14 problem 6: a 400-digit lane width was a 500. Any number is a 202 with a width in range or a 422."""
+    h = _SHARED.get("h") or _SHARED.setdefault("h", Harness(command_burst=10**6, command_rate_per_s=1e6))
+    body = '{"path": "hall-a", "route": "forward", "lane_half_width_m": ' + text + "}"
+    r = h.client.post("/api/start", content=body, headers=AUTH)
+    q = h.queued()
+    expected = float(text)   # Python's reading of the text: the oracle (NaN and inf are out of range)
+    if r.status_code == 202:
+        [(_, _, args)] = q
+        assert args["lane_half_width_m"] == expected and 0.0 < expected <= h.cfg.max_lane_half_width_m
+    else:
+        assert r.status_code == 422, (text[:40], r.status_code, r.text[:200])
+        assert q == [] and "lane_half_width_m" in r.json()["error"]
+        assert not (0.0 < expected <= h.cfg.max_lane_half_width_m) or len(text.lstrip("-").split(".")[0]) > 18
 
 
 # ------------------------------------------------------------------ stream

@@ -185,6 +185,18 @@ class UiConfig:
     auth_failures_per_s: float = 2.0      #: failed-token attempts before 429 (slows guessing)
     max_lane_half_width_m: float = 3.0    #: largest lane half width a Start may ask for [m]
     slot_bytes: int = DEFAULT_SLOT_BYTES  #: status slot size; larger statuses are dropped
+    # connection guard (ui.guard) and status stream limits (ui.server): Cancel stays reachable
+    max_connections: int = 1024           #: open connections in all (stalled ones give way to newcomers)
+    max_connections_per_client: int = 256  #: per client address, above which its stalled ones give way
+    max_requests: int = 64                #: requests in progress without the token (commands are exempt)
+    max_requests_per_client: int = 16     #: ... per client address
+    request_rate_per_client: float = 50.0  #: [1/s] requests without the token per client address
+    header_timeout_s: float = 5.0         #: [s] a request's headers complete after connect / last response
+    request_timeout_s: float = 10.0       #: [s] a request's body and response
+    max_stream_clients: int = 32          #: status stream clients in all
+    stream_backlog_bytes: int = 32768     #: unsent bytes above which a stream client is skipped [bytes]
+    stream_stall_timeout_s: float = 5.0   #: [s] skipped (not reading) this long: the client is dropped
+    stream_proven_s: float = 30.0         #: [s] streaming this long without a stall: never evicted
 
     def __post_init__(self) -> None:
         where = "[ui]"
@@ -208,6 +220,16 @@ class UiConfig:
             raise ConfigError(where, "ui.command_burst", self.command_burst, "an integer >= 1")
         if self.slot_bytes < 4096:
             raise ConfigError(where, "ui.slot_bytes", self.slot_bytes, "an integer >= 4096")
+        for key in ("max_connections", "max_connections_per_client", "max_requests", "max_requests_per_client",
+                    "max_stream_clients", "stream_backlog_bytes"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(where, f"ui.{key}", v, "an integer >= 1")
+        for key in ("header_timeout_s", "request_timeout_s", "stream_stall_timeout_s", "stream_proven_s",
+                    "request_rate_per_client"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(where, f"ui.{key}", v, "a positive number of seconds")
 
     @property
     def bind(self) -> str:

@@ -27,11 +27,26 @@ outcome is ``last_command_result`` in a later status. Nothing reaches the robot 
 
 Cross-site requests cannot send commands: the Bearer header needs a CORS preflight that this
 server never grants. The pages get ``Content-Security-Policy: default-src 'self'``.
+
+Numbers: a JSON number out of range (``NaN``, ``Infinity``, ``1e999``, an integer of hundreds of
+digits) where a number is expected is a 422, never a 500; an unhandled exception is a JSON 500.
+
+Cancel stays reachable whatever other clients do. :mod:`iiwa_comanip.ui.guard` limits the
+connections per client address and in all (a newcomer evicts the longest-idle connection, e.g. one
+sending its headers byte by byte), times out slow headers, idle keep-alive and slow requests, and
+keeps a reserve of connections where only requests with the token are served. The status stream
+takes at most ``max_stream_clients``; a newcomer over the limit replaces the oldest client of the
+address with the most clients among those not yet *proven* (streaming ``stream_proven_s`` without a
+stall), else it is refused with a JSON 503 (the tablet retries every second). Each client gets only
+the newest status, and only while the server holds less than ``stream_backlog_bytes`` unsent for it:
+a client that does not read is skipped, then dropped after ``stream_stall_timeout_s``; the others
+are not slowed down. Every refusal, in the app or in the guard, is JSON ``{"error": ...}``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import itertools
 import json
@@ -39,10 +54,11 @@ import logging
 import math
 import os
 import queue
+import signal
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from importlib import resources
 from pathlib import Path
@@ -56,11 +72,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiConfig
+from iiwa_comanip.ui.guard import ConnectionGuard, GuardLimits
 
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(str(resources.files("iiwa_comanip.ui") / "static"))
-MAX_STREAM_CLIENTS = 32
 
 SECURITY_HEADERS = [
     (b"content-security-policy",
@@ -105,20 +121,40 @@ class TokenBucket:
 _START_KEYS = {"path", "route", "profile", "lane_half_width_m"}
 
 
+#: integers longer than this are out of range wherever they appear (Python's int() refuses > 4300 digits)
+MAX_INT_DIGITS = 18
+
+
+class OutOfRange(float):
+    """A JSON number no field can hold (``NaN``, ``Infinity``, an integer of more than
+    :data:`MAX_INT_DIGITS` digits): a non-finite float that remembers its text, so the 422 quotes it."""
+
+    text: str
+
+    def __new__(cls, text: str) -> OutOfRange:
+        value = math.nan if text == "NaN" else (-math.inf if text.startswith("-") else math.inf)
+        obj = super().__new__(cls, value)
+        obj.text = text if len(text) <= 24 else f"{text[:12]}...({len(text.lstrip('-'))} digits)"
+        return obj
+
+    def __repr__(self) -> str:
+        return self.text
+
+
+def _parse_int(text: str) -> int | float:
+    return int(text) if len(text.lstrip("-")) <= MAX_INT_DIGITS else OutOfRange(text)
+
+
 def _parse_json_object(body: bytes, allow_empty: bool) -> dict[str, Any]:
     if allow_empty and not body.strip():
         return {}
     try:
-        obj = json.loads(body.decode("utf-8"), parse_constant=_reject_constant)
+        obj = json.loads(body.decode("utf-8"), parse_constant=OutOfRange, parse_int=_parse_int)
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ApiError(400, f"body is not valid JSON: {exc}") from None
     if not isinstance(obj, dict):
         raise ApiError(400, f"body must be a JSON object, got {type(obj).__name__}")
     return obj
-
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not allowed")
 
 
 def _check_keys(obj: dict[str, Any], allowed: set[str], required: set[str]) -> None:
@@ -153,9 +189,9 @@ def validate_start(obj: dict[str, Any], paths: list[str], profiles: list[str],
     if lane is not None:
         if isinstance(lane, bool) or not isinstance(lane, (int, float)):
             raise ApiError(400, f"lane_half_width_m must be a number, got {type(lane).__name__}")
-        lane = float(lane)
-        if not (math.isfinite(lane) and 0.0 < lane <= max_lane_half_width_m):
+        if isinstance(lane, OutOfRange) or not math.isfinite(lane) or not 0.0 < lane <= max_lane_half_width_m:
             raise ApiError(422, f"lane_half_width_m = {lane!r}: allowed (0, {max_lane_half_width_m:g}] m")
+        lane = float(lane)
     args: dict[str, Any] = {"path": path, "route": route}
     if profile is not None:          # absent or null: the controller keeps its current profile
         args["profile"] = profile
@@ -236,7 +272,13 @@ class ServerCore:
         self.command_bucket = TokenBucket(cfg.command_rate_per_s, cfg.command_burst, clock)
         self.cancel_bucket = TokenBucket(cfg.cancel_rate_per_s, max(2.0, cfg.cancel_rate_per_s), clock)
         self.auth_bucket = TokenBucket(cfg.auth_failures_per_s, max(3.0, cfg.auth_failures_per_s), clock)
-        self.stream_clients = 0
+        self.streams = StreamTable(cfg.max_stream_clients, cfg.stream_proven_s, clock)
+        #: the connection guard when served by :func:`child_main` (None under a test client)
+        self.guard: ConnectionGuard | None = None
+
+    @property
+    def stream_clients(self) -> int:
+        return len(self.streams.clients)
 
     def refresh(self) -> None:
         seq, payload = self.read_status(self.cache.seq)
@@ -245,8 +287,68 @@ class ServerCore:
 
     def check_token(self, header: str | None) -> bool:
         scheme, _, given = (header or "").partition(" ")
-        ok = hmac.compare_digest(given.strip().encode("utf-8"), self._token)
+        ok = hmac.compare_digest(given.strip().encode("utf-8", "replace"), self._token)
         return ok and scheme.lower() == "bearer"
+
+    def scope_authorized(self, scope: Any) -> bool:
+        """Whether an ASGI request scope carries the token (the guard's reserve admits only these)."""
+        for name, value in scope.get("headers", ()):
+            if name == b"authorization":
+                return self.check_token(value.decode("latin-1"))
+        return False
+
+
+class StreamClient:
+    """One status stream client: its address, since when [s], whether it was replaced (evicted)."""
+
+    __slots__ = ("scope", "host", "opened_s", "stalled_since_s", "evicted", "gone")
+
+    def __init__(self, scope: Any, now_s: float) -> None:
+        self.scope = scope
+        client = scope.get("client") or ("?", 0)
+        self.host = str(client[0])
+        self.opened_s = now_s
+        self.stalled_since_s: float | None = None
+        self.evicted = False             #: replaced by a newer client, or dropped for not reading
+        self.gone = False                #: disconnected (by itself or the server's shutdown)
+
+
+class StreamTable:
+    """At most ``max_clients`` stream clients; see the module docstring for who gives way to a newcomer."""
+
+    def __init__(self, max_clients: int, proven_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.max_clients = max_clients
+        self.proven_s = proven_s
+        self._clock = clock
+        self.clients: list[StreamClient] = []
+        self.evicted = 0
+        self.refused = 0
+        self.dropped = 0
+
+    def admit(self, scope: Any) -> tuple[StreamClient | None, StreamClient | None]:
+        """``(client, evicted)``: the newcomer (None: refused) and the client it replaced, if any."""
+        now = self._clock()
+        victim = None
+        if len(self.clients) >= self.max_clients:
+            candidates = [c for c in self.clients
+                          if c.stalled_since_s is not None or now - c.opened_s < self.proven_s]
+            if not candidates:
+                self.refused += 1
+                return None, None
+            per_host: dict[str, int] = {}
+            for c in self.clients:
+                per_host[c.host] = per_host.get(c.host, 0) + 1
+            victim = min(candidates, key=lambda c: (-per_host[c.host], c.opened_s))
+            self.remove(victim)
+            victim.evicted = True
+            self.evicted += 1
+        client = StreamClient(scope, now)
+        self.clients.append(client)
+        return client, victim
+
+    def remove(self, client: StreamClient) -> None:
+        if client in self.clients:
+            self.clients.remove(client)
 
 
 # --------------------------------------------------------------------------- the app
@@ -273,10 +375,10 @@ class _SecurityHeaders:
 async def _read_body(request: Request, limit: int) -> bytes:
     length = request.headers.get("content-length")
     if length is not None:
-        if not length.isdigit():
+        if not (length.isascii() and length.isdigit()):
             raise ApiError(400, "bad Content-Length")
-        if int(length) > limit:
-            raise ApiError(413, f"body of {length} bytes exceeds the limit of {limit} bytes")
+        if len(length) > MAX_INT_DIGITS or int(length) > limit:
+            raise ApiError(413, f"body of {length[:24]} bytes exceeds the limit of {limit} bytes")
     chunks: list[bytes] = []
     n = 0
     async for chunk in request.stream():
@@ -328,7 +430,9 @@ def _add_error_handlers(app: FastAPI) -> None:
     """Every error is ``{"error": "..."}`` with its status code."""
     @app.exception_handler(ApiError)
     async def _api_error(_req: Request, exc: ApiError) -> JSONResponse:
-        return JSONResponse({"error": exc.message}, status_code=exc.status)
+        # 413: the rest of the body is not read; the connection cannot serve another request
+        headers = {"connection": "close"} if exc.status == 413 else None
+        return JSONResponse({"error": exc.message}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_req: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -337,6 +441,11 @@ def _add_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_req: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"error": "malformed request"}, status_code=400)
+
+    @app.exception_handler(Exception)
+    async def _internal_error(req: Request, exc: Exception) -> JSONResponse:
+        log.error("UI: %s %s: %s: %s", req.method, req.url.path, type(exc).__name__, exc)
+        return JSONResponse({"error": "internal error (logged)"}, status_code=500)
 
 
 def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
@@ -368,41 +477,109 @@ def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
 
 
 def _add_stream_route(app: FastAPI, core: ServerCore) -> None:
-    """``/api/stream``: each new status at most ``status_rate_hz``, up to :data:`MAX_STREAM_CLIENTS` clients."""
+    """``/api/stream``: the newest status at most ``status_rate_hz``, to at most ``max_stream_clients``
+    clients; a client that does not read is dropped without slowing the others (module docstring)."""
     cfg = core.cfg
 
     @app.websocket("/api/stream")
     async def stream(ws: WebSocket) -> None:
-        if core.stream_clients >= MAX_STREAM_CLIENTS:
-            await ws.close(code=1013)
+        client, evicted = core.streams.admit(ws.scope)
+        if evicted is not None and core.guard is not None:
+            core.guard.abort(evicted.scope, "status stream full: replaced by a newer client")
+        if client is None:
+            await _deny_stream(ws, f"the status stream has its {cfg.max_stream_clients} clients; try again")
             return
-        core.stream_clients += 1
+        watcher: asyncio.Task[None] | None = None
         try:
             await ws.accept()
-            min_period_s = 1.0 / cfg.status_rate_hz
-            seq = -1  # the cache's seq while it is empty: wait_newer returns once there is a status
-            next_s = 0.0
-            while True:
-                if not await core.cache.wait_newer(seq, 1.0):
-                    continue
-                now = time.monotonic()
-                if now < next_s:
-                    await asyncio.sleep(next_s - now)
-                if core.cache.text is None or core.cache.seq == seq:
-                    await asyncio.sleep(min_period_s)  # never spin
-                    continue
-                seq = core.cache.seq
-                next_s = time.monotonic() + 0.8 * min_period_s  # tolerate publish jitter
-                await ws.send_text(core.cache.text)
+            watcher = asyncio.create_task(_watch_client(ws, client, asyncio.current_task()))
+            await _stream_statuses(ws, core, client)
         except (WebSocketDisconnect, RuntimeError, OSError):
             pass
+        except asyncio.CancelledError:
+            if not client.gone:              # the server's cancel, not the watcher's
+                raise
+            task = asyncio.current_task()
+            if task is not None:
+                task.uncancel()
         finally:
-            core.stream_clients -= 1
-            if ws.application_state == WebSocketState.CONNECTED:
+            if watcher is not None:
+                watcher.cancel()
+            core.streams.remove(client)
+            # an evicted or stalled client's connection was aborted by the guard: no close handshake
+            if (ws.application_state == WebSocketState.CONNECTED and not client.gone
+                    and (core.guard is None or not client.evicted)):
                 try:
-                    await ws.close()
-                except (RuntimeError, OSError):
+                    await asyncio.wait_for(ws.close(code=1013 if client.evicted else 1000), 1.0)
+                except (TimeoutError, RuntimeError, OSError, WebSocketDisconnect):
                     pass
+
+
+async def _watch_client(ws: WebSocket, client: StreamClient, sender: asyncio.Task[Any] | None) -> None:
+    """Read what the client sends (nothing but its close) and stop the sender when it leaves or the
+    server shuts down (uvicorn then queues a disconnect), instead of noticing at the next send."""
+    try:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                break
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass
+    client.gone = True
+    if sender is not None and not sender.done():
+        sender.cancel()
+
+
+async def _stream_statuses(ws: WebSocket, core: ServerCore, client: StreamClient) -> None:
+    """Send each new status (at most ``status_rate_hz``) until the client leaves, is replaced, or stalls."""
+    cfg = core.cfg
+    guard = core.guard
+    min_period_s = 1.0 / cfg.status_rate_hz
+    seq = -1  # the cache's seq while it is empty: wait_newer returns once there is a status
+    next_s = 0.0
+    while not client.evicted:
+        if not await core.cache.wait_newer(seq, 1.0):
+            continue
+        now = time.monotonic()
+        if now < next_s:
+            await asyncio.sleep(next_s - now)
+        if core.cache.text is None or core.cache.seq == seq:
+            await asyncio.sleep(min_period_s)  # never spin
+            continue
+        seq = core.cache.seq
+        next_s = time.monotonic() + 0.8 * min_period_s  # tolerate publish jitter
+        backlog = guard.write_backlog(ws.scope) if guard is not None else None
+        if backlog is not None and backlog > cfg.stream_backlog_bytes:
+            # not reading (or far behind): skip this status; drop the client if it lasts
+            now = time.monotonic()
+            if client.stalled_since_s is None:
+                client.stalled_since_s = now
+            elif now - client.stalled_since_s > cfg.stream_stall_timeout_s:
+                _drop_stalled(ws, core, client, f"{backlog} bytes unread for {cfg.stream_stall_timeout_s:g} s")
+                return
+            continue
+        client.stalled_since_s = None
+        try:
+            await asyncio.wait_for(ws.send_text(core.cache.text), cfg.stream_stall_timeout_s)
+        except TimeoutError:
+            _drop_stalled(ws, core, client, f"a status not taken within {cfg.stream_stall_timeout_s:g} s")
+            return
+
+
+def _drop_stalled(ws: WebSocket, core: ServerCore, client: StreamClient, why: str) -> None:
+    core.streams.dropped += 1
+    client.evicted = True                      # no close handshake: the client does not read
+    if core.guard is not None:
+        core.guard.abort(ws.scope, f"status stream client not reading: {why}")
+
+
+async def _deny_stream(ws: WebSocket, message: str) -> None:
+    """Refuse a WebSocket before its handshake with a JSON 503 (close 1013 where the server cannot)."""
+    if "websocket.http.response" in ws.scope.get("extensions", {}):
+        await ws.send_denial_response(JSONResponse({"error": message}, status_code=503,
+                                                   headers={"retry-after": "1"}))
+    else:
+        await ws.close(code=1013, reason=message[:120])
 
 
 def _add_command_routes(app: FastAPI, core: ServerCore) -> None:
@@ -501,14 +678,68 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _raise_fd_limit(connections: int) -> None:
+    """Room for ``connections`` sockets and the process's own files (the soft RLIMIT_NOFILE, up to the hard)."""
+    import resource
+
+    need = connections + 64
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= need:
+        return
+    target = need if hard == resource.RLIM_INFINITY else min(need, hard)
+    try:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+    except (OSError, ValueError):
+        target = soft
+    if target < need:
+        log.warning("UI: only %d file descriptors for %d connections (raise LimitNOFILE)", target, connections)
+
+
+def guard_limits(cfg: UiConfig) -> GuardLimits:
+    """The connection guard's numbers from the UI config."""
+    return GuardLimits(max_connections=cfg.max_connections, max_per_client=cfg.max_connections_per_client,
+                       max_requests=cfg.max_requests, max_requests_per_client=cfg.max_requests_per_client,
+                       request_rate_per_client=cfg.request_rate_per_client,
+                       header_timeout_s=cfg.header_timeout_s, request_timeout_s=cfg.request_timeout_s)
+
+
+def serve_config(core: ServerCore, app: Any) -> Any:
+    """The ``uvicorn.Config`` of the server: h11 behind the connection guard (``core.guard`` is set),
+    WebSocket pings, no proxy headers (the guard knows clients by their socket address), no
+    ``limit_concurrency`` (the guard's limits replace its plain-text 503)."""
+    import uvicorn
+
+    guard = core.guard = ConnectionGuard(guard_limits(core.cfg), core.scope_authorized)
+    return uvicorn.Config(guard.middleware(app), log_level="warning", access_log=False, lifespan="on",
+                          http=guard.protocol_class(), ws="websockets-sansio", ws_max_size=4096,
+                          ws_ping_interval=5.0, ws_ping_timeout=10.0, proxy_headers=False,
+                          server_header=False, h11_max_incomplete_event_size=8192,
+                          timeout_keep_alive=max(1, int(core.cfg.header_timeout_s)), timeout_graceful_shutdown=1)
+
+
+def _server_class() -> type:
+    import uvicorn
+
+    class UiServer(uvicorn.Server):
+        """uvicorn's server without its signal handlers: the daemon stops this process (SIGTERM from
+        ``UiBridge.stop``, or its death); a terminal's SIGINT or SIGHUP is the daemon's to handle."""
+
+        @contextlib.contextmanager
+        def capture_signals(self) -> Iterator[None]:
+            yield
+
+    return UiServer
+
+
 def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, lock: Any,
                commands: Any, ready_tx: Any) -> None:
     """Entry point of the server process (spawned by :class:`~iiwa_comanip.ui.bridge.UiBridge`)."""
     import multiprocessing as mp
 
-    import uvicorn
-
     _drop_realtime()
+    _raise_fd_limit(cfg.max_connections)
+    for sig in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
     try:
         sock = _bind(cfg.bind_host, cfg.port)
     except OSError as exc:
@@ -517,11 +748,8 @@ def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, l
         return
     slot = StatusSlot(buf, lock)
     core = ServerCore(cfg, paths, profiles, slot.read, commands.put_nowait)
-    app = create_app(core)
-    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
-                            ws="websockets-sansio", ws_max_size=4096, limit_concurrency=128,
-                            timeout_keep_alive=5, timeout_graceful_shutdown=1)
-    server = uvicorn.Server(config)
+    server = _server_class()(serve_config(core, create_app(core)))
+    signal.signal(signal.SIGTERM, lambda _sig, _frame: setattr(server, "should_exit", True))
 
     parent = mp.parent_process()
 
