@@ -182,3 +182,29 @@ class TeachInError(ComanipError):
         self.reason = reason
         self.points = points
         super().__init__(f"{reason} ({points} points recorded; nothing written)")
+
+
+class InstanceLockError(ComanipError):
+    """Another daemon already drives this CAN channel: ``channel`` (``interface:channel``), the other
+    instance's ``pid`` (None if it could not be read) and the lock file ``path``."""
+
+    def __init__(self, channel: str, pid: int | None, path: str, detail: str = "") -> None:
+        self.channel = channel
+        self.pid = pid
+        self.path = str(path)
+        self.detail = detail
+        if detail:
+            msg = f"cannot take the instance lock {self.path} for CAN {channel}: {detail}"
+        else:
+            who = f"pid {pid}" if pid is not None else "a process whose pid could not be read"
+            msg = (f"CAN {channel} is already driven by another iiwa-comanip instance ({who}, lock "
+                   f"{self.path}); stop it first")
+        super().__init__(msg)
+
+
+def not_utf8_detail(exc: UnicodeDecodeError) -> str:
+    """Where a file stops being UTF-8, for a one-line error: ``byte 0xff at line 3, column 7: invalid start byte``."""
+    data = bytes(exc.object)
+    line = data.count(b"\n", 0, exc.start) + 1
+    column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+    return f"byte 0x{data[exc.start]:02x} at line {line}, column {column}: {exc.reason}"

@@ -28,7 +28,7 @@ from typing import Any
 
 import tomli_w
 
-from iiwa_comanip.errors import PathError
+from iiwa_comanip.errors import PathError, not_utf8_detail
 from iiwa_comanip.layers.path import Path
 
 __all__ = ["PathFile", "load_path", "load_path_files", "load_paths", "parse_path", "save_path"]
@@ -100,6 +100,8 @@ def load_path(file: str | os.PathLike[str]) -> PathFile:
         raise PathError(f"cannot read: {exc.strerror or exc}", file=fname) from exc
     except tomllib.TOMLDecodeError as exc:
         raise PathError(f"not valid TOML: {exc}", file=fname) from exc
+    except UnicodeDecodeError as exc:
+        raise PathError(f"not UTF-8 text (TOML files are UTF-8): {not_utf8_detail(exc)}", file=fname) from None
     return parse_path(data, fname)
 
 

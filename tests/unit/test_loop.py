@@ -218,3 +218,87 @@ def test_stats_dict_and_line() -> None:
     d = loop.stats().as_dict()
     assert d["ticks"] == 1 and d["rate_hz"] == 200.0 and "lateness_p99_us" in d
     assert "200 Hz: 1 ticks, 0 overruns, 0 skipped" in loop.stats().summary_line()
+
+
+# ------------------------------------------------------------------ LoopMonitor: on wall time, off the loop thread
+def test_monitor_refreshes_every_second_of_clock_time_during_a_collapse() -> None:
+    """#14 problem 5: the statistics were refreshed when ``tick.index % 200 == 0``; a loop collapsed to
+    ~18 Hz (50 ms of work at 200 Hz) releases ticks 0, 11, 22, ... and hit that index once in 11 s. The
+    monitor refreshes on the clock: once a second, with the overruns and skipped ticks of that second."""
+    from iiwa_comanip.runtime.loop import LoopMonitor
+
+    loop, fc = make(200.0)
+    loop.wait_next()
+    refreshed: list[tuple[float, int, int]] = []
+
+    def wait(timeout_s: float) -> bool:
+        """The loop runs meanwhile (50 ms of work per cycle) until the monitor's deadline; True = stop."""
+        end = fc.t + timeout_s
+        while fc.t < end:
+            fc.work(0.050)
+            loop.wait_next()
+        return len(refreshed) >= 5
+
+    monitor = LoopMonitor(loop, on_stats=lambda s: refreshed.append((fc.t, s.overruns, s.skipped)),
+                          clock=fc.clock, wait=wait)
+    monitor.run()                              # in this thread: the fake clock drives it
+    assert monitor.refreshes == len(refreshed) == 5
+    times = [t for t, _, _ in refreshed]
+    # due every 1 s from the start; the loop's last cycle may finish up to one cycle (55 ms) past it
+    for n, t in enumerate(times, start=1):
+        assert 100.0 + n <= t < 100.0 + n + 0.056, times
+    # per cycle: 1 overrun and 10 skipped ticks (hand count: 50 ms of work = 10 periods, the next due tick
+    # is 11 periods on); ~18 cycles a second
+    for (_, o0, s0), (_, o1, s1) in zip(refreshed, refreshed[1:]):
+        assert 17 <= o1 - o0 <= 20 and 170 <= s1 - s0 <= 200 and (s1 - s0) == pytest.approx(10 * (o1 - o0), abs=10)
+    assert monitor.latest is not None and monitor.latest.overruns == refreshed[-1][1]
+
+
+def test_monitor_thread_computes_off_the_calling_thread() -> None:
+    import threading
+    import time
+
+    from iiwa_comanip.runtime.loop import LoopMonitor
+
+    loop = RateLoop(200.0)
+    loop.wait_next()
+    threads: list[int] = []
+    got = threading.Event()
+
+    def on_stats(_s: object) -> None:
+        threads.append(threading.get_ident())
+        if len(threads) >= 2:
+            got.set()
+
+    monitor = LoopMonitor(loop, on_stats=on_stats, period_s=0.02).start()
+    try:
+        assert got.wait(30.0), threads
+    finally:
+        t0 = time.monotonic()
+        monitor.stop()
+    assert time.monotonic() - t0 < 30.0
+    assert threading.get_ident() not in threads and len(set(threads)) == 1
+    n = monitor.refreshes
+    time.sleep(0.1)
+    assert monitor.refreshes == n                # stopped
+
+
+def test_monitor_survives_a_failing_refresh() -> None:
+    from iiwa_comanip.runtime.loop import LoopMonitor
+
+    loop, fc = make(200.0)
+    calls: list[int] = []
+
+    def on_stats(_s: object) -> None:
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("boom")
+
+    def wait(timeout_s: float) -> bool:
+        fc.t += timeout_s
+        return len(calls) >= 3
+
+    LoopMonitor(loop, on_stats=on_stats, clock=fc.clock, wait=wait).run()
+    assert len(calls) == 3
+    with pytest.raises(ValueError):
+        LoopMonitor(loop, period_s=0.0)

@@ -102,7 +102,7 @@ def _read_pose_file(path: str, n_joints: int) -> Any:
 
     import numpy as np
 
-    from iiwa_comanip.errors import ConfigError
+    from iiwa_comanip.errors import ConfigError, not_utf8_detail
 
     try:
         with open(path, "rb") as fh:
@@ -111,6 +111,8 @@ def _read_pose_file(path: str, n_joints: int) -> Any:
         raise ConfigError(path, "(file)", path, "a readable TOML file", str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "(syntax)", path, "valid TOML", str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "(encoding)", path, "UTF-8 text", not_utf8_detail(exc)) from None
     rows = data.get("q_deg")
     allowed = f"a list of poses, each {n_joints} numbers [deg]"
     if not isinstance(rows, list) or len(rows) < 4:

@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _load_config(args: argparse.Namespace):  # -> DriveConfig
     import tomllib
 
-    from iiwa_comanip.errors import ConfigError
+    from iiwa_comanip.errors import ConfigError, not_utf8_detail
     from iiwa_comanip.hw.drives import DriveConfig
 
     data: dict = {}
@@ -39,6 +39,8 @@ def _load_config(args: argparse.Namespace):  # -> DriveConfig
             raise ConfigError(source, "drives", None, "a readable TOML file", str(exc)) from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(source, "drives", None, "valid TOML", str(exc)) from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(source, "(encoding)", None, "UTF-8 text", not_utf8_detail(exc)) from None
     if args.nodes:
         try:
             data["node_ids"] = tuple(int(x, 0) for x in args.nodes.split(","))

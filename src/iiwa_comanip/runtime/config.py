@@ -38,7 +38,7 @@ from typing import Any, Literal
 from collections.abc import Mapping
 
 from iiwa_comanip import resources
-from iiwa_comanip.errors import ConfigError, FieldError
+from iiwa_comanip.errors import ConfigError, FieldError, not_utf8_detail
 
 __all__ = [
     "ArmLinkSection", "ArmSection", "AudioSection", "CanSection", "Config", "LedLinesSection", "LedsSection",
@@ -592,6 +592,9 @@ def _read_toml(path: Path, key: str = "(file)", owner: Path | None = None) -> di
                           exc.strerror or str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), "(syntax)", str(path.name), "valid TOML", str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "(encoding)", str(path.name), "UTF-8 text (TOML files are UTF-8)",
+                          not_utf8_detail(exc)) from None
 
 
 def load_tool_file(path: str | os.PathLike[str]) -> ToolFile:

@@ -11,9 +11,13 @@ chose (``DaemonOptions.hardware``: real or mock). :meth:`Daemon.run` runs these 
 2. ``_start_ui``: the operator interface's server process; ``_start_recorder``: the recorder;
 3. ``_start_runtime``: the pose source (warmed up on the localization stream) and the :class:`Runtime`;
 4. ``_setup_realtime``; ``_enable_drives``: boot and enable the drives (blocking), ``READY=1``;
-5. ``_loop``, until SIGTERM/SIGINT, ``max_time_s`` or ``stop_when``: then a controlled stop
-   (cancel, ramp to zero); ``_teardown``: ``STOPPING=1``, recorder summary, UI stopped, drives
-   disabled and devices closed; exit 0.
+5. ``_loop``, until SIGTERM/SIGINT/SIGHUP, ``max_time_s`` or ``stop_when``: then a controlled stop
+   (cancel, ramp to zero); ``_teardown``: ``STOPPING=1``, the drives disabled and the devices closed
+   first (once the loop stops feeding them, the drives' RPDO timeout runs), then the loop statistics
+   thread, the UI and the recorder's summary; exit 0.
+
+Before ``_open`` the daemon takes the instance lock of its CAN channel (:mod:`~iiwa_comanip.runtime.instance`):
+a second daemon on the same channel is refused, naming the first one's pid.
 
 Every exit path stops the platform: a fault latches a quick stop; an exception in a cycle is
 caught, logged and latched as an ``INTERNAL`` fault; leaving the loop disables the drives; and
@@ -48,7 +52,8 @@ from iiwa_comanip.runtime.supervisor import FaultCode
 
 if TYPE_CHECKING:
     from iiwa_comanip.runtime.config import Config
-    from iiwa_comanip.runtime.loop import RateLoop, Tick
+    from iiwa_comanip.runtime.instance import InstanceLock
+    from iiwa_comanip.runtime.loop import LoopMonitor, LoopStats, RateLoop, Tick
     from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
     from iiwa_comanip.runtime.pose import Pose, PoseSource
     from iiwa_comanip.runtime.recorder import Recorder, Summary, TraceRow
@@ -78,6 +83,11 @@ class LoopInfo:
     def as_dict(self) -> dict[str, float | int]:
         return {"rate_hz": self.rate_hz, "p50_us": self.p50_us, "p99_us": self.p99_us, "max_us": self.max_us,
                 "overruns": self.overruns, "skipped": self.skipped}
+
+    @classmethod
+    def from_stats(cls, s: LoopStats) -> LoopInfo:
+        return cls(rate_hz=s.rate_hz, p50_us=s.lateness_p50_us, p99_us=s.lateness_p99_us,
+                   max_us=s.lateness_max_us, overruns=s.overruns, skipped=s.skipped)
 
 
 class Runtime:
@@ -222,17 +232,18 @@ class Runtime:
         self.last = out
         return out
 
+    def set_loop_stats(self, stats: LoopStats) -> None:
+        """The loop's figures for the status (a :class:`~iiwa_comanip.runtime.loop.LoopMonitor` calls this
+        from its thread every second: one reference swapped, never a half-updated record)."""
+        self.loop_info = LoopInfo.from_stats(stats)
+
     def loop_cycle(self, tick: Tick, loop: RateLoop) -> CycleOutputs:
         """One iteration of a :class:`~iiwa_comanip.runtime.loop.RateLoop` (the daemon's and the bench's):
-        the loop's figures into the status (percentiles ~0.3 ms: once a second), the mock world's
-        tick, then :meth:`cycle` at the time read after that tick (the arm link compares receive times
-        with the senders' stamps: a receive time before the send would poison its staleness check)."""
+        the overrun streak for the supervisor, the mock world's tick, then :meth:`cycle` at the time
+        read after that tick (the arm link compares receive times with the senders' stamps: a receive
+        time before the send would poison its staleness check). The loop's statistics are not computed
+        here: the daemon's :class:`~iiwa_comanip.runtime.loop.LoopMonitor` refreshes them off this thread."""
         self.overrun_streak = loop.overrun_streak
-        if tick.index % max(1, int(round(self.loop_info.rate_hz))) == 0:
-            s = loop.stats()
-            li = self.loop_info
-            li.p50_us, li.p99_us, li.max_us = s.lateness_p50_us, s.lateness_p99_us, s.lateness_max_us
-            li.overruns, li.skipped = s.overruns, s.skipped
         world = self.hw.world
         if world is not None:
             world.tick(tick.dt_s)
@@ -273,7 +284,8 @@ class _StopRequest:
         self.signal: int | None = None
 
     def __call__(self, signum: int, frame: Any) -> None:
-        self.signal = signum
+        if self.signal is None:
+            self.signal = signum
         self.event.set()
 
 
@@ -292,11 +304,15 @@ def _nonblocking_logging() -> logging.handlers.QueueListener | None:
     return listener
 
 
+#: each gives the controlled stop (SIGHUP: the terminal or the SSH session of a foreground daemon closed)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
 def _install_signal_handlers(stop: _StopRequest) -> dict[int, Any]:
-    """SIGTERM and SIGINT set ``stop`` (only from the main thread; elsewhere nothing is installed)."""
+    """:data:`STOP_SIGNALS` set ``stop`` (only from the main thread; elsewhere nothing is installed)."""
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in STOP_SIGNALS:
             old[sig] = signal.signal(sig, stop)
     return old
 
@@ -340,6 +356,8 @@ class Daemon:
         self.ui: UiBridge | None = None
         self.recorder: Recorder | None = None
         self.notifier: Notifier | None = None     #: created by :meth:`run`
+        self.monitor: LoopMonitor | None = None   #: the loop statistics' thread, started by :meth:`_loop`
+        self.lock: InstanceLock | None = None     #: this CAN channel's instance lock, held by :meth:`run`
 
     def run(self) -> int:
         """Start up, run the loop until a stop is asked, stop the platform; 0 after a controlled stop.
@@ -350,6 +368,7 @@ class Daemon:
         from iiwa_comanip.runtime.notify import Notifier
 
         cfg = self.config = self.options.hardware.configure(self.config)
+        lock = self.lock = self._instance_lock(cfg).acquire()
         stop = _StopRequest()
         old_handlers = _install_signal_handlers(stop)
         self.notifier = Notifier()
@@ -365,10 +384,21 @@ class Daemon:
             self._loop(runtime, loop, stop)
             return 0
         finally:
-            _restore_signal_handlers(old_handlers)
-            self._teardown()
-            if listener is not None:
-                listener.stop()
+            try:
+                self._teardown()                  # a second signal meanwhile changes nothing
+            finally:
+                _restore_signal_handlers(old_handlers)
+                lock.release()
+                if listener is not None:
+                    listener.stop()
+
+    def _instance_lock(self, cfg: Config) -> InstanceLock:
+        """The lock of the CAN channel these devices drive (``--hw mock``: its virtual channel)."""
+        from iiwa_comanip.runtime.instance import InstanceLock
+
+        if self.options.hardware.mode == "real":
+            return InstanceLock(cfg.can.interface, cfg.can.channel)
+        return InstanceLock("virtual", cfg.can.channel)
 
     @property
     def _notify(self) -> Notifier:
@@ -466,8 +496,18 @@ class Daemon:
 
     # ------------------------------------------------------------------ teardown
     def _teardown(self) -> None:
-        """``STOPPING=1``, the recorder's summary, the UI stopped, the devices closed (drives disabled first)."""
+        """``STOPPING=1``; the devices closed, drives disabled first; then the loop statistics' thread,
+        the UI (up to seconds with a browser connected) and the recorder's summary.
+
+        The drives come first: from the loop's last cycle on nobody sends them RPDOs, and a drive left
+        enabled that long stops by its RPDO timeout with an EMCY (a fault on a normal stop)."""
         self._notify.stopping(f"stopping: {self.exit_reason}")
+        if self.hw is not None:
+            self.hw.close()
+        if self.monitor is not None:
+            self.monitor.stop()
+        if self.ui is not None:
+            self.ui.stop()
         if self.recorder is not None:
             extra: dict[str, Any] = {}
             if self.runtime is not None:
@@ -475,10 +515,6 @@ class Daemon:
                 extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
                          "faults": [ctl.fault.as_dict()] if ctl.fault else []}
             self.summary = self.recorder.close(**extra)
-        if self.ui is not None:
-            self.ui.stop()
-        if self.hw is not None:
-            self.hw.close()
         log.info("stopped: %s", self.exit_reason or "error")
 
     @staticmethod
@@ -503,8 +539,12 @@ class Daemon:
 
     # ------------------------------------------------------------------ the loop and the controlled stop
     def _loop(self, runtime: Runtime, loop: RateLoop, stop: _StopRequest) -> None:
-        """Cycles on the loop's schedule; on SIGTERM/SIGINT, ``max_time_s`` or ``stop_when``: Cancel and run
-        on until the commanded twist is zero (at most 3 s)."""
+        """Cycles on the loop's schedule (its statistics refreshed every second by a
+        :class:`~iiwa_comanip.runtime.loop.LoopMonitor` thread); on a stop signal, ``max_time_s`` or
+        ``stop_when``: Cancel and run on until the commanded twist is zero (at most 3 s)."""
+        from iiwa_comanip.runtime.loop import LoopMonitor
+
+        self.monitor = LoopMonitor(loop, on_stats=runtime.set_loop_stats).start()
         opt = self.options
         ctl = runtime.controller
         t_end = math.inf if opt.max_time_s is None else opt.max_time_s

@@ -25,19 +25,33 @@ Lateness ``now - t_k`` (after the wait) is kept in a fixed-size ring (the last `
 percentiles are computed only when :meth:`RateLoop.stats` is called, never per tick. Consecutive overruns
 form a *streak*; the supervisor latches a fault when the streak exceeds its limit.
 
+Statistics off the loop thread
+------------------------------
+:class:`LoopMonitor` calls :meth:`RateLoop.stats` from its own thread (SCHED_OTHER) on an absolute
+schedule of wall time, every ``period_s`` (1 s), whatever the loop does: the figures are as fresh
+during a collapse (few, late ticks) as at full rate, and the loop thread never spends the
+percentiles' time (~0.3 ms for 10 000 samples). The loop thread only writes its rings and counters
+(single stores); the monitor copies the rings, so a tick written meanwhile can at worst be counted in
+the next refresh. While the monitor computes it holds the GIL (numpy, a fraction of a millisecond
+once a second), which the loop thread may wait for, as it waits for any helper thread.
+
 The clock and sleep functions are injectable, so tests drive the loop with a fake clock.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass
 from collections.abc import Callable, Iterator
 
 import numpy as np
 
-__all__ = ["LoopStats", "RateLoop", "Tick"]
+__all__ = ["LoopMonitor", "LoopStats", "RateLoop", "Tick"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -249,3 +263,73 @@ class RateLoop:
             lateness_p50_us=p50, lateness_p99_us=p99, lateness_max_window_us=lat_max_w,
             lateness_max_us=self._lateness_max * 1e6,
             work_p50_us=w50, work_p99_us=w99, work_max_us=self._work_max * 1e6)
+
+
+class LoopMonitor:
+    """Refresh a :class:`RateLoop`'s statistics every ``period_s`` of wall time, off the loop thread.
+
+    >>> monitor = LoopMonitor(loop, on_stats=runtime.set_loop_stats).start()
+    >>> ...                        # the loop runs
+    >>> monitor.stop()
+
+    The thread wakes at ``t_start + n * period_s`` on ``clock`` (after a stall of the monitor itself it
+    resumes one period after the wake-up: no burst), calls ``loop.stats()`` and hands the result to
+    ``on_stats`` (called on the monitor thread: it must only store it). ``latest`` is the last result,
+    ``refreshes`` their number. ``wait(timeout_s) -> bool`` (default: the stop event's ``wait``)
+    returns True when a stop was asked; tests inject it with ``clock`` to run on a fake clock.
+    """
+
+    def __init__(self, loop: RateLoop, on_stats: Callable[[LoopStats], None] | None = None, *,
+                 period_s: float = 1.0, clock: Callable[[], float] = time.monotonic,
+                 wait: Callable[[float], bool] | None = None) -> None:
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f"period_s must be a finite number > 0, got {period_s!r}")
+        self.loop = loop
+        self.on_stats = on_stats
+        self.period_s = float(period_s)
+        self._clock = clock
+        self._stop = threading.Event()
+        self._wait = wait if wait is not None else self._stop.wait
+        self._thread: threading.Thread | None = None
+        self.latest: LoopStats | None = None
+        self.refreshes = 0
+
+    def refresh(self) -> LoopStats:
+        """Compute the statistics now (the monitor thread calls this; so may a test or the teardown)."""
+        stats = self.loop.stats()
+        self.latest = stats
+        self.refreshes += 1
+        if self.on_stats is not None:
+            self.on_stats(stats)
+        return stats
+
+    def run(self) -> None:
+        """The monitor thread's body: refresh on schedule until :meth:`stop` (or ``wait`` says stop)."""
+        from iiwa_comanip.runtime.rt import demote_current_thread
+
+        demote_current_thread()
+        due = self._clock() + self.period_s
+        while not self._wait(max(0.0, due - self._clock())):
+            try:
+                self.refresh()
+            except Exception:  # noqa: BLE001 - the figures must not stop coming for one bad refresh
+                log.exception("loop statistics: refresh failed")
+            due += self.period_s
+            now = self._clock()
+            if due <= now:                    # the monitor itself was held up: no catch-up burst
+                due = now + self.period_s
+
+    def start(self) -> LoopMonitor:
+        """Start the thread (daemon thread, named ``loop-stats``); returns ``self``."""
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self.run, name="loop-stats", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread and wait for it (at most ``timeout_s``); safe to call twice."""
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)

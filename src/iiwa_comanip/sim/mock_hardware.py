@@ -105,7 +105,9 @@ class MockWorld:
         self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
         self.operator = operator
         self.period_s = 1.0 / rate_hz
-        #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one
+        #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one;
+        #: it runs on the wall clock, as a real one does: a loop stalled or not yet started (the drives'
+        #: blocking start-up) must not make its first pose after the gap an old one
         self.pose_sender: PoseStreamSender | None = None
         if pose_port is not None:
             from iiwa_comanip.hw.pose_stream import PoseStreamSender
@@ -145,8 +147,8 @@ class MockWorld:
                 self._seq += 1
                 for arm, (q, tau) in samples.items():
                     self.sender.send(arm, self._seq, stamp, q, tau)
-            if self.pose_sender is not None and self.t_s >= self._next_pose_t:
-                self._next_pose_t = self.t_s + self._pose_period_s
+            if self.pose_sender is not None and stamp >= self._next_pose_t:
+                self._next_pose_t = stamp + self._pose_period_s
                 x, y, yaw = self.plant.measured_pose()
                 self.pose_sender.send(stamp, x, y, yaw)
 
