@@ -7,7 +7,9 @@ shipped config scaled by IIWA_HIL_TIME_SCALE, UI and recorder off, a free arm-li
 ``$NOTIFY_SOCKET``. The test process also listens on vcan0 (passively) to see what the drives say.
 
 * READY arrives once the drives are enabled and the arm samples arrive; SIGTERM ends the daemon
-  with exit 0, the drives are left disabled (their last statusword on the bus, their NMT state);
+  with exit 0, the drives are left disabled (their last statusword on the bus, their NMT state), and,
+  with the operator interface on and a browser reading its status stream, no drive sends an EMCY
+  (#14 problem 7: the daemon stopped the UI first, seconds, and the drives ran into their RPDO timeout);
 * SIGKILL of the daemon with the drives enabled: every drive stops by its own timeout.
 """
 
@@ -69,6 +71,53 @@ def hil_robot_config(directory: Path, arm_port: int) -> tuple[Path, dict]:
 @pytest.fixture(scope="module")
 def robot_config(tmp_path_factory) -> tuple[Path, dict]:
     return hil_robot_config(tmp_path_factory.mktemp("hil-config"), _free_udp_port())
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def robot_config_ui(robot_config, tmp_path_factory) -> tuple[Path, dict]:
+    """The HIL config (same arm link) with the operator interface on 127.0.0.1:<free port>."""
+    _, data = robot_config
+    data = json.loads(json.dumps(data))
+    data["ui"].update(enabled=True, bind_host="127.0.0.1", port=_free_tcp_port())
+    path = tmp_path_factory.mktemp("hil-config-ui") / "robot-hil-ui.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path, data
+
+
+class Browser:
+    """A browser on the daemon's status stream: it reads every status until closed (a thread)."""
+
+    def __init__(self, port: int) -> None:
+        self.url = f"ws://127.0.0.1:{port}/api/stream"
+        self.statuses = 0
+        self.error = ""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from websockets.sync.client import connect
+
+        try:
+            with connect(self.url, open_timeout=scaled(10.0)) as ws:
+                while not self._stop.is_set():
+                    try:
+                        ws.recv(timeout=0.2)
+                        self.statuses += 1
+                    except TimeoutError:
+                        pass
+        except Exception as exc:  # noqa: BLE001 - the daemon going away ends the stream
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=scaled(5.0))
 
 
 class SimArms:
@@ -198,7 +247,7 @@ class NotifySocket:
 class Daemon:
     """``iiwa-comanip run --hw real`` with the HIL config; output in a log file."""
 
-    def __init__(self, config: Path, tmp_path: Path, watchdog_s: float) -> None:
+    def __init__(self, config: Path, tmp_path: Path, watchdog_s: float, ui: bool = False) -> None:
         self.notify = NotifySocket(tmp_path / "notify.sock")
         self.log_path = tmp_path / "daemon.log"
         self._log = open(self.log_path, "wb")
@@ -207,7 +256,7 @@ class Daemon:
         env.pop("WATCHDOG_PID", None)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "iiwa_comanip", "run", "--hw", "real", "--config", str(config),
-             "--no-ui", "--no-realtime"],
+             *([] if ui else ["--no-ui"]), "--no-realtime"],
             env=env, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
             cwd=HERE.parent.parent)
 
@@ -245,11 +294,11 @@ def _ready_checks(daemon: Daemon, t_ready: float, watchdog_s: float) -> None:
 
 
 # ------------------------------------------------------------------ the tests
-def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_config, bus_watch, tmp_path):
+def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_config_ui, bus_watch, tmp_path):
     from iiwa_comanip.hw.cia402 import State
     from iiwa_comanip.hw.drives import NMT_STATE_STOPPED, RPDO1_COB_BASE, SYNC_COB_ID
 
-    path, data = robot_config
+    path, data = robot_config_ui
     cfg_map = hil_drive_config()
     drives_toml = tmp_path / "drives.toml"
     drives_toml.write_text(tomli_w.dumps({"drives": cfg_map}))
@@ -257,13 +306,14 @@ def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_co
                                         INTERFACE, "--channel", CHANNEL, "--config", str(drives_toml),
                                         "--tick", str(0.4 / cfg_map["cycle_hz"])])
     daemon: Daemon | None = None
+    browser: Browser | None = None
     try:
         line = drives.line(scaled(30.0))
         assert line.startswith("mock-drives: ready nodes=1,2,3,4"), line
         sim_arms.wait_streaming()
 
         watchdog_s = 0.2 * TIME_SCALE
-        daemon = Daemon(path, tmp_path, watchdog_s)
+        daemon = Daemon(path, tmp_path, watchdog_s, ui=True)
         t_ready = daemon.wait_ready()
         # the drives are enabled: their statuswords on the bus say OPERATION ENABLED, SYNC runs
         enabled = wait_until(lambda: all(bus_watch.last_state(n, t_ready) is State.OPERATION_ENABLED
@@ -273,12 +323,19 @@ def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_co
                          f"{gap():.3f} s (drives' timeout {data['can']['rpdo_timeout_ms']} ms)\n{daemon.tail()}")
         assert bus_watch.since(t_ready, SYNC_COB_ID)
         _ready_checks(daemon, t_ready, watchdog_s)
+        # a browser on the status stream, as the tablet in the workshop
+        browser = Browser(data["ui"]["port"])
+        assert wait_until(lambda: browser.statuses >= 3, scaled(10.0)), (browser.statuses, browser.error,
+                                                                          daemon.tail())
 
         t_term = time.monotonic()
         daemon.proc.send_signal(signal.SIGTERM)
         rc = daemon.proc.wait(timeout=scaled(30.0))
         out = daemon.output()
         assert rc == 0, daemon.tail()
+        # a normal stop: no drive complained (RPDO or heartbeat timeout) on the bus, browser or not
+        emcys = {n: bus_watch.emcy_codes(n, t_term) for n in NODES}
+        assert all(not codes for codes in emcys.values()), (emcys, daemon.tail())
         assert daemon.notify.drain_until(lambda m: any(x == "STOPPING=1" for _, x in m), scaled(2.0))
         assert "controlled stop (signal SIGTERM)" in out, daemon.tail()
         assert "wheel drives disabled: " + ", ".join(["SWITCH ON DISABLED"] * 4) in out, daemon.tail()
@@ -294,6 +351,8 @@ def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_co
         assert gap() < data["can"]["rpdo_timeout_ms"] / 1000.0, gap()
         assert drives.proc.poll() is None, drives.stderr()
     finally:
+        if browser is not None:
+            browser.close()
         if daemon is not None:
             daemon.close()
         drives.proc.send_signal(signal.SIGTERM)

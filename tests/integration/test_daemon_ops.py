@@ -135,19 +135,21 @@ def test_a_loop_collapse_shows_in_api_status_and_the_statistics_are_computed_off
                 t_collapse.append(time.monotonic())
             time.sleep(0.050)
 
-    def grown() -> bool:
-        """A status after the collapse began whose counters grew by >= 2 s worth... (see below)."""
+    def changes_after_collapse() -> list[tuple[float, dict[str, Any]]]:
+        """(time, loop figures) each time /api/status showed new loop figures after the collapse began."""
         if not t_collapse:
-            return False
-        before = [s["loop"] for t, s in poller.seen if t <= t_collapse[0]]
-        after = [s["loop"] for t, s in poller.seen if t > t_collapse[0] + 0.2]
-        if not before or not after:
-            return False
-        return (after[-1]["skipped"] - before[-1]["skipped"] >= 50
-                and after[-1]["overruns"] - before[-1]["overruns"] >= 5)
+            return []
+        out: list[tuple[float, dict[str, Any]]] = []
+        prev = None
+        for t, st in list(poller.seen):
+            if prev is not None and st["loop"] != prev and t > t_collapse[0] + 0.1:
+                out.append((t, st["loop"]))
+            prev = st["loop"]
+        return out
 
     def stop_when(rt: Runtime, t: float) -> bool:
-        return grown() or (bool(t_collapse) and time.monotonic() - t_collapse[0] > 10.0 * SCALE)
+        return len(changes_after_collapse()) >= 4 or (bool(t_collapse)
+                                                       and time.monotonic() - t_collapse[0] > 10.0 * SCALE)
 
     class Recording(Daemon):
         def __init__(self, *a: Any, **kw: Any) -> None:
@@ -163,12 +165,15 @@ def test_a_loop_collapse_shows_in_api_status_and_the_statistics_are_computed_off
     finally:
         poller.stop.set()
         poller.thread.join(5.0)
-    loops = [(round(t - t_collapse[0], 2), s["loop"]["overruns"], s["loop"]["skipped"]) for t, s in poller.seen]
-    assert grown(), loops[-30:]
-    # refreshed every second of wall time: consecutive different figures no more than ~1 s apart
-    # (2 s of slack for a loaded machine), also while the loop crawled
-    changes = [t for (t, s), (_, s0) in zip(poller.seen[1:], poller.seen) if s["loop"] != s0["loop"]]
-    assert len(changes) >= 2 and max(b - a for a, b in zip(changes, changes[1:])) < 1.0 + 2.0 * SCALE, loops
+    changes = changes_after_collapse()
+    loops = [(round(t - t_collapse[0], 2), f["overruns"], f["skipped"]) for t, f in changes]
+    # refreshed every second of wall time while the loop crawled (a loaded machine: 2 s of slack) ...
+    assert len(changes) >= 4, loops
+    times = [t_collapse[0]] + [t for t, _ in changes]
+    assert max(b - a for a, b in zip(times, times[1:])) < 1.0 + 2.0 * SCALE, loops
+    # ... with the collapse in them: ~18 overruns and ~180 skipped ticks a second (1 and 10 per cycle)
+    first, last = changes[0][1], changes[-1][1]
+    assert last["overruns"] - first["overruns"] >= 10 and last["skipped"] - first["skipped"] >= 100, loops
     in_loop = [t for main, t in calls if main and t < last_cycle[0]]
     assert in_loop == [], f"{len(in_loop)} RateLoop.stats() calls on the loop thread while it ran"
     assert any(not main for main, _ in calls)
@@ -230,3 +235,90 @@ def test_a_normal_stop_with_a_browser_connected_leaves_no_emcy(tmp_path: Path) -
         assert not [e for e in events if "timeout" in e or "fault" in e.lower()], (node, events[-8:])
         assert events[-1] in ("SWITCH ON DISABLED", "nmt stopped", "NMT STOPPED") or "DISABLED" in " ".join(
             events[-3:]), (node, events[-8:])
+
+
+# ------------------------------------------------------------------ problem 6: signals and one instance per channel
+class NotifySocket:
+    """A fake ``$NOTIFY_SOCKET``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.1)
+        self.messages: list[str] = []
+
+    def wait_for(self, text: str, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if text in self.messages:
+                return True
+            try:
+                self.messages += self.sock.recv(4096).decode().splitlines()
+            except TimeoutError:
+                pass
+        return text in self.messages
+
+
+def start_run(tmp_path: Path, name: str, *extra: str) -> tuple[subprocess.Popen[str], NotifySocket]:
+    notify = NotifySocket(tmp_path / f"{name}.sock")
+    env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "mock", "--no-ui", "--no-realtime",
+                             "--run-dir", str(tmp_path / f"{name}-run"), *extra],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    return proc, notify
+
+
+def test_sighup_gives_the_controlled_stop(tmp_path: Path) -> None:
+    """SIGHUP (the terminal or SSH session of a foreground daemon closed) killed it at once, exit 129."""
+    proc, notify = start_run(tmp_path, "a")
+    try:
+        assert notify.wait_for("READY=1", 90.0 * SCALE), notify.messages
+        proc.send_signal(signal.SIGHUP)
+        out, _ = proc.communicate(timeout=30 * SCALE)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out[-3000:]
+    assert "controlled stop (signal SIGHUP)" in out
+    assert "wheel drives disabled: " + ", ".join(["SWITCH ON DISABLED"] * 4) in out, out[-3000:]
+    assert json.loads((tmp_path / "a-run" / "summary.json").read_text())["state"] == "IDLE"
+
+
+def test_a_second_daemon_on_the_channel_is_refused_naming_the_first(tmp_path: Path) -> None:
+    first, notify = start_run(tmp_path, "first")
+    try:
+        assert notify.wait_for("READY=1", 90.0 * SCALE), notify.messages
+        second = subprocess.run([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "mock", "--no-ui",
+                                 "--no-realtime", "--run-dir", str(tmp_path / "second-run")],
+                                capture_output=True, text=True, timeout=120 * SCALE, cwd=tmp_path)
+        assert second.returncode == 1 and "Traceback" not in second.stderr
+        errors = [ln for ln in second.stderr.splitlines() if "error" in ln]
+        assert len(errors) == 1, second.stderr
+        assert f"pid {first.pid}" in errors[0] and "virtual:can0" in errors[0], errors[0]
+        assert not (tmp_path / "second-run").exists()           # refused before it opened anything
+        assert first.poll() is None                             # the first one runs on
+        first.send_signal(signal.SIGTERM)
+        out, _ = first.communicate(timeout=30 * SCALE)
+        assert first.returncode == 0, out[-3000:]
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.communicate()
+    # the lock went with the first daemon
+    again = subprocess.run([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "mock", "--no-ui", "--no-realtime",
+                            "--max-time", "0.5", "--run-dir", str(tmp_path / "again-run")],
+                           capture_output=True, text=True, timeout=120 * SCALE, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+
+
+def test_a_real_daemon_is_refused_while_its_can_channel_is_locked(tmp_path: Path) -> None:
+    """The lock is taken before the CAN bus is opened: here the bus does not even exist."""
+    from iiwa_comanip.runtime.instance import InstanceLock
+
+    with InstanceLock("socketcan", "can0"):
+        res = subprocess.run([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "real", "--no-ui"],
+                             capture_output=True, text=True, timeout=120 * SCALE, cwd=tmp_path)
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert f"pid {os.getpid()}" in res.stderr and "socketcan:can0" in res.stderr, res.stderr

@@ -171,6 +171,10 @@ def _json_error(resp: bytes) -> tuple[int, str]:
      + ENV_TOKEN.encode() + b"\r\nContent-Length: " + b"9" * 15 + b"\r\n\r\n", 413),
     ("unknown path", b"GET /nope HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", 404),
     ("method", b"DELETE /api/status HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", 405),
+    ("websocket without a key", b"GET /api/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n"
+     b"Connection: Upgrade\r\nSec-WebSocket-Version: 13\r\n\r\n", 400),
+    ("websocket version 8", b"GET /api/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n"
+     b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 8\r\n\r\n", 400),
 ])
 def test_protocol_errors_of_the_real_server_are_json(bridge: UiBridge, name: str, request_bytes: bytes,
                                                      status: int) -> None:

@@ -435,7 +435,8 @@ class Daemon:
                                           projector_flip=cfg.ui.projector_flip), opt.ui_bind)
         ui = self.ui = UiBridge()
         try:
-            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles))
+            # returns as soon as the server listens (~1 s); the bound is for a slow machine or test rig
+            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles), ready_timeout_s=60.0)
             log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
         except UiError as exc:
             if not opt.ui_optional:

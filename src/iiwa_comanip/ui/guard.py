@@ -53,10 +53,13 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+from websockets.http11 import Response
+from websockets.server import ServerProtocol
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ConnectionGuard", "GuardLimits", "error_response"]
+__all__ = ["ConnectionGuard", "GuardLimits", "JsonWebSocketProtocol", "error_response"]
 
 Client = tuple[str, int]
 
@@ -95,6 +98,31 @@ def error_response(status: int, message: str, *, retry_after_s: int | None = Non
     if retry_after_s is not None:
         head.append(f"retry-after: {retry_after_s}")
     return ("\r\n".join(head) + "\r\n\r\n").encode("ascii") + body
+
+
+class _JsonRejectServer(ServerProtocol):
+    """websockets' server handshake whose refusals (no ``Sec-WebSocket-Key``, wrong version, ...) are JSON."""
+
+    def reject(self, status: http.HTTPStatus | int, text: str) -> Response:
+        response = super().reject(status, text)
+        body = json.dumps({"error": " ".join(text.split()) or http.HTTPStatus(status).phrase}).encode()
+        for name in ("Content-Type", "Content-Length"):
+            del response.headers[name]
+        response.headers["Content-Type"] = "application/json"
+        response.headers["Content-Length"] = str(len(body))
+        response.body = body
+        return response
+
+
+class JsonWebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's ``websockets-sansio`` protocol (``uvicorn.Config(ws=...)``) answering a malformed
+    handshake in JSON like every other error (the same handshake object, built with the same settings)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        old = self.conn
+        self.conn = _JsonRejectServer(extensions=old.available_extensions,
+                                      max_size=(old.max_message_size, old.max_fragment_size), logger=old.logger)
 
 
 class Connection:

@@ -72,7 +72,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiConfig
-from iiwa_comanip.ui.guard import ConnectionGuard, GuardLimits
+from iiwa_comanip.ui.guard import ConnectionGuard, GuardLimits, JsonWebSocketProtocol
 
 log = logging.getLogger(__name__)
 
@@ -705,14 +705,17 @@ def guard_limits(cfg: UiConfig) -> GuardLimits:
 
 def serve_config(core: ServerCore, app: Any) -> Any:
     """The ``uvicorn.Config`` of the server: h11 behind the connection guard (``core.guard`` is set),
-    WebSocket pings, no proxy headers (the guard knows clients by their socket address), no
-    ``limit_concurrency`` (the guard's limits replace its plain-text 503)."""
+    websockets-sansio with JSON handshake refusals and pings (no per-message deflate: a status is a
+    few kilobytes on a LAN, compressing it for every client costs the server more), no proxy headers
+    (the guard knows clients by their socket address), no ``limit_concurrency`` (the guard's limits
+    replace its plain-text 503)."""
     import uvicorn
 
     guard = core.guard = ConnectionGuard(guard_limits(core.cfg), core.scope_authorized)
     return uvicorn.Config(guard.middleware(app), log_level="warning", access_log=False, lifespan="on",
-                          http=guard.protocol_class(), ws="websockets-sansio", ws_max_size=4096,
-                          ws_ping_interval=5.0, ws_ping_timeout=10.0, proxy_headers=False,
+                          http=guard.protocol_class(), ws=JsonWebSocketProtocol, ws_max_size=4096,
+                          ws_ping_interval=5.0, ws_ping_timeout=10.0, ws_per_message_deflate=False,
+                          proxy_headers=False,
                           server_header=False, h11_max_incomplete_event_size=8192,
                           timeout_keep_alive=max(1, int(core.cfg.header_timeout_s)), timeout_graceful_shutdown=1)
 
