@@ -293,3 +293,45 @@ def test_limits_are_validated() -> None:
         GuardLimits(max_per_client=0)
     with pytest.raises(ValueError, match="header_timeout_s"):
         GuardLimits(header_timeout_s=float("inf"))
+
+
+# ------------------------------------------------------------------ the status stream's table
+def test_stream_table_replaces_the_oldest_unproven_client_of_the_most_numerous_address() -> None:
+    from iiwa_comanip.ui.server import StreamTable
+
+    clock = FakeClock()
+    table = StreamTable(max_clients=4, proven_s=30.0, clock=clock)
+
+    def admit(host: str, port: int) -> Any:
+        client, victim = table.admit({"client": (host, port)})
+        clock.t += 1.0
+        return client, victim
+
+    tablet, _ = admit("10.0.0.5", 1)                    # the tablet, first
+    attackers = [admit("10.0.0.9", p)[0] for p in range(1, 4)]
+    assert len(table.clients) == 4
+    newcomer, victim = admit("10.0.0.9", 99)
+    assert victim is attackers[0] and victim.evicted    # the attacker's oldest, not the older tablet
+    assert not tablet.evicted and newcomer in table.clients
+    # from another address: the most numerous one still gives way
+    projector, victim = admit("10.0.0.6", 1)
+    assert victim is attackers[1]
+
+
+def test_stream_table_keeps_proven_clients_and_refuses_when_all_are() -> None:
+    from iiwa_comanip.ui.server import StreamTable
+
+    clock = FakeClock()
+    table = StreamTable(max_clients=2, proven_s=30.0, clock=clock)
+    a, _ = table.admit({"client": ("10.0.0.1", 1)})
+    b, _ = table.admit({"client": ("10.0.0.1", 2)})
+    clock.t += 31.0                                     # both proven
+    c, victim = table.admit({"client": ("10.0.0.2", 1)})
+    assert c is None and victim is None and table.refused == 1
+    assert a is not None and b is not None
+    b.stalled_since_s = clock.t                         # a stalled client is not proven any more
+    c, victim = table.admit({"client": ("10.0.0.2", 1)})
+    assert c is not None and victim is b
+    table.remove(c)
+    table.remove(c)                                     # twice: nothing happens
+    assert table.clients == [a]
