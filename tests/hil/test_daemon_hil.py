@@ -84,7 +84,8 @@ def robot_config_ui(robot_config, tmp_path_factory) -> tuple[Path, dict]:
     """The HIL config (same arm link) with the operator interface on 127.0.0.1:<free port>."""
     _, data = robot_config
     data = json.loads(json.dumps(data))
-    data["ui"].update(enabled=True, bind_host="127.0.0.1", port=_free_tcp_port())
+    # the server process imports FastAPI: ~1 s natively, ~200 s in the VM under software emulation
+    data["ui"].update(enabled=True, bind_host="127.0.0.1", port=_free_tcp_port(), start_timeout_s=60.0 * TIME_SCALE)
     path = tmp_path_factory.mktemp("hil-config-ui") / "robot-hil-ui.toml"
     path.write_text(tomli_w.dumps(data))
     return path, data
@@ -294,6 +295,7 @@ def _ready_checks(daemon: Daemon, t_ready: float, watchdog_s: float) -> None:
 
 
 # ------------------------------------------------------------------ the tests
+@pytest.mark.timeout(int(300 + 30 * TIME_SCALE))   # the UI server's start under emulation (see robot_config_ui)
 def test_ready_then_sigterm_leaves_the_drives_disabled(spawn, sim_arms, robot_config_ui, bus_watch, tmp_path):
     from iiwa_comanip.hw.cia402 import State
     from iiwa_comanip.hw.drives import NMT_STATE_STOPPED, RPDO1_COB_BASE, SYNC_COB_ID

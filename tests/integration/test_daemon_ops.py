@@ -68,7 +68,8 @@ def run_daemon(cfg: Config, tmp_path: Path, *, hardware: Any = None, seconds: fl
 
 
 # ------------------------------------------------------------------ problem 6: the fused pose source starts clean
-def test_fused_mock_daemon_does_not_start_in_pose_stale(tmp_path: Path) -> None:
+@pytest.mark.parametrize("source", ["fused", "external"])
+def test_a_mock_daemon_with_localization_does_not_start_in_pose_stale(tmp_path: Path, source: str) -> None:
     """The mock localization was ticked by the loop only: nothing was sent while the drives started
     (blocking), so the first cycles saw a pose older than external_max_age_s (0.2 s): POSE_STALE in IDLE."""
     states: list[tuple[float, str, str]] = []
@@ -77,7 +78,7 @@ def test_fused_mock_daemon_does_not_start_in_pose_stale(tmp_path: Path) -> None:
         ctl = rt.controller
         states.append((t, ctl.state.value, ctl.fault.message if ctl.fault else ""))
 
-    run_daemon(mock_config(source="fused"), tmp_path, hardware=SlowStart(0.6), seconds=1.5, on_cycle=on_cycle)
+    run_daemon(mock_config(source=source), tmp_path, hardware=SlowStart(0.6), seconds=1.5, on_cycle=on_cycle)
     faults = [s for s in states if s[1] == "FAULT"]
     assert states and not faults, faults[:3]
 

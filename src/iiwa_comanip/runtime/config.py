@@ -254,6 +254,9 @@ class UiSection:
     projector_rotation_deg: int = opt(0, doc="rotation of the projected arrow page", unit="deg",
                                       choices=(0, 90, 180, 270))
     projector_flip: bool = opt(False, doc="mirror the projected page (rear projection)")
+    start_timeout_s: float = opt(60.0, doc="longest wait for the web server process to listen at start-up "
+                                           "(it takes about 1 s; more on a slow board or an emulated test rig)",
+                                 unit="s", lo=1.0, hi=3600.0)
     token_from_env: bool = derived(False)
 
 

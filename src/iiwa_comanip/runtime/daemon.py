@@ -436,7 +436,8 @@ class Daemon:
         ui = self.ui = UiBridge()
         try:
             # returns as soon as the server listens (~1 s); the bound is for a slow machine or test rig
-            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles), ready_timeout_s=60.0)
+            ui.start(ui_cfg, sorted(controller.paths), sorted(controller.profiles),
+                     ready_timeout_s=cfg.ui.start_timeout_s)
             log.info("operator interface: %s/ (projector: %s/projector.html)", ui.url, ui.url)
         except UiError as exc:
             if not opt.ui_optional:
