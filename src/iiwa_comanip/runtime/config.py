@@ -254,6 +254,9 @@ class UiSection:
     projector_rotation_deg: int = opt(0, doc="rotation of the projected arrow page", unit="deg",
                                       choices=(0, 90, 180, 270))
     projector_flip: bool = opt(False, doc="mirror the projected page (rear projection)")
+    link_timeout_s: float = opt(1.0, doc="the tablet and projector show \"no link\" and refuse every command "
+                                "when no fresh status (its stamp advancing) came for this long", unit="s",
+                                lo=0.2, hi=10.0)
     start_timeout_s: float = opt(60.0, doc="longest wait for the web server process to listen at start-up "
                                            "(it takes about 1 s; more on a slow board or an emulated test rig)",
                                  unit="s", lo=1.0, hi=3600.0)
