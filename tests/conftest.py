@@ -6,10 +6,17 @@
 - hypothesis has no deadline (a test never asserts wall-clock time: its default 200 ms per example
   failed on a loaded machine);
 - the ``run_cli`` fixture runs a subcommand and keeps stdout *and* stderr for the assertion message.
+- the daemons the tests start take their CAN channel's instance lock (``runtime.instance``) under
+  ``$RUNTIME_DIRECTORY``: each test session gets a directory of its own, so test runs side by side (other
+  worktrees, CI jobs on one machine) never refuse each other's mock daemons, while two daemons of one
+  test still do. Subprocesses inherit it.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -20,6 +27,19 @@ from iiwa_comanip.timescale import timeout_scale
 
 settings.register_profile("iiwa-comanip", deadline=None)
 settings.load_profile("iiwa-comanip")
+
+_RUNTIME_DIR: list[str] = []
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    d = tempfile.mkdtemp(prefix="iiwa-comanip-test-run-")
+    _RUNTIME_DIR.append(d)
+    os.environ["RUNTIME_DIRECTORY"] = d
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    for d in _RUNTIME_DIR:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -39,7 +39,7 @@ from typing import Any, Literal
 from collections.abc import Mapping
 
 from iiwa_comanip import resources
-from iiwa_comanip.errors import ConfigError, FieldError
+from iiwa_comanip.errors import ConfigError, FieldError, not_utf8_detail
 
 __all__ = [
     "ArmLinkSection", "ArmSection", "AudioSection", "CanSection", "Config", "LedLinesSection", "LedsSection",
@@ -261,6 +261,9 @@ class UiSection:
     link_timeout_s: float = opt(1.0, doc="the tablet and projector show \"no link\" and refuse every command "
                                 "when no fresh status (its stamp advancing) came for this long", unit="s",
                                 lo=0.2, hi=10.0)
+    start_timeout_s: float = opt(60.0, doc="longest wait for the web server process to listen at start-up "
+                                           "(it takes about 1 s; more on a slow board or an emulated test rig)",
+                                 unit="s", lo=1.0, hi=3600.0)
     token_from_env: bool = derived(False)
 
 
@@ -608,6 +611,9 @@ def _read_toml(path: Path, key: str = "(file)", owner: Path | None = None) -> di
                           exc.strerror or str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), "(syntax)", str(path.name), "valid TOML", str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "(encoding)", str(path.name), "UTF-8 text (TOML files are UTF-8)",
+                          not_utf8_detail(exc)) from None
 
 
 def load_tool_file(path: str | os.PathLike[str]) -> ToolFile:
