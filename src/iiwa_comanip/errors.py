@@ -165,6 +165,15 @@ class PosePacketError(PoseStreamError):
         super().__init__(f"pose stream datagram: {reason}" + (f" ({detail})" if detail else ""))
 
 
+class KeyFileError(ComanipError):
+    """An HMAC key file (``arm_link.hmac_key_file``, ``pose.stream_hmac_key_file``) is unusable."""
+
+    def __init__(self, file: str, reason: str) -> None:
+        self.file = file
+        self.reason = reason
+        super().__init__(f"HMAC key file {file}: {reason}")
+
+
 class BenchError(ComanipError):
     """A benchmark part could not run or did not report (``part``: e.g. ``loop 500 Hz``)."""
 

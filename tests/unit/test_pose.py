@@ -217,7 +217,8 @@ def test_fused_polls_a_receiver_on_loopback() -> None:
     from iiwa_comanip.hw.pose_stream import PoseStreamReceiver, PoseStreamSender
     with PoseStreamReceiver("127.0.0.1", 0) as rx, PoseStreamSender("127.0.0.1", rx.port) as tx:
         fp = FusedPose(GEOM, FusionParams(max_age_s=0.5), receiver=rx)
-        tx.send(123.0, 2.0, 1.0, 0.5)
+        for _ in range(3):                    # the receiver adopts a stream after 3 datagrams in order
+            tx.send(123.0, 2.0, 1.0, 0.5)
         for k in range(2000):
             est = fp.update(k * DT, (0.0,) * 4)
             if fp.accepted:

@@ -101,24 +101,33 @@ def _poll_until(rx: ps.PoseStreamReceiver, now_s: float, n_received: int) -> Non
 def test_receiver_counts_and_keeps_newest(link) -> None:
     rx, tx = link
     assert rx.poll(0.0) == 0 and rx.latest() is None and not rx.new
-    tx.send(100.0, 1.0, 2.0, 0.1, age_s=0.0)
-    tx.send(100.05, 1.1, 2.0, 0.1, age_s=0.0)
-    tx.send_raw(b"junk")
-    tx.send_raw(ps.encode_pose(0, 100.0, 9.0, 9.0, 0.0))      # seq 0 again: reordered
-    tx.send(100.1, 1.2, 2.0, 0.1, localized=False)            # lost: counted, not used
-    tx.send(100.15, 1.3, 2.0, 0.1, age_s=0.0)
-    _poll_until(rx, 5.0, 6)
+    n = 0
+
+    def arrive(send, now_s: float) -> None:      # each datagram polled when it arrives (sender clock + 95 s)
+        nonlocal n
+        send()
+        n += 1
+        _poll_until(rx, now_s, n)
+
+    arrive(lambda: tx.send(99.9, 0.8, 2.0, 0.1), 4.9)           # seq 0, 1: held until the 3rd in order
+    arrive(lambda: tx.send(99.95, 0.9, 2.0, 0.1), 4.95)
+    arrive(lambda: tx.send(100.0, 1.0, 2.0, 0.1), 5.0)
+    arrive(lambda: tx.send(100.05, 1.1, 2.0, 0.1), 5.05)
+    arrive(lambda: tx.send_raw(b"junk"), 5.05)
+    arrive(lambda: tx.send_raw(ps.encode_pose(0, 100.0, 9.0, 9.0, 0.0)), 5.06)   # seq 0 again: reordered
+    arrive(lambda: tx.send(100.1, 1.2, 2.0, 0.1, localized=False), 5.1)         # lost: counted, not used
+    arrive(lambda: tx.send(100.15, 1.3, 2.0, 0.1), 5.15)
     s = rx.latest()
     assert s is not None and rx.new
-    assert (s.seq, s.x) == (3, 1.3)            # send_raw does not use the sender's seq
+    assert (s.seq, s.x) == (5, 1.3)            # send_raw does not use the sender's seq
     st_ = rx.stats
-    assert (st_.accepted, st_.bad_size, st_.reordered, st_.not_localized) == (3, 1, 1, 1)
-    assert st_.rejected == 3
-    # all polled at receiver time 5.0: the offset is 5.0 - 100.15 (the datagram sent latest
-    # arrived equally fast), so the newest pose is placed at t = 5.0
-    assert rx.clock_offset_s == pytest.approx(5.0 - 100.15)
-    assert s.t_s == pytest.approx(5.0) and s.recv_s == 5.0
-    rx.poll(5.01)
+    assert (st_.accepted, st_.resync_pending, st_.bad_size, st_.reordered, st_.not_localized) == (3, 2, 1, 1, 1)
+    assert st_.rejected == 5
+    assert st_.as_dict()["received"] == 8 and st_.as_dict()["rejected"] == 5
+    # every datagram arrived equally fast: the offset is 5.0 - 100.0, the pose is placed at its arrival
+    assert rx.clock_offset_s == pytest.approx(5.0 - 100.0)
+    assert s.t_s == pytest.approx(5.15) and s.recv_s == 5.15
+    rx.poll(5.16)
     assert not rx.new and rx.latest() is s
 
 
@@ -126,11 +135,13 @@ def test_receiver_puts_measurement_time_on_its_clock(link) -> None:
     """stamp + age = send time; the offset comes from the fastest datagram; t = stamp + offset - extra."""
     rx, tx = link
     rx.extra_latency_s = 0.01
-    tx.send(50.0, 0, 0, 0, age_s=0.1)         # measured at 50.0, sent at 50.1
-    _poll_until(rx, 1000.1, 1)                # arrives at once: offset = 950
+    for k in range(5):                        # measured at 49.6 + 0.1 k, sent 0.1 s later, arrives at once
+        tx.send(49.6 + 0.1 * k, 0, 0, 0, age_s=0.1)
+        _poll_until(rx, 999.7 + 0.1 * k, k + 1)
+    assert rx.clock_offset_s == pytest.approx(950.0)
     assert rx.latest().t_s == pytest.approx(1000.0 - 0.01)
     tx.send(50.2, 0, 0, 0, age_s=0.1)         # sent at 50.3, arrives 20 ms late
-    _poll_until(rx, 1000.32, 2)
+    _poll_until(rx, 1000.32, 6)
     assert rx.clock_offset_s == pytest.approx(950.0, abs=1e-3)   # kept the fastest (+ drift 1e-3 * 0.22 s)
     assert rx.latest().t_s == pytest.approx(1000.2 - 0.01, abs=1e-3)
 
@@ -138,15 +149,17 @@ def test_receiver_puts_measurement_time_on_its_clock(link) -> None:
 def test_resync_after_silence(link) -> None:
     rx, tx = link
     tx.seq = 1000
-    tx.send(10.0, 1, 0, 0)
-    _poll_until(rx, 0.0, 1)
+    for _ in range(3):
+        tx.send(10.0, 1, 0, 0)
+    _poll_until(rx, 0.0, 3)
     tx.seq = 0                                # sender restarted
     tx.send(0.5, 2, 0, 0)
-    _poll_until(rx, 0.5, 2)
+    _poll_until(rx, 0.5, 4)
     assert rx.stats.reordered == 1            # within resync_after_s: refused
-    tx.send(2.0, 3, 0, 0)                     # seq 1 < 1000 but the stream was silent for 2 s
-    _poll_until(rx, 2.0, 3)
-    assert rx.stats.resyncs == 1 and rx.latest().x == 3
+    tx.send(2.0, 3, 0, 0)                     # seq 1, 2 < 1000 but the stream was silent for 2 s: adopted
+    tx.send(2.0, 3, 0, 0)                     # on the third in order (seq 0, 1, 2)
+    _poll_until(rx, 2.0, 6)
+    assert rx.stats.resyncs == 1 and rx.latest().x == 3 and rx.latest().seq == 2
 
 
 def test_sender_to_closed_port_counts_errors() -> None:
@@ -155,3 +168,76 @@ def test_sender_to_closed_port_counts_errors() -> None:
             tx.send(0.0, 0, 0, 0)
         assert tx.sent + tx.send_errors == 3
         assert tx.seq == 3
+
+
+# ------------------------------------------------------------------ authentic inputs (#14 items 2, 3)
+KEY = bytes(range(100, 132))
+
+
+def test_authenticated_pose_is_the_plain_one_plus_its_tag() -> None:
+    import hashlib
+    import hmac
+
+    auth = ps.encode_pose(7, 1.5, 2.0, -1.0, 0.5, (4e-4, 1e-5, 9e-4, 3e-4), 0.75, age_s=0.02, key=KEY)
+    assert len(auth) == ps.AUTH_PACKET_SIZE == 124
+    assert auth[4] == 2 and auth[:4] == GOLDEN[:4] and auth[5:88] == GOLDEN[5:88]
+    assert struct.unpack("<I", auth[88:92])[0] == zlib.crc32(auth[:88])
+    assert auth[92:] == hmac.new(KEY, auth[:92], hashlib.sha256).digest()
+    assert ps.decode_pose(auth, key=KEY).x == 2.0
+    for bad in (GOLDEN, auth[:-1], ps.encode_pose(7, 1.5, 2.0, -1.0, 0.5, key=bytes(32)), b"\x00" * 92):
+        with pytest.raises(PosePacketError) as exc:
+            ps.decode_pose(bad, key=KEY)
+        assert exc.value.reason == "bad_auth"
+    with pytest.raises(PosePacketError) as exc:
+        ps.decode_pose(auth)
+    assert exc.value.reason == "bad_auth"
+
+
+def _stream(rx, tx, t0: float, n: int, received: int, forge=None) -> int:
+    """n genuine poses at 20 Hz (sender clock 95 s ahead), each polled on arrival; ``forge`` after each."""
+    for k in range(n):
+        t = t0 + 0.05 * k
+        tx.send(t + 95.0, 1.0 + 0.01 * k, 2.0, 0.1)
+        received += 1 + (forge(k, t) if forge else 0)
+        _poll_until(rx, t + 0.001, received)
+    return received
+
+
+def test_attack_one_pose_stamped_1e9_changes_nothing() -> None:
+    """#14 problem 2 rerun on the pose stream: seq + 5, stamp 1e9, valid CRC."""
+    with ps.PoseStreamReceiver("127.0.0.1", 0) as rx, ps.PoseStreamSender("127.0.0.1", rx.port) as tx:
+        n = _stream(rx, tx, 0.0, 20, 0)
+        offset = rx.clock_offset_s
+        tx.send_raw(ps.encode_pose(tx.seq - 1 + 5, 1e9, 9.0, 9.0, 0.0, (1e-8, 0.0, 1e-8, 1e-8)))
+        _stream(rx, tx, 1.0, 40, n + 1)
+        assert rx.stats.bad_stamp == 1 and rx.stats.reordered == 0
+        assert rx.stats.accepted == 60 - 2 and rx.latest().x == pytest.approx(1.39)
+        assert rx.clock_offset_s == pytest.approx(offset, abs=1e-3)
+
+
+@pytest.mark.parametrize("source", ["127.0.0.1", "127.0.0.2"])
+def test_attack_pose_forger_jumping_seq_never_takes_over(source) -> None:
+    with ps.PoseStreamReceiver("127.0.0.1", 0) as rx, ps.PoseStreamSender("127.0.0.1", rx.port) as tx, \
+            ps.PoseStreamSender("127.0.0.1", rx.port, source_host=source) as forger:
+        n = _stream(rx, tx, 0.0, 10, 0)
+        forger.seq = tx.seq + 2**30
+
+        def forge(k, t) -> int:
+            for _ in range(3):
+                forger.send(t + 95.0, 1.19, 2.0, 0.1, (1e-8, 0.0, 1e-8, 1e-8))
+            return 3
+
+        _stream(rx, tx, 0.5, 60, n, forge)
+        s = rx.stats
+        assert s.accepted == 68 and rx.latest().x == pytest.approx(1.59)
+        assert (s.bad_sender if source != "127.0.0.1" else s.seq_jump) == 180
+
+
+def test_keyed_pose_receiver_rejects_the_unkeyed_sender() -> None:
+    with ps.PoseStreamReceiver("127.0.0.1", 0, key=KEY) as rx, \
+            ps.PoseStreamSender("127.0.0.1", rx.port, key=KEY) as tx, ps.PoseStreamSender("127.0.0.1", rx.port) as bad:
+        for k in range(3):
+            tx.send(10.0, 1.0, 2.0, 0.0)
+            bad.send(10.0, 5.0, 5.0, 0.0)
+        _poll_until(rx, 0.0, 6)
+        assert (rx.stats.accepted, rx.stats.bad_auth, rx.latest().x) == (1, 3, 1.0)
