@@ -236,3 +236,24 @@ def test_every_schema_key_is_documented_and_in_the_shipped_file() -> None:
                 continue
             assert f"`{name}.{f.name}`" in doc
             assert re.search(rf"^#?\s*{f.name}\s*=", shipped, re.M), f"{name}.{f.name} not in robot.toml"
+
+
+def test_sender_lists_and_key_files_are_checked(cfgdir: Path) -> None:
+    import os
+
+    e = error_of(edit(cfgdir, 'allowed_senders = ["127.0.0.1"]', 'allowed_senders = ["127.0.0.1", "arm-1.local"]'))
+    assert e.key == "arm_link.allowed_senders[1]" and e.value == "arm-1.local"
+    edit(cfgdir, 'allowed_senders = ["127.0.0.1", "arm-1.local"]', 'allowed_senders = ["10.0.0.0/24"]')
+    e = error_of(edit(cfgdir, 'stream_allowed_senders = ["127.0.0.1"]', "stream_allowed_senders = []"))
+    assert e.key == "pose.stream_allowed_senders"
+    edit(cfgdir, "stream_allowed_senders = []", 'stream_allowed_senders = ["10.0.1.5"]')
+    key = cfgdir / "arm.key"
+    key.write_text("ab" * 32 + "\n")
+    os.chmod(key, 0o644)
+    path = edit(cfgdir, '# hmac_key_file = "/etc/iiwa-comanip/arm_link.key"', 'hmac_key_file = "arm.key"')
+    e = error_of(path)
+    assert e.key == "arm_link.hmac_key_file" and "chmod 600" in e.detail
+    os.chmod(key, 0o600)
+    c = load_config(path, env={})
+    assert c.arm_link.hmac_key_file == key and c.arm_link.allowed_senders == ("10.0.0.0/24",)
+    assert c.pose.stream_allowed_senders == ("10.0.1.5",) and c.pose.stream_hmac_key_file is None

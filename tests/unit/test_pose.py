@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from iiwa_comanip.kinematics.mecanum import MecanumGeometry, ik
-from iiwa_comanip.runtime.pose import (POSE_JUMP, POSE_NAN, POSE_STALE, ExternalMeasurement, ExternalPose,
-                                       FusedPose, FusionParams, OdometryPose, make_pose_source)
+from iiwa_comanip.runtime.pose import (POSE_INCONSISTENT, POSE_JUMP, POSE_NAN, POSE_STALE, ExternalMeasurement,
+                                       ExternalPose, FusedPose, FusionParams, OdometryPose, make_pose_source)
 
 GEOM = MecanumGeometry()
 DT = 0.005
@@ -205,9 +205,10 @@ def test_output_never_jumps(dx: float, dy: float, dyaw: float) -> None:
 def test_make_pose_source_from_config() -> None:
     sec = SimpleNamespace(source="fused", initial_x_m=1.0, initial_y_m=2.0, initial_yaw_deg=90.0,
                           external_max_age_s=0.3, external_required=False, max_jump_m=0.4, max_jump_deg=12.0,
-                          max_correction_m_s=0.05, max_correction_deg_s=3.0)
+                          max_correction_m_s=0.05, max_correction_deg_s=3.0, gate_chi2=20.0, gate_streak=4)
     src = make_pose_source(sec, GEOM)
     assert isinstance(src, FusedPose) and src.params.max_jump_rad == pytest.approx(math.radians(12))
+    assert (src.params.gate_chi2, src.params.gate_streak) == (20.0, 4)
     assert src.update(0.0, (0.0,) * 4).pose == pytest.approx((1.0, 2.0, math.pi / 2))
     assert isinstance(make_pose_source(SimpleNamespace(**{**vars(sec), "source": "odometry"}), GEOM), OdometryPose)
     assert isinstance(make_pose_source(SimpleNamespace(**{**vars(sec), "source": "external"}), GEOM), ExternalPose)
@@ -224,3 +225,69 @@ def test_fused_polls_a_receiver_on_loopback() -> None:
             if fp.accepted:
                 break
         assert est.pose == pytest.approx((2.0, 1.0, 0.5)) and est.faults == ()
+
+
+# ------------------------------------------------------------------ Mahalanobis gate (#14 item 3)
+def _converged(rng: np.random.Generator, params: FusionParams | None = None) -> tuple[FusedPose, float]:
+    """A fused source standing at (1, 2, 0.3), 2 s of 20 Hz poses with 2 cm / 1 deg noise."""
+    fp = FusedPose(GEOM, params or FusionParams(), pose=(1.0, 2.0, 0.3))
+    cov = (4e-4, 0.0, 4e-4, math.radians(1.0) ** 2)
+    t = 0.0
+    for k in range(400):
+        t = k * DT
+        fp.update(t, (0.0,) * 4)
+        if k % 10 == 5:
+            fp.add_measurement(ExternalMeasurement(t, 1.0 + rng.normal(0, 0.02), 2.0 + rng.normal(0, 0.02),
+                                                   0.3 + rng.normal(0, math.radians(1.0)), cov))
+    return fp, t
+
+
+def test_forged_pose_with_a_tiny_covariance_moves_nothing() -> None:
+    """#14 problem 3 rerun: a pose 0.19 m off claiming 0.1 mm accuracy, then a stream of them."""
+    fp, t = _converged(np.random.default_rng(1))
+    before = fp.filter_pose
+    forged = ExternalMeasurement(t, 1.0 + 0.19, 2.0, 0.3, (1e-8, 0.0, 1e-8, 1e-8))
+    fp.add_measurement(forged)
+    assert fp.refused_gate == 1 and fp.filter_pose == before
+    est = fp.update(t + DT, (0.0,) * 4)
+    assert POSE_INCONSISTENT not in _codes(est.faults)          # one refused pose is no fault
+    for k in range(2, 40):
+        tk = t + k * DT
+        fp.add_measurement(ExternalMeasurement(tk, 1.19, 2.0, 0.3, (1e-8, 0.0, 1e-8, 1e-8)))
+        est = fp.update(tk, (0.0,) * 4)
+    assert POSE_INCONSISTENT in _codes(est.faults) and fp.refused_gate == 39
+    assert math.hypot(est.x - 1.0, est.y - 2.0) < 0.02
+    assert fp.as_dict()["refused_gate"] == 39
+    # the forger stops: the genuine stream passes the gate again and the fault condition is gone
+    tk = t + 40 * DT
+    fp.add_measurement(ExternalMeasurement(tk, 1.0, 2.0, 0.3, (4e-4, 0.0, 4e-4, 3e-4)))
+    assert POSE_INCONSISTENT not in _codes(fp.update(tk, (0.0,) * 4).faults)
+
+
+def test_gate_streak_needs_consecutive_refusals() -> None:
+    fp, t = _converged(np.random.default_rng(2), FusionParams(gate_streak=3))
+    codes = []
+    for k in range(1, 13):                # forged, forged, genuine, forged, forged, genuine, ...
+        tk = t + k * DT
+        x = 1.0 if k % 3 == 0 else 1.5 * 0 + 1.25
+        fp.add_measurement(ExternalMeasurement(tk, x, 2.0, 0.3, (4e-4, 0.0, 4e-4, 3e-4)))
+        codes.append(POSE_INCONSISTENT in _codes(fp.update(tk, (0.0,) * 4).faults))
+    assert not any(codes) and fp.refused_gate == 8
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), sigma=st.floats(0.005, 0.05))
+def test_genuine_noise_passes_the_gate(seed: int, sigma: float) -> None:
+    """Poses with the noise their covariance states are refused at the gate's rate (99.9 %: about 1 in
+    1000), never in a streak."""
+    rng = np.random.default_rng(seed)
+    fp = FusedPose(GEOM, FusionParams(), pose=(0.0, 0.0, 0.0))
+    cov = (sigma ** 2, 0.0, sigma ** 2, math.radians(1.0) ** 2)
+    faults = set()
+    for k in range(4000):
+        t = k * DT
+        faults |= _codes(fp.update(t, (0.0,) * 4).faults)
+        if k % 10 == 0:
+            fp.add_measurement(ExternalMeasurement(t, rng.normal(0, sigma), rng.normal(0, sigma),
+                                                   rng.normal(0, math.radians(1.0)), cov))
+    assert fp.refused_gate <= 3 and POSE_INCONSISTENT not in faults

@@ -179,11 +179,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         from iiwa_comanip.calib.sources import ArmLinkSource
         from iiwa_comanip.hw.armlink import ArmLinkReceiver
+        from iiwa_comanip.hw.udp import load_key_file
 
         link = cfg.arm_link
         bind = args.arm_link_bind or link.bind_host
         port = args.arm_link_port or link.port
-        with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names)) as rx:
+        key = load_key_file(link.hmac_key_file) if link.hmac_key_file is not None else None
+        with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names), allowed_senders=link.allowed_senders, key=key,
+                             max_seq_jump=link.max_seq_jump, resync_count=link.resync_datagrams) as rx:
             source = ArmLinkSource(rx, arm, timeout_s=5.0)
             for i, q in enumerate(poses):
                 label = f"pose {i + 1}/{len(poses)}"

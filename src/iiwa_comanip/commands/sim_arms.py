@@ -10,6 +10,9 @@ sends one datagram per arm (``hw/armlink.md``) to ``--host:--port`` (default: th
   optional constant operator push ``--push FX,FY,TZ`` ([N, N, N·m], base frame, at the middle of
   the part) shared by the two grasps (:class:`iiwa_comanip.sim.arms.SimulatedArms`).
 
+With ``[arm_link] hmac_key_file`` in the config every datagram is signed (version 2, ``hw/armlink.md``),
+as the daemon then requires; it must come from an address in the daemon's ``arm_link.allowed_senders``.
+
 The daemon then estimates ``(FX, FY, TZ)`` from the torques as it would on the robot. Runs until
 SIGTERM or SIGINT (or ``--seconds``), then exits 0. Prints ``sim-arms: streaming ...`` on stdout
 once the first samples are sent, for scripts to wait on, and ``sim-arms: stopped ...`` at the end.
@@ -72,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
     from iiwa_comanip.errors import ConfigError
     from iiwa_comanip.hw.armlink import ArmLinkSender
+    from iiwa_comanip.hw.udp import load_key_file
     from iiwa_comanip.model import RobotModel
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.loop import RateLoop
@@ -97,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
     names = tuple(config.robot.arms)                    # the receiver's arm ids: index in this order
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    sender = ArmLinkSender(host, port, arms=names)
+    # signs every datagram when the config names an HMAC key (the daemon then accepts nothing else)
+    key = load_key_file(config.arm_link.hmac_key_file) if config.arm_link.hmac_key_file is not None else None
+    sender = ArmLinkSender(host, port, arms=names, key=key)
     loop = RateLoop(rate_hz, sleep=stop.wait, busy_wait_s=0.0)   # a signal ends the wait at once
     t_end = math.inf if args.seconds is None else args.seconds
     seq = 0

@@ -32,6 +32,7 @@ The receive path reuses one buffer and one numpy view over it, and builds one
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 import zlib
@@ -50,6 +51,8 @@ __all__ = [
     "DEFAULT_ARMS", "ArmSample", "ArmLinkStats", "ArmLinkReceiver", "ArmLinkSender", "encode_sample",
     "decode_sample", "seq_newer",
 ]
+
+log = logging.getLogger(__name__)
 
 #: ``struct`` format of one datagram (little-endian, no padding).
 PACKET_FORMAT = "<4sBBHId7d7dI"
@@ -295,6 +298,9 @@ class ArmLinkReceiver(DatagramReceiver):
                 break
             stats.received += 1
             if not allows(addr[0]):
+                if not stats.bad_sender:
+                    log.warning("arm link: datagram from %s refused: not in the accepted senders (config "
+                                "arm_link.allowed_senders); further ones are only counted (bad_sender)", addr[0])
                 stats.bad_sender += 1
                 continue
             reason = _check(buf, n, n_arms, key, self._floats, self._finite)

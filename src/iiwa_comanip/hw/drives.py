@@ -426,8 +426,14 @@ class WheelDrives:
         self._limit_units = int(cfg.max_wheel_rad_s * scale)
         # Master state.
         self._goal = Goal.DISABLED
-        self._fault_reset_pending = False
+        self._reset_pending = [False] * n   # per drive: a fault-reset pulse (0x80) still to send
+        self._reset_t = -math.inf           # when fault_reset() was called
         self._reset_grace_until = 0.0
+        # non-blocking enable in the loop (begin_enable): deadline, and per drive the last state and when it changed
+        self._enabling = False
+        self._enable_deadline = 0.0
+        self._enable_state = [State.UNKNOWN] * n
+        self._enable_changed_t = [0.0] * n
         self._pdo_live = False      # NMT started: TPDOs expected, monitors armed
         self._running = False       # enable() succeeded: faults quick-stop everything
         self._armed_t = 0.0
@@ -478,6 +484,9 @@ class WheelDrives:
             self._faults[key] = fault
             self._faults_view = tuple(self._faults.values())
         log.warning("drive fault: node %d (%s): %s: %s", node_id, wheel or "bus", code, reason)
+        if self._enabling:                  # a fault ends a non-blocking enable: stand still again
+            self._enabling = False
+            self._goal = Goal.QUICK_STOP
         if self._running and self.config.stop_all_on_fault:
             self._goal = Goal.QUICK_STOP
 
@@ -506,9 +515,9 @@ class WheelDrives:
                                       f"no TPDO (statusword) for more than {cfg.tpdo_timeout_s:g} s")
             if self._heartbeat_dead():
                 self._record(0, FaultCode.CAN_SEND, "master heartbeat producer stopped after a send error")
-        if states and self._running:
+        if states and (self._running or self._enabling):
             in_reset = now < self._reset_grace_until
-            want_enabled = self._goal is Goal.OPERATION_ENABLED
+            want_enabled = self._running and self._goal is Goal.OPERATION_ENABLED
             for i, sw in enumerate(self._statusword):
                 if sw & cia402.SW_FAULT:
                     if in_reset:
@@ -533,8 +542,7 @@ class WheelDrives:
             return
         table = cia402.CONTROLWORD_BY_STATE[self._goal]
         move = self._goal is Goal.OPERATION_ENABLED
-        reset = self._fault_reset_pending
-        self._fault_reset_pending = False
+        reset = self._reset_pending
         statusword = self._statusword
         scale = self._scale
         limit = self._limit_units
@@ -543,8 +551,14 @@ class WheelDrives:
         for i, msg in enumerate(self._rpdo_msgs):
             state = cia402.STATE_BY_LOW_BITS[statusword[i] & 0x7F]
             cw = table[state]
-            if reset and state is State.FAULT:
-                cw = cia402.Command.FAULT_RESET
+            if reset[i]:
+                # one rising edge of bit 7 per fault_reset(); a drive still in its fault reaction gets
+                # it once it is in FAULT (the previous and the next controlword have bit 7 clear)
+                if state is State.FAULT:
+                    cw = cia402.Command.FAULT_RESET
+                    reset[i] = False
+                elif state is not State.FAULT_REACTION_ACTIVE:
+                    reset[i] = False
             velocity = 0
             if move and state is op_enabled:
                 velocity = wheel_to_drive(wheel_rad_s[i], scale[i], limit)
@@ -564,6 +578,8 @@ class WheelDrives:
         """Wheel velocities and states from the latest TPDOs, and the latched faults. Never raises."""
         now = self._clock()
         self._check(now, states=True)
+        if self._enabling:
+            self._advance_enable(now)
         sw = tuple(self._statusword)
         table = cia402.STATE_BY_LOW_BITS
         states = (table[sw[0] & 0x7F], table[sw[1] & 0x7F], table[sw[2] & 0x7F], table[sw[3] & 0x7F])
@@ -579,20 +595,85 @@ class WheelDrives:
         The drives ramp to 0 with the quick-stop deceleration; ``enable`` moves again.
         """
         self._goal = Goal.QUICK_STOP
+        self._enabling = False
         self.send((0.0,) * self._n)
 
     def fault_reset(self) -> None:
         """Clear the latched faults; the next ``send`` carries a fault reset (0x80) to drives
-        in FAULT. The goal is unchanged: after a fault it is quick stop, so ``enable`` is
-        needed to move again. Conditions still present are reported again by ``read``."""
+        in FAULT (to a drive still in FAULT REACTION ACTIVE once it is in FAULT). The goal is
+        unchanged: after a fault it is quick stop, so ``enable`` / ``begin_enable`` is needed to
+        move again. Conditions still present are reported again by ``read`` (a drive still in FAULT
+        once :attr:`fault_reset_done`). A master heartbeat producer that stopped after a send
+        error is restarted. Non-blocking; never raises."""
         with self._faults_lock:
             self._faults.clear()
             self._faults_view = ()
         for i, node in enumerate(self._nodes):
             node.emcy.reset()
             self._last_emcy[i] = ""
-        self._fault_reset_pending = True
-        self._reset_grace_until = self._clock() + self.config.transition_timeout_s
+        self._reset_pending = [True] * self._n
+        self._reset_t = self._clock()
+        self._reset_grace_until = self._reset_t + self.config.transition_timeout_s
+        if self._pdo_live:
+            try:
+                self._start_master_heartbeat()
+            except (can.CanError, OSError) as exc:
+                self._record(0, FaultCode.CAN_SEND, f"restarting the master heartbeat: {exc}")
+
+    @property
+    def fault_reset_done(self) -> bool:
+        """The last :meth:`fault_reset` had its effect: every pulse was sent and every drive has
+        reported since then a state without the fault bit, or ``transition_timeout_s`` has passed
+        (a drive still in FAULT is then latched again as ``fault_bit``)."""
+        if self._clock() >= self._reset_grace_until:
+            return True
+        if any(self._reset_pending):
+            return False
+        t0 = self._reset_t
+        return all(t > t0 and not sw & cia402.SW_FAULT for sw, t in zip(self._statusword, self._tpdo_t))
+
+    @property
+    def enabling(self) -> bool:
+        """A :meth:`begin_enable` is under way."""
+        return self._enabling
+
+    def begin_enable(self, timeout_s: float | None = None) -> None:
+        """Non-blocking :meth:`enable` for the control loop: fault reset, then every following
+        ``send`` moves each drive one transition toward OPERATION ENABLED (zero velocity).
+        ``read`` reports the progress: ``DriveFeedback.enabled`` once all four are there. A drive
+        that stays in one state for ``transition_timeout_s``, or the whole walk taking longer than
+        ``timeout_s`` (default: 4 transitions + 2 TPDO timeouts), is latched as a
+        ``transition_timeout`` fault; any fault ends the walk with the goal quick stop."""
+        cfg = self.config
+        if not self._pdo_live:
+            raise DriveError(0, "not_started", "begin_enable() before start()")
+        t = cfg.timeouts
+        self._running = False
+        self.fault_reset()
+        self._goal = Goal.OPERATION_ENABLED
+        now = self._clock()
+        overall = timeout_s if timeout_s is not None else 4 * t.transition_s + 2 * cfg.tpdo_timeout_s
+        self._enable_deadline = now + overall
+        self._enable_state = [cia402.state_of(sw) for sw in self._statusword]
+        self._enable_changed_t = [now] * self._n
+        self._enabling = True
+
+    def _advance_enable(self, now: float) -> None:
+        states = [cia402.state_of(sw) for sw in self._statusword]
+        if all(st is State.OPERATION_ENABLED for st in states):
+            self._enabling = False
+            self._running = True
+            log.info("wheel drives %s: OPERATION ENABLED again", list(self.config.node_ids))
+            return
+        limit = self.config.transition_timeout_s
+        for i, state in enumerate(states):
+            if state is not self._enable_state[i]:
+                self._enable_state[i] = state
+                self._enable_changed_t[i] = now
+            elif now - self._enable_changed_t[i] > limit or now > self._enable_deadline:
+                err = self._stuck_error(i, state, limit)
+                self._record(err.node_id, FaultCode.TRANSITION_TIMEOUT, err.reason)   # ends the walk
+                return
 
     # ------------------------------------------------------------------ blocking steps
 

@@ -43,6 +43,7 @@ Authenticity (sender address, key, sequence continuity, stamp): :mod:`iiwa_coman
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 import zlib
@@ -59,6 +60,8 @@ __all__ = [
     "PoseSample", "PoseStreamStats", "PoseStreamReceiver", "PoseStreamSender",
     "encode_pose", "decode_pose",
 ]
+
+log = logging.getLogger(__name__)
 
 #: ``struct`` format of one datagram (little-endian, no padding).
 PACKET_FORMAT = "<4sBBHI9dfI"
@@ -283,6 +286,9 @@ class PoseStreamReceiver(DatagramReceiver):
                 break
             stats.received += 1
             if not allows(addr[0]):
+                if not stats.bad_sender:
+                    log.warning("pose stream: datagram from %s refused: not in the accepted senders (config "
+                                "pose.stream_allowed_senders); further ones are only counted (bad_sender)", addr[0])
                 stats.bad_sender += 1
                 continue
             reason, fields = _check(buf, n, key)

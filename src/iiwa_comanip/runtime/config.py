@@ -262,6 +262,17 @@ class ArmLinkSection:
 
     bind_host: str = opt("127.0.0.1", doc="address the receiver binds")
     port: int = opt(30300, doc="UDP port of the receiver", lo=1, hi=65535)
+    allowed_senders: tuple[str, ...] = opt(("127.0.0.1",), doc="source addresses accepted (IP addresses or "
+                                           "networks such as \"10.0.0.0/24\"); datagrams from others are "
+                                           "counted (bad_sender) and dropped", min_length=1)
+    max_seq_jump: int = opt(100, doc="largest forward sequence jump accepted while an arm's stream is live; "
+                            "a larger one needs the arm silent for arm_sample_max_age_s and resync_datagrams "
+                            "in order (hw/armlink.md)", unit="datagrams", lo=1, hi=100_000)
+    resync_datagrams: int = opt(3, doc="consecutive in-order datagrams that (re)synchronize an arm's stream",
+                                unit="datagrams", lo=1, hi=16)
+    hmac_key_file: Path | None = opt(None, doc="file with the HMAC-SHA256 key (hex, chmod 600): every datagram "
+                                     "must then be authenticated (version 2); absent: no authentication",
+                                     exists="file")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -307,6 +318,21 @@ class PoseSection:
                                              "at send time)", unit="s", lo=0.0, hi=2.0)
     stream_bind_host: str = opt("0.0.0.0", doc="address the external pose receiver binds (hw/pose_stream.md)")
     stream_port: int = opt(30310, doc="UDP port of the external pose receiver", lo=1, hi=65535)
+    stream_allowed_senders: tuple[str, ...] = opt(("127.0.0.1",), doc="source addresses of the localization "
+                                                  "system (IP addresses or networks); others are counted "
+                                                  "(bad_sender) and dropped", min_length=1)
+    stream_max_seq_jump: int = opt(100, doc="largest forward sequence jump accepted while the pose stream is "
+                                   "live (hw/pose_stream.md)", unit="datagrams", lo=1, hi=100_000)
+    stream_resync_datagrams: int = opt(3, doc="consecutive in-order datagrams that (re)synchronize the pose "
+                                       "stream (after 1 s of silence)", unit="datagrams", lo=1, hi=16)
+    stream_hmac_key_file: Path | None = opt(None, doc="file with the HMAC-SHA256 key of the pose stream (hex, "
+                                            "chmod 600); absent: no authentication", exists="file")
+    gate_chi2: float = opt(25.0, doc="fused: an external pose whose Mahalanobis distance² to the prediction "
+                           "(3 degrees of freedom) exceeds this is refused and counted (16.27: 99.9 %, "
+                           "25: 1 in 65 000)",
+                           lo=1.0, hi=1000.0)
+    gate_streak: int = opt(5, doc="fused: this many refused poses in a row are a fault (POSE_INCONSISTENT)",
+                           unit="poses", lo=1, hi=1000)
     max_jump_m: float = opt(0.3, doc="an external pose farther than this from the estimate is refused "
                                      "(fault)", unit="m", lo=0.0, hi=10.0, lo_open=True)
     max_jump_deg: float = opt(10.0, doc="an external yaw farther than this from the estimate is refused "
@@ -636,7 +662,31 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def _check_input_security(cfg: Config, ctx: _Ctx) -> None:
+    """Sender lists parse as addresses or networks; key files hold a usable key (hw/udp.py)."""
+    from iiwa_comanip.errors import KeyFileError
+    from iiwa_comanip.hw.udp import SenderFilter, load_key_file
+
+    for key, senders in (("arm_link.allowed_senders", cfg.arm_link.allowed_senders),
+                         ("pose.stream_allowed_senders", cfg.pose.stream_allowed_senders)):
+        for i, text in enumerate(senders):
+            try:
+                SenderFilter([text])
+            except ValueError:
+                raise ctx.error(f"{key}[{i}]", text, "an IP address or network (\"10.0.0.7\", \"10.0.0.0/24\")") \
+                    from None
+    for key, path in (("arm_link.hmac_key_file", cfg.arm_link.hmac_key_file),
+                      ("pose.stream_hmac_key_file", cfg.pose.stream_hmac_key_file)):
+        if path is not None:
+            try:
+                load_key_file(path)
+            except KeyFileError as exc:
+                raise ctx.error(key, str(path), "a key file: hex digits of >= 16 bytes, chmod 600",
+                                exc.reason) from None
+
+
 def _cross_checks(cfg: Config, ctx: _Ctx) -> None:
+    _check_input_security(cfg, ctx)
     seen: dict[str, str] = {}
     for name, arm in cfg.robot.arms.items():
         for j in arm.joints:

@@ -181,6 +181,8 @@ class Controller:
         self._events: list[FeedbackEvent] = []
         self.last_output: CycleOutputs | None = None
         self._conditions_clear = True
+        #: the supervisor's objection in the last cycle (None: nothing would latch a fault now)
+        self.condition: Fault | None = None
 
     # ------------------------------------------------------------------ commands
     def start(self, path_name: str, route: str = "forward", profile: str | None = None,
@@ -286,7 +288,8 @@ class Controller:
             self.last_command_result = {"kind": "reset", "accepted": True, "reason": "no fault to reset"}
             return
         if not self._conditions_clear:
-            msg = f"fault condition still present: {self.fault.message if self.fault else ''}"
+            still = self.condition or self.fault
+            msg = f"fault condition still present: {still.code.value + ': ' + still.message if still else ''}"
             self.last_command_result = {"kind": "reset", "accepted": False, "reason": msg}
             log.warning("reset refused: %s", msg)
             return
@@ -307,7 +310,8 @@ class Controller:
 
     def latch(self, code: FaultCode, message: str, t_s: float = 0.0) -> None:
         """Latch a fault from outside the cycle (e.g. an exception caught by the daemon)."""
-        self._latch(Fault(code, message, t_s))
+        self.condition = Fault(code, message, t_s)
+        self._latch(self.condition)
         self._conditions_clear = False
 
     # ------------------------------------------------------------------ the cycle
@@ -384,6 +388,7 @@ class Controller:
             pose_faults=inp.pose_faults, comanipulating=comanip, deviation_m=deviation,
             lane_half_width_m=mission.lane_half_width_m if mission else math.inf))
         self._conditions_clear = fault is None
+        self.condition = fault
         if fault is not None and self.state is not ControllerState.FAULT:
             self._latch(fault)
 

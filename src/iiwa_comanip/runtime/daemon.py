@@ -33,10 +33,11 @@ from typing import Any, Callable
 # tick 0 with the drives already enabled: ~10 ms here, 1.2 s in the HIL VM (> the drives' RPDO timeout).
 import numpy.ma  # noqa: E402,F401  (imported at start-up instead)
 
-from iiwa_comanip.errors import DriveError, HardwareError, StartRefused, UiError
+from iiwa_comanip.errors import HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
 from iiwa_comanip.layers.feedback import FeedbackEvent
 from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
+from iiwa_comanip.runtime.recovery import ResetSequence
 from iiwa_comanip.runtime.supervisor import FaultCode
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,7 @@ log = logging.getLogger(__name__)
 CUE_KIND = {FeedbackEvent.START: "start", FeedbackEvent.DESTINATION_REACHED: "arrived",
             FeedbackEvent.CANCELLED: "cancelled", FeedbackEvent.FAULT: "fault"}
 _CAN_CODES = {DriveFaultCode.CAN_SEND, DriveFaultCode.BUS_ERROR}
+_STILL = (0.0, 0.0, 0.0, 0.0)
 _INPUT_FAULTS = {FaultCode.ARM_STALE, FaultCode.ARM_MALFORMED, FaultCode.DRIVE_FAULT, FaultCode.CAN_ERROR,
                  FaultCode.LOOP_OVERRUN, FaultCode.INTERNAL}
 
@@ -87,6 +89,8 @@ class Runtime:
         self._quick_stopped = False
         self._t0: float | None = None
         self._last_result: dict[str, Any] | None = None
+        self._reset: ResetSequence | None = None       #: an operator Reset in progress (runtime.recovery)
+        self._t_s = 0.0                                 #: loop time of the current cycle [s]
         self._status_period_s = 1.0
         self._next_status_t = 0.0
         self.healthy = False
@@ -105,11 +109,18 @@ class Runtime:
             except StartRefused:
                 pass                                     # the reason is in last_command_result
         elif kind == "cancel":
+            if self._reset is not None:
+                self._last_result = self._reset.abort("cancelled by the operator")
+                self._reset = None
             ctl.cancel()
         elif kind == "reset":
+            if was_fault:
+                # drives' fault reset, wait for no objection, re-enable, then the controller (runtime.recovery)
+                self._reset = ResetSequence(self.hw.drives, ctl, self._t_s, cmd_id=cmd_id)
+                self._last_result = {"id": cmd_id, "kind": "reset", "accepted": True,
+                                     "reason": "reset in progress: fault reset sent to the drives"}
+                return
             ctl.reset()
-            if was_fault and ctl.state is ControllerState.IDLE:
-                self._reenable_drives()
         elif kind == "profile":
             ctl.set_profile(str(args.get("profile")))
         else:
@@ -119,15 +130,23 @@ class Runtime:
         res["id"] = cmd_id
         self._last_result = res
 
-    def _reenable_drives(self) -> None:
-        drives = self.hw.drives
-        try:
-            drives.fault_reset()
-            drives.enable()
-            self._quick_stopped = False
-        except DriveError as exc:
-            log.error("re-enabling the drives after reset failed: %s", exc)
-            self.controller.latch(FaultCode.DRIVE_FAULT, str(exc))
+    def _step_reset(self, t_s: float, drives_enabled: bool) -> None:
+        """One cycle of an operator Reset in progress (after ``Controller.step``)."""
+        assert self._reset is not None
+        res = self._reset.step(t_s, drives_enabled)
+        if res is not None:
+            self._reset = None
+            self._last_result = res
+            if self.controller.state is ControllerState.IDLE:
+                self._quick_stopped = False
+
+    def input_stats(self) -> dict[str, dict[str, int]]:
+        """Every input's reject counters by name (``Hardware.inputs``, and the pose source's own)."""
+        out = {name: stats.as_dict() for name, stats in getattr(self.hw, "inputs", {}).items()}
+        as_dict = getattr(self.pose_source, "as_dict", None)
+        if as_dict is not None:
+            out["pose_source"] = as_dict()
+        return out
 
     # ------------------------------------------------------------------ the cycle
     def cycle(self, t_s: float) -> CycleOutputs:
@@ -138,6 +157,9 @@ class Runtime:
             self.exceptions += 1
             log.exception("exception in the control cycle; latching a fault and stopping")
             self.controller.latch(FaultCode.INTERNAL, f"{type(exc).__name__}: {exc}", t_s)
+            if self._reset is not None:
+                self._last_result = self._reset.abort(f"exception in the control cycle: {exc}")
+                self._reset = None
             self._stop_drives()
             raise_out = self.last
             return raise_out if raise_out is not None else self.controller.step(
@@ -153,6 +175,7 @@ class Runtime:
     def _cycle(self, t_s: float) -> CycleOutputs:
         hw = self.hw
         ctl = self.controller
+        self._t_s = t_s
         if self.ui is not None:
             for cmd in self.ui.poll_commands():
                 self.apply_command(cmd.kind, cmd.args, cmd.id)
@@ -180,7 +203,10 @@ class Runtime:
                                    pose_faults=est.faults))
         if out.quick_stop and not self._quick_stopped:
             self._stop_drives()
-        hw.drives.send(out.wheel_rad_s)
+        resetting = self._reset is not None
+        if resetting:
+            self._step_reset(t_s, fb.enabled)
+        hw.drives.send(_STILL if resetting else out.wheel_rad_s)
         hw.leds.set(out.leds)
         for ev in out.events:
             hw.audio.play(ev)
@@ -237,6 +263,7 @@ class Runtime:
         st["last_command_result"] = self._last_result
         st["stamp"] = t_s
         st["healthy"] = self.healthy
+        st["inputs"] = self.input_stats()
         return st
 
     def status_line(self) -> str:
@@ -398,7 +425,8 @@ class Daemon:
                 if self.runtime is not None:
                     ctl = self.runtime.controller
                     extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
-                             "faults": [ctl.fault.as_dict()] if ctl.fault else []}
+                             "faults": [ctl.fault.as_dict()] if ctl.fault else [],
+                             "inputs": self.runtime.input_stats()}
                 self.summary = recorder.close(**extra)
             if ui is not None:
                 ui.stop()

@@ -24,6 +24,7 @@ from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
+from iiwa_comanip.hw.udp import InputStats, load_key_file
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +120,7 @@ class MockWorld:
 
     def __init__(self, model: Any, tools: Any, mock_drives: Any, drive_cfg: DriveConfig, geometry: Any,
                  arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None,
-                 pose_port: int | None = None) -> None:
+                 pose_port: int | None = None, arm_key: bytes | None = None, pose_key: bytes | None = None) -> None:
         import numpy as np
 
         from iiwa_comanip.sim.arms import PartParams, SimulatedArms
@@ -130,7 +131,7 @@ class MockWorld:
         self.plant = PlatformPlant(PlatformParams.from_geometry(geometry), params.start_pose)
         self.arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=params.torque_noise_nm,
                                   torque_bias_nm=params.torque_bias_nm, rng=np.random.default_rng(params.seed))
-        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
+        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names), key=arm_key)
         self.operator = operator
         self.period_s = 1.0 / rate_hz
         #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one
@@ -138,7 +139,7 @@ class MockWorld:
         if pose_port is not None:
             from iiwa_comanip.hw.pose_stream import PoseStreamSender
 
-            self.pose_sender = PoseStreamSender("127.0.0.1", pose_port)
+            self.pose_sender = PoseStreamSender("127.0.0.1", pose_port, key=pose_key)
         self._pose_period_s = 0.05
         self._next_pose_t = 0.0
         self.arm_link_enabled = True          #: tests cut the arm link by clearing this
@@ -148,8 +149,10 @@ class MockWorld:
         self.t_s = 0.0
 
     def start(self) -> None:
-        """Send the first arm samples (the daemon waits for them before READY)."""
-        self.tick(0.0)
+        """Send the first arm samples (the daemon waits for them before READY; the receiver adopts a
+        stream after ``arm_link.resync_datagrams`` in order, at most 16)."""
+        for _ in range(16):
+            self.tick(0.0)
 
     def stop(self) -> None:
         self.sender.close()
@@ -194,6 +197,9 @@ class Hardware:
     world: MockWorld | None = None
     #: external localization stream (``[pose] source = "external" | "fused"``), else None
     pose_receiver: Any = None
+    #: every input's reject counters by name (``hw.udp.InputStats``: live objects with ``as_dict()``), shown
+    #: in the daemon's status and summary as ``inputs``: "arm_link", "pose_stream", ...
+    inputs: dict[str, InputStats] = field(default_factory=dict)
     _closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -247,10 +253,17 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
 
         mock = MockDrives(mock_bus, dcfg).start()
         arm_host, arm_port = "127.0.0.1", 0
+    al, ps = config.arm_link, config.pose
+    # the mock world sends on loopback: there, loopback is the one accepted sender
+    arm_senders = al.allowed_senders if mode == "real" else ("127.0.0.1",)
+    pose_senders = ps.stream_allowed_senders if mode == "real" else ("127.0.0.1",)
     try:
+        arm_key = load_key_file(al.hmac_key_file) if al.hmac_key_file is not None else None
+        pose_key = load_key_file(ps.stream_hmac_key_file) if ps.stream_hmac_key_file is not None else None
         drives = WheelDrives(bus, dcfg)
         arm_link = ArmLinkReceiver(arm_host, arm_port, arms=arms,
-                                   max_age_s=config.safety.arm_sample_max_age_s)
+                                   max_age_s=config.safety.arm_sample_max_age_s, allowed_senders=arm_senders,
+                                   key=arm_key, max_seq_jump=al.max_seq_jump, resync_count=al.resync_datagrams)
         leds: LedBackend
         if mode == "real" and config.leds.backend == "gpiod":
             leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
@@ -269,19 +282,25 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
             mock_bus.shutdown()
         raise
     hw = Hardware(bus, drives, arm_link, leds, audio, mode, mock_bus=mock_bus, mock_drives=mock)
+    hw.inputs["arm_link"] = arm_link.stats
     if config.pose.source != "odometry":
         from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
 
-        host, port = (config.pose.stream_bind_host, config.pose.stream_port) if mode == "real" else ("127.0.0.1", 0)
+        host, port = (ps.stream_bind_host, ps.stream_port) if mode == "real" else ("127.0.0.1", 0)
         try:
-            hw.pose_receiver = PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
+            hw.pose_receiver = PoseStreamReceiver(
+                host, port, extra_latency_s=ps.external_latency_s, allowed_senders=pose_senders, key=pose_key,
+                max_seq_jump=ps.stream_max_seq_jump, resync_count=ps.stream_resync_datagrams,
+                max_delay_s=ps.external_max_age_s)
         except BaseException:
             hw.close()
             raise
+        hw.inputs["pose_stream"] = hw.pose_receiver.stats
     if mode == "mock":
         hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
                              world or MockWorldParams(), operator,
-                             pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None)
+                             pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None,
+                             arm_key=arm_key, pose_key=pose_key)
     return hw
 
 

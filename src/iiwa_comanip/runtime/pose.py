@@ -12,8 +12,9 @@ speeds (FL, FR, RR, RL) [rad/s]; ``None`` = no feedback this cycle (the last spe
 A source built with a ``receiver`` (:class:`~iiwa_comanip.hw.pose_stream.PoseStreamReceiver`)
 polls it in ``update``; the simulator calls :meth:`add_measurement` directly.
 ``faults`` are readable strings for ``SafetyInputs.pose_faults``, each starting with a code:
-``POSE_STALE``, ``POSE_JUMP``, ``POSE_NAN``. A refused measurement is reported in the cycle after
-it arrived (the supervisor latches it); staleness is reported for as long as it lasts.
+``POSE_STALE``, ``POSE_JUMP``, ``POSE_NAN``, ``POSE_INCONSISTENT``. A refused measurement is reported
+in the cycle after it arrived (the supervisor latches it); staleness and an inconsistent streak are
+reported for as long as they last.
 
 Odometry (:class:`OdometryPose`)
 --------------------------------
@@ -50,6 +51,14 @@ datagram's covariance (floored at ``min_var_m2`` / ``min_var_rad2``).
 
 **Gating**: ``|e_xy| > max_jump_m`` or ``|e_θ| > max_jump_rad`` refuses the pose (``POSE_JUMP``);
 a NaN pose is refused (``POSE_NAN``); a pose stamped before the buffer is dropped and counted.
+A pose that disagrees with the odometric prediction beyond the two covariances together
+(Mahalanobis gate, ``d² = eᵀ S⁻¹ e > gate_chi2``; χ² with 3 degrees of freedom: 16.27 = 99.9 %,
+25 = 1 - 1.5e-5; 16.27 refused 8 of 8500 genuine poses of the localization sweep of
+``tests/integration/test_localization_controller.py`` and one of them raised seed 6's error from
+2.9 to 3.1 cm, 25 refused none) is refused and counted (:attr:`FusedPose.refused_gate`) without a fault: one
+outlier (or one forged pose claiming a tiny covariance) moves nothing. ``gate_streak`` refused
+poses in a row, with none accepted in between, are ``POSE_INCONSISTENT``, reported until a pose
+passes the gate again.
 
 **No jumps**: the output is ``filter pose + offset``. When an update moves the filter's current
 pose by Δ, ``offset -= Δ`` keeps the output where it was; each cycle ``offset`` shrinks toward 0
@@ -72,7 +81,7 @@ import numpy as np
 from iiwa_comanip.kinematics.mecanum import MecanumGeometry, fk, integrate_odometry
 
 __all__ = [
-    "POSE_STALE", "POSE_JUMP", "POSE_NAN",
+    "POSE_STALE", "POSE_JUMP", "POSE_NAN", "POSE_INCONSISTENT",
     "ExternalMeasurement", "PoseEstimate", "PoseSource", "FusionParams",
     "OdometryPose", "ExternalPose", "FusedPose", "make_pose_source",
 ]
@@ -80,6 +89,7 @@ __all__ = [
 POSE_STALE = "POSE_STALE"
 POSE_JUMP = "POSE_JUMP"
 POSE_NAN = "POSE_NAN"
+POSE_INCONSISTENT = "POSE_INCONSISTENT"
 
 Pose = tuple[float, float, float]
 _TWO_PI = 2.0 * math.pi
@@ -175,6 +185,10 @@ class FusionParams:
     estimate_scale: bool = True
     min_var_m2: float = 1e-6
     min_var_rad2: float = 1e-6
+    #: Mahalanobis gate on the innovation (χ², 3 degrees of freedom; inf: no gate) and the number of
+    #: consecutive refused poses that is a fault (``POSE_INCONSISTENT``)
+    gate_chi2: float = 25.0
+    gate_streak: int = 5
 
     def __post_init__(self) -> None:
         for name in ("max_age_s", "max_jump_m", "max_jump_rad", "max_correction_m_s", "max_correction_rad_s",
@@ -182,6 +196,10 @@ class FusionParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"FusionParams.{name} = {v!r}: a finite number > 0")
+        if not self.gate_chi2 > 0.0:
+            raise ValueError(f"FusionParams.gate_chi2 = {self.gate_chi2!r}: a number > 0 (inf: no gate)")
+        if self.gate_streak < 1:
+            raise ValueError(f"FusionParams.gate_streak = {self.gate_streak!r}: at least 1")
 
     @classmethod
     def from_config(cls, section: Any, **overrides: Any) -> FusionParams:
@@ -190,7 +208,8 @@ class FusionParams:
             max_age_s=section.external_max_age_s, required=section.external_required,
             max_jump_m=section.max_jump_m, max_jump_rad=math.radians(section.max_jump_deg),
             max_correction_m_s=section.max_correction_m_s,
-            max_correction_rad_s=math.radians(section.max_correction_deg_s))
+            max_correction_rad_s=math.radians(section.max_correction_deg_s),
+            gate_chi2=section.gate_chi2, gate_streak=section.gate_streak)
         kw.update(overrides)
         return cls(**kw)
 
@@ -283,6 +302,10 @@ class ExternalPose:
         self._pose = (m.x, m.y, _wrap(m.yaw))
         self._t_m = m.t_s
 
+    def as_dict(self) -> dict[str, int]:
+        """Measurement counters for the daemon's status (``inputs["pose_source"]``)."""
+        return {"refused": self.refused}
+
     def update(self, t_s: float, wheel_rad_s: Sequence[float] | None = None) -> PoseEstimate:
         if self.receiver is not None and self.receiver.poll(t_s) and self.receiver.new:
             self.add_measurement(ExternalMeasurement.from_sample(self.receiver.latest()))
@@ -323,12 +346,20 @@ class FusedPose:
         self.accepted = 0
         self.refused_jump = 0
         self.refused_nan = 0
+        self.refused_gate = 0                 #: refused by the Mahalanobis gate
         self.too_old = 0
+        self._gate_refused_in_a_row = 0
         self._init_cov(scales=True)
         if pose is not None:
             self.reset(pose)
 
     # ---- state -------------------------------------------------------------------------
+    def as_dict(self) -> dict[str, int]:
+        """Measurement counters for the daemon's status (``inputs["pose_source"]``)."""
+        return {"accepted": self.accepted, "refused_jump": self.refused_jump, "refused_nan": self.refused_nan,
+                "refused_gate": self.refused_gate, "too_old": self.too_old,
+                "gate_refused_in_a_row": self._gate_refused_in_a_row}
+
     @property
     def scales(self) -> tuple[float, float, float]:
         """Estimated ratio of true to odometric twist (s_x, s_y, s_ω); 1 = no slip."""
@@ -352,10 +383,11 @@ class FusedPose:
 
     def reset(self, pose: Sequence[float], std_xy_m: float = 0.05, std_yaw_rad: float = math.radians(2.0)) -> None:
         """Set the pose, with its uncertainty (std [m], [rad]); the scales and their uncertainty are
-        kept; clears the history and the offset."""
+        kept; clears the history, the offset and the gate's streak."""
         self.X[0], self.X[1], self.X[2] = float(pose[0]), float(pose[1]), _wrap(float(pose[2]))
         self._init_cov(False, std_xy_m, std_yaw_rad)
         self._offset = [0.0, 0.0, 0.0]
+        self._gate_refused_in_a_row = 0
         self._count = 0
         self._initialized = True
         if self._t is not None:
@@ -450,8 +482,16 @@ class FusedPose:
                       [0.0, 0.0, max(vth, p.min_var_rad2)]])
         P = self.P
         S = P[:3, :3] + R
+        e = np.array([ex, ey, eth])
+        if p.gate_chi2 != math.inf:
+            d2 = float(e @ np.linalg.solve(S, e))
+            if not d2 <= p.gate_chi2:
+                self.refused_gate += 1
+                self._gate_refused_in_a_row += 1
+                return
+        self._gate_refused_in_a_row = 0
         K = np.linalg.solve(S, P[:3, :]).T          # = P[:, :3] S^-1 (P, S symmetric)
-        delta = K @ np.array([ex, ey, eth])
+        delta = K @ e
         self.P = P - K @ P[:3, :]
         self.P = 0.5 * (self.P + self.P.T)
         if p.estimate_scale:
@@ -518,6 +558,9 @@ class FusedPose:
         age = t_s - self._t_m
         if p.required and age > p.max_age_s:
             faults.append(f"{POSE_STALE}: external pose {age:.3f} s old (max {p.max_age_s:.3f} s)")
+        if self._gate_refused_in_a_row >= p.gate_streak:
+            faults.append(f"{POSE_INCONSISTENT}: {self._gate_refused_in_a_row} external poses in a row disagree "
+                          f"with odometry beyond their covariance (Mahalanobis d^2 > {p.gate_chi2:g})")
         if not self._initialized:
             return PoseEstimate(math.nan, math.nan, math.nan, tuple(faults), age)
         return PoseEstimate(float(self.X[0] + o[0]), float(self.X[1] + o[1]), _wrap(float(self.X[2] + o[2])),

@@ -439,7 +439,9 @@ class Simulation:
         try:
             mock = MockDrives(mock_bus, dcfg, clock=clock, tick_s=None).start()
             drives = WheelDrives(bus, dcfg, clock=clock)
-            link = ArmLinkReceiver("127.0.0.1", 0, arms=arms, max_age_s=cfg.safety.arm_sample_max_age_s)
+            # its own sender on loopback: the stream is adopted on its first datagram (lock-step from cycle 1)
+            link = ArmLinkReceiver("127.0.0.1", 0, arms=arms, max_age_s=cfg.safety.arm_sample_max_age_s,
+                                   resync_count=1)
         except BaseException:
             for closer in (getattr(drives, "close", None), getattr(mock, "stop", None),
                            getattr(link, "close", None), bus.shutdown, mock_bus.shutdown):

@@ -160,6 +160,7 @@ class UiStatus(TypedDict, total=False):
     events: list[CueEvent]
     last_command_result: CommandResult | None
     stamp: float
+    inputs: dict[str, dict[str, int]]    # reject counters per input (arm_link, pose_stream, ...)
 
 
 # --------------------------------------------------------------------------- config
