@@ -68,17 +68,17 @@ def get_status(url: str) -> dict:
 
 
 def wait_ready_or_xfail(url: str) -> dict:
-    """IDLE, after a Reset if the daemon came up faulted; xfail (with the daemon's reason) if it stays faulted."""
+    """IDLE, after a Reset if the daemon came up faulted (the mock drives' RPDO timeout can fire while the UI
+    server process starts: the daemon enables the drives first); the Reset must clear it (#14 item 1)."""
     st = get_status(url)
     if st["state"] == "FAULT":
         httpx.post(url + "/api/reset", headers=AUTH)
-        time.sleep(1.0)
-        st = get_status(url)
-    if st["state"] != "IDLE":
-        faults = "; ".join(f"{f['code']}: {f['message'][:120]}" for f in st.get("faults", []))
-        pytest.xfail(f"the mock daemon is not IDLE after start-up and a Reset ({st['state']}: {faults}); "
-                     "known cause: the daemon enables the drives before it starts the UI server, so the "
-                     "mock drives' RPDO timeout fires while the server process starts")
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end and (st := get_status(url))["state"] == "FAULT":
+            time.sleep(0.2)
+    faults = "; ".join(f"{f['code']}: {f['message'][:120]}" for f in st.get("faults", []))
+    assert st["state"] == "IDLE", f"not IDLE after start-up and a Reset ({st['state']}: {faults}; " \
+                                  f"{st.get('last_command_result')})"
     return st
 
 
