@@ -209,3 +209,46 @@ def test_pose_forger_racing_the_genuine_sequence(config) -> None:
     finally:
         forger.close()
         rig.close()
+
+
+def test_mock_hardware_uses_the_configured_keys_on_both_sides(tmp_path) -> None:
+    """``--hw mock`` with both key files: the mock world signs, the receivers require it."""
+    import os
+    import shutil
+
+    from iiwa_comanip import resources
+    from iiwa_comanip.runtime.controller import build_controller
+    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
+
+    cfg_dir = tmp_path / "config"
+    shutil.copytree(resources.config_dir(), cfg_dir, ignore=shutil.ignore_patterns("runs"))
+    for name in ("arm.key", "pose.key"):
+        (cfg_dir / name).write_text(os.urandom(32).hex())
+        os.chmod(cfg_dir / name, 0o600)
+    robot = cfg_dir / "robot.toml"
+    text = robot.read_text()
+    text = text.replace('# hmac_key_file = "/etc/iiwa-comanip/arm_link.key"', 'hmac_key_file = "arm.key"')
+    text = text.replace('# stream_hmac_key_file = "/etc/iiwa-comanip/pose_stream.key"',
+                        'stream_hmac_key_file = "pose.key"')
+    text = text.replace('source = "odometry"', 'source = "fused"')
+    robot.write_text(text)
+    cfg = load_config(robot, env={})
+    ctl = build_controller(cfg)
+    hw = open_hardware(cfg, "mock", model=ctl.model, tools=ctl.tools, geometry=ctl.params.geometry,
+                       world=MockWorldParams(start_pose=tuple(ctl.paths["paper_route"].poses[0])))
+    try:
+        assert hw.arm_link.authenticated and hw.pose_receiver.authenticated
+        hw.world.start()
+        assert wait_for_arm_samples(hw.arm_link, ctl.arms, 5.0)
+        import time
+        for _ in range(200):
+            hw.world.tick(0.005)
+            hw.pose_receiver.poll(time.monotonic())
+            if hw.pose_receiver.latest() is not None:
+                break
+            time.sleep(0.005)
+        assert hw.pose_receiver.latest() is not None
+        assert hw.inputs["arm_link"].bad_auth == 0 and hw.inputs["pose_stream"].bad_auth == 0
+        assert set(hw.inputs) == {"arm_link", "pose_stream"}
+    finally:
+        hw.close()

@@ -125,3 +125,30 @@ def test_sigterm_ends_it_with_exit_0(receiver):
     assert proc.returncode == 0, err
     assert out.startswith("sim-arms: stopped after ")
     assert _drain(receiver)
+
+
+def test_signs_with_the_configured_key(receiver, tmp_path):
+    """With ``arm_link.hmac_key_file`` in the config, every datagram is version 2 with a valid tag."""
+    import os
+    import shutil
+
+    from iiwa_comanip import resources
+    from iiwa_comanip.hw.armlink import AUTH_PACKET_SIZE
+
+    cfg = tmp_path / "config"
+    shutil.copytree(resources.config_dir(), cfg, ignore=shutil.ignore_patterns("runs"))
+    key = bytes(range(32))
+    (cfg / "arm.key").write_text(key.hex() + "\n")
+    os.chmod(cfg / "arm.key", 0o600)
+    robot = cfg / "robot.toml"
+    robot.write_text(robot.read_text().replace('# hmac_key_file = "/etc/iiwa-comanip/arm_link.key"',
+                                               'hmac_key_file = "arm.key"'))
+    port = receiver.getsockname()[1]
+    assert cli.main(["sim-arms", "--config", str(robot), "--port", str(port), "--rate", "100",
+                     "--seconds", "0.05"]) == 0
+    datagrams = _drain(receiver)
+    assert datagrams and all(len(d) == AUTH_PACKET_SIZE and d[4] == 2 for d in datagrams)
+    assert {decode_sample(d, ARMS, key=key).arm for d in datagrams} == set(ARMS)
+    from iiwa_comanip.errors import ArmPacketError
+    with pytest.raises(ArmPacketError, match="bad_auth"):
+        decode_sample(datagrams[0], ARMS, key=bytes(32))
