@@ -40,6 +40,7 @@ class CycleLoop:
     def __init__(self, drv, wheels) -> None:
         self.drv, self.wheels = drv, tuple(wheels)
         self.feedback = None
+        self.calls: list = []          # run once on the loop thread before the next read (as the daemon's Reset)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -48,6 +49,8 @@ class CycleLoop:
         period = 1.0 / self.drv.config.cycle_hz
         next_t = time.monotonic()
         while not self._stop.is_set():
+            while self.calls:
+                self.calls.pop(0)()
             self.feedback = self.drv.read()
             self.drv.send(self.wheels)
             next_t += period
@@ -151,5 +154,14 @@ def test_fault_on_one_drive_stops_all_four_with_its_reason(spawn, master, cfg_ma
         seen = wait_until(lambda: (fb := loop.feedback) and not fb.enabled and fb.states[2] is State.FAULT and fb,
                           scaled(2.0))
         assert seen, f"master feedback: enabled={loop.feedback.enabled}, states={loop.feedback.states}"
+        # the daemon's Reset, in the loop (#14 item 1): fault reset, then the non-blocking enable
+        loop.calls.append(master.fault_reset)
+        assert wait_until(lambda: not loop.calls and master.fault_reset_done, scaled(3.0))
+        assert not loop.feedback.faults, loop.feedback.faults
+        loop.calls.append(master.begin_enable)
+        back = wait_until(lambda: (fb := loop.feedback) and fb.enabled and not fb.faults and fb, scaled(5.0))
+        assert back, f"not enabled again: states={loop.feedback.states}, faults={loop.feedback.faults}"
+        assert wait_until(lambda: _close(loop.feedback.wheel_rad_s, (2, 2, 2, 2)), scaled(3.0)), loop.feedback
+        assert drives.ask("status")["states"] == ["OPERATION ENABLED"] * 4
     finally:
         loop.stop()

@@ -633,6 +633,13 @@ class WheelDrives:
         return all(t > t0 and not sw & cia402.SW_FAULT for sw, t in zip(self._statusword, self._tpdo_t))
 
     @property
+    def recovery_timeout_s(self) -> float:
+        """The longest a :meth:`fault_reset` then :meth:`begin_enable` may take before it is a fault [s]:
+        the reset's grace plus the walk's default bound (4 transitions, 2 TPDO timeouts)."""
+        c = self.config
+        return 5 * c.transition_timeout_s + 2 * c.tpdo_timeout_s
+
+    @property
     def enabling(self) -> bool:
         """A :meth:`begin_enable` is under way."""
         return self._enabling

@@ -16,8 +16,8 @@ runs the Reset over the next control cycles, never blocking the loop::
 Any objection on the way ends the Reset as refused, with the objection as the reason, the drives
 quick-stopped again and the fault still latched: a persistent drive fault (the drive stays in FAULT,
 or repeats its EMCY) or any other cause that is still there. The whole sequence is bounded by
-``timeout_s`` of loop time. A non-drive cause that is present when the Reset arrives refuses it at
-once, as before.
+``timeout_s`` of loop time (default: ``drives.recovery_timeout_s`` + 1 s). A non-drive cause that is
+present when the Reset arrives refuses it at once, as before.
 """
 
 from __future__ import annotations
@@ -40,6 +40,9 @@ class ResettableDrives(Protocol):
     @property
     def fault_reset_done(self) -> bool: ...
 
+    @property
+    def recovery_timeout_s(self) -> float: ...
+
     def fault_reset(self) -> None: ...
 
     def begin_enable(self, timeout_s: float | None = None) -> None: ...
@@ -51,11 +54,12 @@ class ResetSequence:
     """One operator Reset in progress (see the module docstring); :meth:`step` once per cycle."""
 
     def __init__(self, drives: ResettableDrives, controller: Controller, t_s: float, *,
-                 cmd_id: int = 0, timeout_s: float = 5.0) -> None:
+                 cmd_id: int = 0, timeout_s: float | None = None) -> None:
         self.drives = drives
         self.controller = controller
         self.cmd_id = cmd_id
-        self.deadline_s = t_s + timeout_s
+        # default: what the drives may take (grace + walk), plus a second of loop time
+        self.deadline_s = t_s + (timeout_s if timeout_s is not None else drives.recovery_timeout_s + 1.0)
         self.phase = "fault_reset"
         drives.fault_reset()
         log.info("reset: fault reset sent to the drives")
