@@ -27,9 +27,10 @@ from iiwa_comanip.hw.mock_drives import MockDrives
 from iiwa_comanip.hw.pose_stream import PoseStreamReceiver, PoseStreamSender
 from iiwa_comanip.runtime.controller import ControllerState, build_controller
 from iiwa_comanip.runtime.daemon import Runtime
-from iiwa_comanip.runtime.hardware import Hardware, drive_config
+from iiwa_comanip.runtime.hardware import drive_config
 from iiwa_comanip.runtime.pose import OdometryPose, make_pose_source
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+from iiwa_comanip.sim.mock_hardware import MockDevices
 from iiwa_comanip.sim.plant import PlatformParams, PlatformPlant
 from iiwa_comanip.sim.simulate import SIM_TIMING, CountingVirtualBus, SimClock, _FrameCounter
 
@@ -67,9 +68,9 @@ class LockstepRig:
         self.link = ArmLinkReceiver("127.0.0.1", 0, arms=arms, max_age_s=config.safety.arm_sample_max_age_s,
                                     max_seq_jump=config.arm_link.max_seq_jump,
                                     resync_count=config.arm_link.resync_datagrams, key=arm_key)
-        self.hw = Hardware(self.bus, self.drives, self.link, RecordingLedBackend(clock=self.clock),
-                           RecordingAudioBackend(clock=self.clock), "sim", mock_bus=self.mock_bus,
-                           mock_drives=self.mock)
+        self.hw = MockDevices(self.bus, self.drives, self.link, RecordingLedBackend(clock=self.clock),
+                              RecordingAudioBackend(clock=self.clock), "sim", mock_bus=self.mock_bus,
+                              mock_drives=self.mock)
         self.hw.inputs["arm_link"] = self.link.stats
         self.plant = PlatformPlant(PlatformParams.from_geometry(geom), self.pose0)
         self.model = self.ctl.model

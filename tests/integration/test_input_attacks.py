@@ -218,7 +218,8 @@ def test_mock_hardware_uses_the_configured_keys_on_both_sides(tmp_path) -> None:
 
     from iiwa_comanip import resources
     from iiwa_comanip.runtime.controller import build_controller
-    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, wait_for_arm_samples
+    from iiwa_comanip.runtime.hardware import wait_for_arm_samples
+    from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware
 
     cfg_dir = tmp_path / "config"
     shutil.copytree(resources.config_dir(), cfg_dir, ignore=shutil.ignore_patterns("runs"))
@@ -234,8 +235,8 @@ def test_mock_hardware_uses_the_configured_keys_on_both_sides(tmp_path) -> None:
     robot.write_text(text)
     cfg = load_config(robot, env={})
     ctl = build_controller(cfg)
-    hw = open_hardware(cfg, "mock", model=ctl.model, tools=ctl.tools, geometry=ctl.params.geometry,
-                       world=MockWorldParams(start_pose=tuple(ctl.paths["paper_route"].poses[0])))
+    hw = open_mock_hardware(cfg, model=ctl.model, tools=ctl.tools, geometry=ctl.params.geometry,
+                            world=MockWorldParams(start_pose=tuple(ctl.paths["paper_route"].poses[0])))
     try:
         assert hw.arm_link.authenticated and hw.pose_receiver.authenticated
         hw.world.start()

@@ -236,7 +236,7 @@ def test_attack_pose_forger_jumping_seq_never_takes_over(source) -> None:
 def test_keyed_pose_receiver_rejects_the_unkeyed_sender() -> None:
     with ps.PoseStreamReceiver("127.0.0.1", 0, key=KEY) as rx, \
             ps.PoseStreamSender("127.0.0.1", rx.port, key=KEY) as tx, ps.PoseStreamSender("127.0.0.1", rx.port) as bad:
-        for k in range(3):
+        for _ in range(3):
             tx.send(10.0, 1.0, 2.0, 0.0)
             bad.send(10.0, 5.0, 5.0, 0.0)
         _poll_until(rx, 0.0, 6)
