@@ -214,6 +214,9 @@ def test_forger_never_takes_over_a_live_stream() -> None:
         for j in range(5):                                               # a burst of 5 in order
             assert g.admit(forged + 5 * k + j, t + 1e-4, 7.0005) == udp.SEQ_JUMP
     assert g.last_seq == 1399
+    for j in range(5000):                                                # a flood between two genuine ones
+        g.admit(forged + 10_000 + j, 2.0, 7.0005)
+    assert len(g._cand_raw) <= g.clock.window                            # bounded memory
 
 
 def test_single_forged_stamp_costs_no_genuine_datagram() -> None:

@@ -281,7 +281,7 @@ class StreamGuard:
         self.last_t_s = -math.inf           #: receiver time of the last accepted datagram [s]
         self.relearns = 0
         self._cand_seq = -1
-        self._cand_raw: list[float] = []
+        self._cand_raw: deque[float] = deque(maxlen=window)   # raw offsets of the candidates in a row (last window)
         self._late_n = 0
         self._late_t0 = 0.0
 
@@ -300,14 +300,13 @@ class StreamGuard:
                 return self._judge_stamp(seq, now_s, raw_offset_s, resync=False)
         # a resync candidate
         cand = self._cand_seq
-        if cand >= 0 and 1 <= (seq - cand) % SEQ_MOD <= self.max_jump:
-            self._cand_raw.append(raw_offset_s)
-        else:
-            self._cand_raw = [raw_offset_s]
+        if not (cand >= 0 and 1 <= (seq - cand) % SEQ_MOD <= self.max_jump):
+            self._cand_raw.clear()
+        self._cand_raw.append(raw_offset_s)
         self._cand_seq = seq
         quiet = last < 0 or now_s - self.last_t_s >= self.resync_after_s
         if quiet and len(self._cand_raw) >= self.resync_count:
-            self.clock.reset(now_s, self._cand_raw[-self.clock.window:])
+            self.clock.reset(now_s, self._cand_raw)
             self._late_n = 0
             return self._judge_stamp(seq, now_s, raw_offset_s, resync=True, seeded=True)
         if quiet:
@@ -336,7 +335,7 @@ class StreamGuard:
         self.last_seq = seq
         self.last_t_s = now_s
         self._cand_seq = -1
-        self._cand_raw = []
+        self._cand_raw.clear()
         return RESYNCED if resync and not first else None
 
     def forget(self) -> None:
@@ -344,7 +343,7 @@ class StreamGuard:
         self.last_seq = -1
         self.last_t_s = -math.inf
         self._cand_seq = -1
-        self._cand_raw = []
+        self._cand_raw.clear()
         self._late_n = 0
         self.clock.reset()
 
