@@ -140,8 +140,8 @@ class ArmLinkStats:
         return out
 
 
-def encode_sample(arm_id: int, seq: int, stamp_s: float, q: Sequence[float], tau: Sequence[float],
-                  key: bytes | None = None) -> bytes:
+def encode_sample(arm_id: int, seq: int, stamp_s: float, q: Sequence[float] | np.ndarray,
+                  tau: Sequence[float] | np.ndarray, key: bytes | None = None) -> bytes:
     """One datagram for arm ``arm_id``; ``seq`` is taken modulo 2**32; with ``key`` the authenticated
     version 2 (HMAC-SHA256 tag appended). Pure function."""
     if not 0 <= arm_id <= 255:
@@ -365,7 +365,8 @@ class ArmLinkSender(DatagramSender):
         self._key = key
         super().__init__(host, port, "arm link", ArmLinkError, source_host=source_host)
 
-    def send(self, arm: str | int, seq: int, stamp_s: float, q: Sequence[float], tau: Sequence[float]) -> bool:
+    def send(self, arm: str | int, seq: int, stamp_s: float, q: Sequence[float] | np.ndarray,
+             tau: Sequence[float] | np.ndarray) -> bool:
         """Send one sample; ``arm`` is a name in ``arms`` or an arm id."""
         arm_id = arm if isinstance(arm, int) else self._index.get(arm)
         if arm_id is None:

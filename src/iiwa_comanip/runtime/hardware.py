@@ -10,16 +10,18 @@ of ``--hw real``; :class:`Devices` the bundle it opens (a
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
 
 import can
 
-from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.errors import CanOpenError, ConfigError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
@@ -27,6 +29,10 @@ from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, Rec
 from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
 from iiwa_comanip.hw.udp import InputStats, load_key_file
 from iiwa_comanip.runtime.interfaces import ArmLink, World
+
+if TYPE_CHECKING:
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.controller import Controller
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +61,7 @@ def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
-def drive_config(config: Any, **overrides: Any) -> DriveConfig:
+def drive_config(config: Config, **overrides: Any) -> DriveConfig:
     """The master's :class:`DriveConfig` from the ``[can]`` and ``[loop]`` sections."""
     c = config.can
     hb = c.heartbeat_period_ms / 1000.0
@@ -74,7 +80,7 @@ def drive_config(config: Any, **overrides: Any) -> DriveConfig:
     return DriveConfig(**kwargs)
 
 
-def initial_pose(config: Any) -> tuple[float, float, float]:
+def initial_pose(config: Config) -> tuple[float, float, float]:
     """The configured start pose ``[pose] initial_*`` as ``(x [m], y [m], yaw [rad])``, map frame."""
     p = config.pose
     return (p.initial_x_m, p.initial_y_m, math.radians(p.initial_yaw_deg))
@@ -124,7 +130,7 @@ class Devices:
 LOOPBACK_SENDERS: tuple[str, ...] = ("127.0.0.1",)
 
 
-def input_keys(config: Any) -> tuple[bytes | None, bytes | None]:
+def input_keys(config: Config) -> tuple[bytes | None, bytes | None]:
     """The HMAC keys of the arm link and the pose stream (``arm_link.hmac_key_file``,
     ``pose.stream_hmac_key_file``; None without): :class:`~iiwa_comanip.errors.KeyFileError` if unusable."""
     al, ps = config.arm_link, config.pose
@@ -132,7 +138,7 @@ def input_keys(config: Any) -> tuple[bytes | None, bytes | None]:
             load_key_file(ps.stream_hmac_key_file) if ps.stream_hmac_key_file is not None else None)
 
 
-def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
+def open_devices(config: Config, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
                  arm_port: int) -> tuple[WheelDrives, ArmLinkReceiver, LedBackend, AudioBackend]:
     """The master on ``bus``, the arm link receiver, and the LEDs and audio (the configured backends
     in ``mode`` ``"real"``, recording ones otherwise). The arm link accepts ``arm_link.allowed_senders``
@@ -158,7 +164,7 @@ def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm
     return drives, arm_link, leds, audio
 
 
-def open_pose_receiver(config: Any, host: str, port: int, *, mode: str = "real") -> PoseStreamReceiver | None:
+def open_pose_receiver(config: Config, host: str, port: int, *, mode: str = "real") -> PoseStreamReceiver | None:
     """The localization stream's receiver when ``[pose] source`` needs one, else None (accepted senders
     and key as for the arm link in :func:`open_devices`)."""
     ps = config.pose
@@ -178,7 +184,26 @@ def register_inputs(hw: Devices) -> None:
         hw.inputs["pose_stream"] = hw.pose_receiver.stats
 
 
-def open_real_hardware(config: Any, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
+#: what an OS error while opening the CAN socket means on this machine (``{channel}``, ``{bitrate}``)
+_CAN_OPEN_ERRNO = {
+    errno.EAFNOSUPPORT: "this machine has no SocketCAN (its kernel has no CAN support)",
+    errno.ENODEV: "there is no CAN interface {channel} on this machine (`ip link show` lists them)",
+    errno.ENETDOWN: "{channel} is down (`ip link set {channel} up type can bitrate {bitrate}`)",
+}
+
+
+def can_open_error(config: Config, exc: BaseException) -> CanOpenError:
+    """The :class:`~iiwa_comanip.errors.CanOpenError` for ``exc`` raised while opening ``[can]``."""
+    code = exc.errno if isinstance(exc, OSError) else getattr(exc.__cause__, "errno", None)
+    code = code if isinstance(code, int) else None
+    known = _CAN_OPEN_ERRNO.get(code) if code is not None else None
+    if known is None:
+        return CanOpenError(config.can.interface, config.can.channel, str(exc), code)
+    meaning = known.format(channel=config.can.channel, bitrate=config.can.bitrate)
+    return CanOpenError(config.can.interface, config.can.channel, f"{meaning} ({exc})", code)
+
+
+def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
     """Open the robot's devices (``--hw real``); the drives are not started yet."""
     overrides = blocking_timeout_overrides()
     overrides.update(drive_overrides or {})
@@ -186,7 +211,7 @@ def open_real_hardware(config: Any, *, drive_overrides: dict[str, Any] | None = 
     try:
         bus = can.Bus(interface=config.can.interface, channel=config.can.channel, bitrate=config.can.bitrate)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise HardwareError(f"cannot open CAN {config.can.interface}:{config.can.channel}: {exc}") from exc
+        raise can_open_error(config, exc) from exc
     try:
         drives, arm_link, leds, audio = open_devices(config, "real", bus, dcfg, config.arm_link.bind_host,
                                                      config.arm_link.port)
@@ -209,10 +234,10 @@ class RealHardware:
 
     mode: str = "real"
 
-    def configure(self, config: Any) -> Any:
+    def configure(self, config: Config) -> Config:
         return config
 
-    def open(self, config: Any, controller: Any) -> Devices:
+    def open(self, config: Config, controller: Controller) -> Devices:
         return open_real_hardware(config)
 
 

@@ -5,8 +5,10 @@ Endpoints (every error is JSON ``{"error": "..."}``):
 ======================  ======  ===================================================================
 ``/api/status``         GET     latest status (:class:`~iiwa_comanip.ui.bridge.UiStatus`), 503 before the first
 ``/api/paths``          GET     ``{"paths": [...]}`` the names a Start may use
+``/api/paths/{name}``   GET     ``{"name", "poses": [[x, y, yaw], ...], "length_m"}`` the path for the map, 404 unknown
 ``/api/profiles``       GET     ``{"profiles": [...]}``
-``/api/ui-config``      GET     projector rotation/flip, status rate, max lane half width
+``/api/ui-config``      GET     projector rotation/flip, status rate, link timeout, max lane half width, and the
+                                daemon's defaults (:meth:`~iiwa_comanip.ui.bridge.UiCatalog.defaults`)
 ``/api/stream``         WS      the status as JSON text at up to ``status_rate_hz`` (default 20 Hz)
 ``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?}``
 ``/api/cancel``         POST    empty body or ``{}``
@@ -42,9 +44,11 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
@@ -53,7 +57,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiConfig
+from iiwa_comanip.ui.bridge import ROUTES, StatusSlot, UiCatalog, UiConfig
 
 log = logging.getLogger(__name__)
 
@@ -207,7 +211,7 @@ class StatusCache:
             return True
         try:
             await asyncio.wait_for(self._event().wait(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return False
         return True
 
@@ -216,16 +220,18 @@ class ServerCore:
     """Everything the app needs, injectable for tests.
 
     ``read_status(last_seq) -> (seq, payload | None)`` (a :meth:`StatusSlot.read`);
-    ``submit(item)`` puts ``(id, kind, args)`` towards the loop, raising ``queue.Full`` when full.
+    ``submit(item)`` puts ``(id, kind, args)`` towards the loop, raising ``queue.Full`` when full;
+    ``catalog``: the path geometry and defaults the pages show (:class:`~iiwa_comanip.ui.bridge.UiCatalog`).
     """
 
     def __init__(self, cfg: UiConfig, paths: list[str], profiles: list[str],
                  read_status: Callable[[int], tuple[int, bytes | None]],
                  submit: Callable[[tuple[int, str, dict[str, Any]]], None],
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, catalog: UiCatalog | None = None) -> None:
         self.cfg = cfg
         self.paths = list(paths)
         self.profiles = list(profiles)
+        self.catalog = catalog or UiCatalog()
         self.read_status = read_status
         self.submit = submit
         self.cache = StatusCache()
@@ -289,29 +295,41 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     """The ASGI app (FastAPI wrapped in the security-header middleware) over ``core``.
 
     A background task refreshes the status cache every ``poll_period_s`` (default: a third of
-    the status period); ``GET /api/status`` also refreshes it."""
+    the status period); ``GET /api/status`` also refreshes it. The routes are added by phase:
+    error handlers, read-only API, status stream, commands, pages."""
     cfg = core.cfg
     period_s = poll_period_s if poll_period_s is not None else 1.0 / (3.0 * cfg.status_rate_hz)
+    app = FastAPI(title="iiwa-comanip operator interface", docs_url=None, redoc_url=None,
+                  openapi_url=None, lifespan=_status_poller(core, period_s))
+    app.state.core = core
+    _add_error_handlers(app)
+    _add_read_routes(app, core)
+    _add_stream_route(app, core)
+    _add_command_routes(app, core)
+    _add_pages(app)
+    return _SecurityHeaders(app)
 
+
+def _status_poller(core: ServerCore, period_s: float) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """The app's lifespan: a task refreshing ``core``'s status cache every ``period_s`` while it serves."""
     async def poller() -> None:
         while True:
             core.refresh()
             await asyncio.sleep(period_s)
 
-    from contextlib import asynccontextmanager
-
     @asynccontextmanager
-    async def lifespan(_app: FastAPI):  # type: ignore[no-untyped-def]
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         task = asyncio.create_task(poller())
         try:
             yield
         finally:
             task.cancel()
 
-    app = FastAPI(title="iiwa-comanip operator interface", docs_url=None, redoc_url=None,
-                  openapi_url=None, lifespan=lifespan)
-    app.state.core = core
+    return lifespan
 
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every error is ``{"error": "..."}`` with its status code."""
     @app.exception_handler(ApiError)
     async def _api_error(_req: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse({"error": exc.message}, status_code=exc.status)
@@ -324,7 +342,14 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     async def _validation_error(_req: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"error": "malformed request"}, status_code=400)
 
-    # -- read-only -----------------------------------------------------------------------
+
+def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
+    """The open, read-only GET endpoints: status, paths (names and geometry), profiles, ui-config."""
+    cfg = core.cfg
+    geometry = {name: json.dumps({"name": name, "poses": [list(p) for p in poses],
+                                  "length_m": _polyline_length_m(poses)}, separators=(",", ":"))
+                for name, poses in core.catalog.paths.items() if name in core.paths}
+
     @app.get("/api/status")
     async def status() -> Response:
         core.refresh()
@@ -336,6 +361,13 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     async def paths() -> dict[str, Any]:
         return {"paths": core.paths}
 
+    @app.get("/api/paths/{name}")
+    async def path_geometry(name: str) -> Response:
+        text = geometry.get(name)
+        if text is None:
+            raise ApiError(404, f"no path {name!r}; known: {sorted(geometry)}")
+        return Response(text, media_type="application/json")
+
     @app.get("/api/profiles")
     async def profiles() -> dict[str, Any]:
         return {"profiles": core.profiles}
@@ -345,8 +377,20 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
         return {"projector_rotation_deg": cfg.projector_rotation_deg,
                 "projector_flip": cfg.projector_flip,
                 "status_rate_hz": cfg.status_rate_hz,
+                "link_timeout_s": cfg.link_timeout_s,
                 "max_lane_half_width_m": cfg.max_lane_half_width_m,
-                "routes": list(ROUTES)}
+                "routes": list(ROUTES),
+                **core.catalog.defaults()}
+
+
+def _polyline_length_m(poses: Sequence[Sequence[float]]) -> float:
+    """Arc length of the poses' positions [m]."""
+    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(poses)))
+
+
+def _add_stream_route(app: FastAPI, core: ServerCore) -> None:
+    """``/api/stream``: each new status at most ``status_rate_hz``, up to :data:`MAX_STREAM_CLIENTS` clients."""
+    cfg = core.cfg
 
     @app.websocket("/api/stream")
     async def stream(ws: WebSocket) -> None:
@@ -381,7 +425,12 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
                 except (RuntimeError, OSError):
                     pass
 
-    # -- commands ------------------------------------------------------------------------
+
+def _add_command_routes(app: FastAPI, core: ServerCore) -> None:
+    """``POST /api/start|cancel|reset|profile``: token, rate limit, body size, JSON, schema, then queued
+    (the module docstring has the order and the status codes)."""
+    cfg = core.cfg
+
     async def command(request: Request, kind: str) -> JSONResponse:
         if not core.check_token(request.headers.get("authorization")):
             if not core.auth_bucket.take():
@@ -421,7 +470,9 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     async def profile(request: Request) -> JSONResponse:
         return await command(request, "profile")
 
-    # -- pages ---------------------------------------------------------------------------
+
+def _add_pages(app: FastAPI) -> None:
+    """The tablet and projector pages and their assets (no CDN, no build step)."""
     @app.get("/")
     async def root() -> RedirectResponse:
         return RedirectResponse("/tablet")
@@ -437,7 +488,6 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
         return FileResponse(STATIC_DIR / "projector.html", media_type="text/html")
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
-    return _SecurityHeaders(app)  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------- the child process
@@ -473,7 +523,7 @@ def _bind(host: str, port: int) -> socket.socket:
 
 
 def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, lock: Any,
-               commands: Any, ready_tx: Any) -> None:
+               commands: Any, ready_tx: Any, catalog: UiCatalog | None = None) -> None:
     """Entry point of the server process (spawned by :class:`~iiwa_comanip.ui.bridge.UiBridge`)."""
     import multiprocessing as mp
 
@@ -487,7 +537,7 @@ def child_main(cfg: UiConfig, paths: list[str], profiles: list[str], buf: Any, l
         ready_tx.close()
         return
     slot = StatusSlot(buf, lock)
-    core = ServerCore(cfg, paths, profiles, slot.read, commands.put_nowait)
+    core = ServerCore(cfg, paths, profiles, slot.read, commands.put_nowait, catalog=catalog)
     app = create_app(core)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
                             ws="websockets-sansio", ws_max_size=4096, limit_concurrency=128,
