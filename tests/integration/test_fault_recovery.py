@@ -228,3 +228,27 @@ def test_cancel_aborts_a_reset_in_progress(config) -> None:
         assert rig.state is ControllerState.FAULT and not rig.drives.read().enabled
     finally:
         rig.close()
+
+
+def test_drive_refusing_to_enable_keeps_reset_refused(config) -> None:
+    """The fault reset works but a drive never reaches OPERATION ENABLED: the in-loop walk times out on the
+    simulated clock, the Reset is refused naming that drive, and the other drives are stopped again."""
+    from iiwa_comanip.hw.cia402 import State
+
+    rig = LockstepRig(config)
+    try:
+        node = rig.node_ids[2]
+        rig.mock.inject_fault(node, 0x2310)
+        rig.run(0.5)
+        rig.mock.refuse_transition(node, State.SWITCHED_ON)
+        rig.command("reset")
+        assert rig.run_until(lambda: rig.rt._reset is None, 5.0)
+        res = rig.rt._last_result
+        assert rig.state is ControllerState.FAULT and res["accepted"] is False, res
+        assert "stuck in" in res["reason"] and f"node {node}" in res["reason"], res
+        assert not rig.drives.read().enabled
+        rig.mock.allow_transition(node, State.SWITCHED_ON)
+        rig.command("reset")
+        assert rig.run_until(lambda: rig.state is ControllerState.IDLE, 3.0), rig.rt._last_result
+    finally:
+        rig.close()

@@ -681,7 +681,9 @@ class WheelDrives:
             if state is not self._enable_state[i]:
                 self._enable_state[i] = state
                 self._enable_changed_t[i] = now
-            elif now - self._enable_changed_t[i] > limit or now > self._enable_deadline:
+            elif state is not State.OPERATION_ENABLED and (now - self._enable_changed_t[i] > limit
+                                                           or now > self._enable_deadline):
+                # (as in enable(): a drive already enabled waits for the others, it is never the one to blame)
                 err = self._stuck_error(i, state, limit)
                 self._record(err.node_id, FaultCode.TRANSITION_TIMEOUT, err.reason)   # ends the walk
                 return
