@@ -271,13 +271,16 @@ def test_keyed_receiver_over_loopback():
         assert (rx.stats.accepted, rx.stats.bad_auth, rx.stats.malformed) == (1, 2, 0)
 
 
-def test_sender_address_is_checked():
+def test_sender_address_is_checked(caplog):
     with ArmLinkReceiver("127.0.0.1", 0, allowed_senders=["127.0.0.1"]) as rx, \
             ArmLinkSender("127.0.0.1", rx.port, source_host="127.0.0.2") as other:
         for k in range(5):
             other.send("left", k, 0.0, Q, TAU)
         _drain(rx, 0.0, 5)
         assert rx.stats.bad_sender == 5 and rx.latest("left") is None and rx.stats.malformed == 0
+    # one log line for the integrator, naming the address and the config key; the rest only counted
+    lines = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+    assert len(lines) == 1 and "127.0.0.2" in lines[0] and "arm_link.allowed_senders" in lines[0]
     with pytest.raises(ArmLinkError, match="not an IP address"):
         ArmLinkReceiver("127.0.0.1", 0, allowed_senders=["arm-controller.local"])
 

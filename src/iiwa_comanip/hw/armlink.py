@@ -32,7 +32,6 @@ The receive path reuses one buffer and one numpy view over it, and builds one
 
 from __future__ import annotations
 
-import logging
 import math
 import struct
 import zlib
@@ -51,8 +50,6 @@ __all__ = [
     "DEFAULT_ARMS", "ArmSample", "ArmLinkStats", "ArmLinkReceiver", "ArmLinkSender", "encode_sample",
     "decode_sample", "seq_newer",
 ]
-
-log = logging.getLogger(__name__)
 
 #: ``struct`` format of one datagram (little-endian, no padding).
 PACKET_FORMAT = "<4sBBHId7d7dI"
@@ -256,7 +253,7 @@ class ArmLinkReceiver(DatagramReceiver):
         if len(arms) == 0 or len(arms) > 256 or len(set(arms)) != len(arms):
             raise ArmLinkError(f"arm link: arms = {tuple(arms)!r}: 1..256 distinct names")
         try:
-            self.senders = SenderFilter(allowed_senders)
+            senders = SenderFilter(allowed_senders)
             guards = [StreamGuard(max_jump=max_seq_jump, resync_count=resync_count, resync_after_s=max_age_s,
                                   max_early_s=max_age_s, max_delay_s=max_age_s, reject_stale=True,
                                   drift_rate=drift_rate) for _ in arms]
@@ -275,34 +272,19 @@ class ArmLinkReceiver(DatagramReceiver):
         self._view = memoryview(self._buf)
         self._floats = np.frombuffer(self._buf, dtype="<f8", count=_N_FLOATS, offset=_FLOATS_OFFSET)
         self._finite = np.empty(_N_FLOATS, dtype=bool)
-        super().__init__(bind_host, port, "arm link", ArmLinkError, rcvbuf_bytes=rcvbuf_bytes)
+        super().__init__(bind_host, port, "arm link", ArmLinkError, rcvbuf_bytes=rcvbuf_bytes, senders=senders,
+                         senders_key="arm_link.allowed_senders")
 
     def poll(self, now_s: float) -> int:
         """Read every pending datagram without blocking; returns how many were accepted.
 
         ``now_s`` is the receiver's clock [s] (the loop's), stored as the receive time.
         """
-        recvfrom_into = self._sock.recvfrom_into
         buf, view, stats, key = self._buf, self._view, self.stats, self._key
-        allows = self.senders.allows
         n_arms = len(self.arms)
         by_arm = stats.accepted_by_arm
         accepted = 0
-        for _ in range(self.max_per_poll):
-            try:
-                n, addr = recvfrom_into(buf)
-            except BlockingIOError:
-                break
-            except OSError:
-                stats.socket_errors += 1
-                break
-            stats.received += 1
-            if not allows(addr[0]):
-                if not stats.bad_sender:
-                    log.warning("arm link: datagram from %s refused: not in the accepted senders (config "
-                                "arm_link.allowed_senders); further ones are only counted (bad_sender)", addr[0])
-                stats.bad_sender += 1
-                continue
+        for n in self._datagrams(buf, stats, self.max_per_poll):
             reason = _check(buf, n, n_arms, key, self._floats, self._finite)
             if reason is not None:
                 setattr(stats, reason, getattr(stats, reason) + 1)

@@ -43,7 +43,6 @@ Authenticity (sender address, key, sequence continuity, stamp): :mod:`iiwa_coman
 
 from __future__ import annotations
 
-import logging
 import math
 import struct
 import zlib
@@ -60,8 +59,6 @@ __all__ = [
     "PoseSample", "PoseStreamStats", "PoseStreamReceiver", "PoseStreamSender",
     "encode_pose", "decode_pose",
 ]
-
-log = logging.getLogger(__name__)
 
 #: ``struct`` format of one datagram (little-endian, no padding).
 PACKET_FORMAT = "<4sBBHI9dfI"
@@ -243,7 +240,7 @@ class PoseStreamReceiver(DatagramReceiver):
         if not (math.isfinite(extra_latency_s) and extra_latency_s >= 0.0):
             raise PoseStreamError(f"pose stream: extra_latency_s = {extra_latency_s!r}: must be >= 0")
         try:
-            self.senders = SenderFilter(allowed_senders)
+            senders = SenderFilter(allowed_senders)
             self._guard = StreamGuard(max_jump=max_seq_jump, resync_count=resync_count,
                                       resync_after_s=resync_after_s, max_early_s=max_early_s,
                                       max_delay_s=max_delay_s, reject_stale=False, drift_rate=drift_rate)
@@ -259,7 +256,8 @@ class PoseStreamReceiver(DatagramReceiver):
         self.new = False
         self._latest: PoseSample | None = None
         self._buf = bytearray(AUTH_PACKET_SIZE + 1)   # one spare byte: an oversized datagram shows as n > size
-        super().__init__(bind_host, port, "pose stream", PoseStreamError)
+        super().__init__(bind_host, port, "pose stream", PoseStreamError, senders=senders,
+                         senders_key="pose.stream_allowed_senders")
 
     @property
     def clock_offset_s(self) -> float:
@@ -271,26 +269,10 @@ class PoseStreamReceiver(DatagramReceiver):
 
         ``now_s`` is the receiver's clock [s] (the loop's).
         """
-        recvfrom_into = self._sock.recvfrom_into
         buf, stats, key, guard = self._buf, self.stats, self._key, self._guard
-        allows = self.senders.allows
         accepted = 0
         newest: tuple | None = None
-        for _ in range(self.max_per_poll):
-            try:
-                n, addr = recvfrom_into(buf)
-            except BlockingIOError:
-                break
-            except OSError:
-                stats.socket_errors += 1
-                break
-            stats.received += 1
-            if not allows(addr[0]):
-                if not stats.bad_sender:
-                    log.warning("pose stream: datagram from %s refused: not in the accepted senders (config "
-                                "pose.stream_allowed_senders); further ones are only counted (bad_sender)", addr[0])
-                stats.bad_sender += 1
-                continue
+        for n in self._datagrams(buf, stats, self.max_per_poll):
             reason, fields = _check(buf, n, key)
             if reason is not None:
                 setattr(stats, reason, getattr(stats, reason) + 1)

@@ -18,16 +18,19 @@ from __future__ import annotations
 import hashlib
 import hmac
 import ipaddress
+import logging
 import math
 import os
 import socket
 import stat
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Protocol, Self
 
 from iiwa_comanip.errors import HardwareError, KeyFileError
+
+log = logging.getLogger(__name__)
 
 #: sequence numbers are uint32 and wrap around
 SEQ_MOD = 1 << 32
@@ -390,16 +393,30 @@ class DatagramSender:
         self.close()
 
 
+class ReceiveCounters(Protocol):
+    """The counters :meth:`DatagramReceiver._datagrams` keeps (a receiver's stats dataclass)."""
+
+    received: int
+    bad_sender: int
+    socket_errors: int
+
+
 class DatagramReceiver:
     """A non-blocking UDP socket bound to ``bind_host:port`` (``port=0`` picks a free one).
 
-    Subclasses drain ``self._sock`` in their ``poll``. ``error`` builds the exception raised when
-    the socket cannot be bound; ``rcvbuf_bytes`` sets ``SO_RCVBUF`` when given.
+    Subclasses drain it in their ``poll`` through :meth:`_datagrams`, which reads every pending
+    datagram and drops those from senders ``senders`` does not allow. ``error`` builds the exception
+    raised when the socket cannot be bound; ``rcvbuf_bytes`` sets ``SO_RCVBUF`` when given;
+    ``senders_key`` is the config key named in the log line about the first refused sender.
     """
 
     def __init__(self, bind_host: str, port: int, what: str,
                  error: Callable[[str], HardwareError] = HardwareError, *,
-                 rcvbuf_bytes: int | None = None) -> None:
+                 rcvbuf_bytes: int | None = None, senders: SenderFilter | None = None,
+                 senders_key: str = "allowed_senders") -> None:
+        self.senders = senders if senders is not None else SenderFilter(["0.0.0.0/0", "::/0"])
+        self._what = what
+        self._senders_key = senders_key
         try:
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             if rcvbuf_bytes:
@@ -413,6 +430,28 @@ class DatagramReceiver:
     def port(self) -> int:
         """The bound UDP port."""
         return int(self._sock.getsockname()[1])
+
+    def _datagrams(self, buf: bytearray, stats: ReceiveCounters, max_n: int) -> Iterator[int]:
+        """The length of each pending datagram (at most ``max_n``) from an accepted sender, read into
+        ``buf``; never blocks, never raises (socket errors and refused senders are counted)."""
+        recvfrom_into = self._sock.recvfrom_into
+        allows = self.senders.allows
+        for _ in range(max_n):
+            try:
+                n, addr = recvfrom_into(buf)
+            except BlockingIOError:
+                return
+            except OSError:
+                stats.socket_errors += 1
+                return
+            stats.received += 1
+            if not allows(addr[0]):
+                if not stats.bad_sender:
+                    log.warning("%s: datagram from %s refused: not in the accepted senders (config %s); further "
+                                "ones are only counted (bad_sender)", self._what, addr[0], self._senders_key)
+                stats.bad_sender += 1
+                continue
+            yield n
 
     def fileno(self) -> int:
         return self._sock.fileno()
