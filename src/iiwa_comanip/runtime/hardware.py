@@ -14,7 +14,7 @@ import errno
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 from collections.abc import Callable, Mapping
 
@@ -26,6 +26,7 @@ from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAu
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
 from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
+from iiwa_comanip.hw.udp import InputStats, load_key_file
 from iiwa_comanip.runtime.interfaces import ArmLink, World
 from iiwa_comanip.timescale import scale_source
 
@@ -94,6 +95,9 @@ class Devices:
     #: external localization stream (``[pose] source = "external" | "fused"``), else None
     pose_receiver: PoseStreamReceiver | None = None
     world: World | None = None
+    #: every input's reject counters by name (``hw.udp.InputStats``: live objects with ``as_dict()``), shown
+    #: in the daemon's status and summary as ``inputs``: "arm_link", "pose_stream", ...
+    inputs: dict[str, InputStats] = field(default_factory=dict)
 
     def close(self) -> None:
         """Disable the drives, then close everything; never raises."""
@@ -118,13 +122,31 @@ class Devices:
         return steps
 
 
+#: the accepted senders outside ``mode`` ``"real"``: the mock world sends on loopback
+LOOPBACK_SENDERS: tuple[str, ...] = ("127.0.0.1",)
+
+
+def input_keys(config: Config) -> tuple[bytes | None, bytes | None]:
+    """The HMAC keys of the arm link and the pose stream (``arm_link.hmac_key_file``,
+    ``pose.stream_hmac_key_file``; None without): :class:`~iiwa_comanip.errors.KeyFileError` if unusable."""
+    al, ps = config.arm_link, config.pose
+    return (load_key_file(al.hmac_key_file) if al.hmac_key_file is not None else None,
+            load_key_file(ps.stream_hmac_key_file) if ps.stream_hmac_key_file is not None else None)
+
+
 def open_devices(config: Config, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
                  arm_port: int) -> tuple[WheelDrives, ArmLinkReceiver, LedBackend, AudioBackend]:
     """The master on ``bus``, the arm link receiver, and the LEDs and audio (the configured backends
-    in ``mode`` ``"real"``, recording ones otherwise). The caller owns ``bus`` if this raises."""
+    in ``mode`` ``"real"``, recording ones otherwise). The arm link accepts ``arm_link.allowed_senders``
+    (loopback only outside ``"real"``) and requires the configured key. The caller owns ``bus`` if this
+    raises."""
+    al = config.arm_link
+    arm_key, _ = input_keys(config)
     drives = WheelDrives(bus, dcfg)
     arm_link = ArmLinkReceiver(arm_host, arm_port, arms=tuple(config.robot.arms),
-                               max_age_s=config.safety.arm_sample_max_age_s)
+                               max_age_s=config.safety.arm_sample_max_age_s,
+                               allowed_senders=al.allowed_senders if mode == "real" else LOOPBACK_SENDERS,
+                               key=arm_key, max_seq_jump=al.max_seq_jump, resync_count=al.resync_datagrams)
     leds: LedBackend
     if mode == "real" and config.leds.backend == "gpiod":
         leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
@@ -138,11 +160,24 @@ def open_devices(config: Config, mode: str, bus: can.BusABC, dcfg: DriveConfig, 
     return drives, arm_link, leds, audio
 
 
-def open_pose_receiver(config: Config, host: str, port: int) -> PoseStreamReceiver | None:
-    """The localization stream's receiver when ``[pose] source`` needs one, else None."""
-    if config.pose.source == "odometry":
+def open_pose_receiver(config: Config, host: str, port: int, *, mode: str = "real") -> PoseStreamReceiver | None:
+    """The localization stream's receiver when ``[pose] source`` needs one, else None (accepted senders
+    and key as for the arm link in :func:`open_devices`)."""
+    ps = config.pose
+    if ps.source == "odometry":
         return None
-    return PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
+    _, key = input_keys(config)
+    return PoseStreamReceiver(host, port, extra_latency_s=ps.external_latency_s,
+                              allowed_senders=ps.stream_allowed_senders if mode == "real" else LOOPBACK_SENDERS,
+                              key=key, max_seq_jump=ps.stream_max_seq_jump, resync_count=ps.stream_resync_datagrams,
+                              max_delay_s=ps.external_max_age_s)
+
+
+def register_inputs(hw: Devices) -> None:
+    """``hw.inputs`` from its arm link and pose receiver (the counters the daemon reports)."""
+    hw.inputs["arm_link"] = hw.arm_link.stats
+    if hw.pose_receiver is not None:
+        hw.inputs["pose_stream"] = hw.pose_receiver.stats
 
 
 #: what an OS error while opening the CAN socket means on this machine (``{channel}``, ``{bitrate}``)
@@ -185,6 +220,7 @@ def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None
     except BaseException:
         hw.close()
         raise
+    register_inputs(hw)
     return hw
 
 

@@ -87,6 +87,14 @@ class Drives(Protocol):
 
     def enable(self) -> None: ...                # back to OPERATION ENABLED after a fault reset (blocking)
 
+    def begin_enable(self, timeout_s: float | None = None) -> None: ...   # the same, one transition per send()
+
+    @property
+    def fault_reset_done(self) -> bool: ...      # the last fault_reset() had its effect (runtime.recovery)
+
+    @property
+    def recovery_timeout_s(self) -> float: ...   # longest a fault reset + begin_enable may take [s]
+
     def shutdown(self) -> DriveFeedback: ...     # quick stop, disable, NMT stop (blocking)
 
     def close(self) -> None: ...

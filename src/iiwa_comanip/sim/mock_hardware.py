@@ -26,7 +26,7 @@ from iiwa_comanip.errors import HardwareError
 from iiwa_comanip.hw.armlink import ArmLinkSender
 from iiwa_comanip.hw.drives import DriveConfig
 from iiwa_comanip.runtime.hardware import (Devices, blocking_timeout_overrides, drive_config, initial_pose,
-                                           open_devices, open_pose_receiver)
+                                           input_keys, open_devices, open_pose_receiver, register_inputs)
 from iiwa_comanip.timescale import timeout_scale
 
 if TYPE_CHECKING:
@@ -94,7 +94,8 @@ class MockWorld:
 
     def __init__(self, model: RobotModel, tools: Mapping[str, ToolParams], mock_drives: MockDrives,
                  drive_cfg: DriveConfig, geometry: MecanumGeometry, arm_port: int, rate_hz: float,
-                 params: MockWorldParams, operator: Operator | None = None, pose_port: int | None = None) -> None:
+                 params: MockWorldParams, operator: Operator | None = None, pose_port: int | None = None,
+                 arm_key: bytes | None = None, pose_key: bytes | None = None) -> None:
         import numpy as np
 
         from iiwa_comanip.sim.arms import PartParams, SimulatedArms
@@ -106,7 +107,7 @@ class MockWorld:
         self.plant = PlatformPlant(PlatformParams.from_geometry(geometry), params.start_pose)
         self.arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=params.torque_noise_nm,
                                   torque_bias_nm=params.torque_bias_nm, rng=np.random.default_rng(params.seed))
-        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
+        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names), key=arm_key)
         self.operator = operator
         self.period_s = 1.0 / rate_hz
         #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one;
@@ -116,7 +117,7 @@ class MockWorld:
         if pose_port is not None:
             from iiwa_comanip.hw.pose_stream import PoseStreamSender
 
-            self.pose_sender = PoseStreamSender("127.0.0.1", pose_port)
+            self.pose_sender = PoseStreamSender("127.0.0.1", pose_port, key=pose_key)
         self._pose_period_s = 0.05
         self._next_pose_t = 0.0
         self.arm_link_enabled = True          #: tests cut the arm link by clearing this
@@ -126,8 +127,10 @@ class MockWorld:
         self.t_s = 0.0
 
     def start(self) -> None:
-        """Send the first arm samples (the daemon waits for them before READY)."""
-        self.tick(0.0)
+        """Send the first arm samples (the daemon waits for them before READY; the receiver adopts a
+        stream after ``arm_link.resync_datagrams`` in order, at most 16)."""
+        for _ in range(16):
+            self.tick(0.0)
 
     def stop(self) -> None:
         self.sender.close()
@@ -203,13 +206,16 @@ def open_mock_hardware(config: Config, *, model: RobotModel, tools: Mapping[str,
         raise
     hw = MockDevices(bus, drives, arm_link, leds, audio, "mock", mock_bus=mock_bus, mock_drives=mock)
     try:
-        hw.pose_receiver = open_pose_receiver(config, "127.0.0.1", 0)
+        hw.pose_receiver = open_pose_receiver(config, "127.0.0.1", 0, mode="mock")
     except BaseException:
         hw.close()
         raise
+    register_inputs(hw)
+    arm_key, pose_key = input_keys(config)                # the mock senders sign as the real ones must
     hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
                          world or MockWorldParams(), operator,
-                         pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None)
+                         pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None,
+                         arm_key=arm_key, pose_key=pose_key)
     return hw
 
 

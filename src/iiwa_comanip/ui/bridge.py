@@ -184,6 +184,7 @@ class UiStatus(TypedDict, total=False):
     last_command_result: CommandResult | None
     arm_residual: dict[str, ArmResidual | None]   #: per arm; None when not idle or just moved
     stamp: float
+    inputs: dict[str, dict[str, int]]    # reject counters per input (arm_link, pose_stream, ...)
 
 
 # --------------------------------------------------------------------------- config

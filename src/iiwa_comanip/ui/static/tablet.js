@@ -246,8 +246,9 @@ function renderDetails(st) {
 }
 
 // An input's counters (status["inputs"][name], e.g. the arm link's): what came, what was taken, and
-// each reason of refusal that happened (aggregates and informational counters left out).
-const INFO_COUNTERS = /^(received|accepted(_.*)?|rejected|malformed|resyncs|clock_relearns)$/;
+// each reason of refusal that happened (aggregates and informational counters left out: resync_pending
+// counts the first datagrams of every stream, held until it has shown its continuity).
+const INFO_COUNTERS = /^(received|accepted(_.*)?|rejected|malformed|resyncs|resync_pending|clock_relearns)$/;
 function inputRow(name, c) {
   const accepted = isNum(c.accepted) ? c.accepted
     : Object.entries(c).filter(([k]) => k.startsWith("accepted_")).reduce((a, [, v]) => a + v, 0);
