@@ -181,3 +181,28 @@ class TeachInError(ComanipError):
         self.reason = reason
         self.points = points
         super().__init__(f"{reason} ({points} points recorded; nothing written)")
+
+
+class FriError(HardwareError):
+    """A KUKA FRI session cannot be opened or used (socket, responder process)."""
+
+
+class FriDecodeError(FriError):
+    """A datagram is not a usable FRI monitoring message; ``reason`` is one of
+    :data:`iiwa_comanip.hw.fri.REJECT_REASONS` (``oversize``, ``bad_encoding``, ``missing_required``,
+    ``bad_identifier``, ``bad_joint_count``, ``non_finite``), also the session's counter names."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"FRI monitoring message: {reason}" + (f" ({detail})" if detail else ""))
+
+
+class FriEncodeError(FriError, ValueError):
+    """:func:`iiwa_comanip.hw.fri.encode_command` got a bad argument (``name``, ``value``, what is ``allowed``)."""
+
+    def __init__(self, name: str, value: Any, allowed: str) -> None:
+        self.name = name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"FRI command: {name} = {value!r}: {allowed}")
