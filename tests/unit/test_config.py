@@ -236,3 +236,48 @@ def test_every_schema_key_is_documented_and_in_the_shipped_file() -> None:
                 continue
             assert f"`{name}.{f.name}`" in doc
             assert re.search(rf"^#?\s*{f.name}\s*=", shipped, re.M), f"{name}.{f.name} not in robot.toml"
+
+
+# ------------------------------------------------------------------ [arm_link] protocol, [arm_link.fri]
+def test_fri_section_defaults_and_shipped_values() -> None:
+    c = load_config(env={})
+    assert c.arm_link.protocol == "udp"
+    f = c.arm_link.fri
+    assert (f.left_port, f.right_port, f.torque, f.measured_torque_sign, f.sunrise_load) == (
+        30200, 30201, "measured", -1, "none")
+    assert (f.left_robot_host, f.right_robot_host) == ("127.0.0.1", "127.0.0.1")
+
+
+def test_fri_protocol_and_keys_load(cfgdir: Path) -> None:
+    edit(cfgdir, 'protocol = "udp"', 'protocol = "fri"')
+    edit(cfgdir, 'left_robot_host = "127.0.0.1"', 'left_robot_host = "172.31.1.147"')
+    edit(cfgdir, 'torque = "measured"', 'torque = "external"')
+    path = edit(cfgdir, 'sunrise_load = "none"', 'sunrise_load = "tool"')
+    c = load_config(path, env={})
+    assert c.arm_link.protocol == "fri"
+    assert (c.arm_link.fri.left_robot_host, c.arm_link.fri.torque, c.arm_link.fri.sunrise_load) == (
+        "172.31.1.147", "external", "tool")
+
+
+@pytest.mark.parametrize(("old", "new", "key", "value", "allowed"), [
+    ('protocol = "udp"', 'protocol = "kuka"', "arm_link.protocol", "kuka", "one of 'udp', 'fri'"),
+    ('torque = "measured"', 'torque = "raw"', "arm_link.fri.torque", "raw", "one of 'measured', 'external'"),
+    ("measured_torque_sign = -1", "measured_torque_sign = 2", "arm_link.fri.measured_torque_sign", 2,
+     "one of -1, 1"),
+    ('sunrise_load = "none"', 'sunrise_load = "part"', "arm_link.fri.sunrise_load", "part", "one of 'none', 'tool'"),
+    ("left_port = 30200", "left_port = 70000", "arm_link.fri.left_port", 70000, "an integer in [1, 65535]"),
+    ('left_robot_host = "127.0.0.1"', 'left_robot_host = "kuka-left"', "arm_link.fri.left_robot_host",
+     "kuka-left", "an IPv4 address (e.g. 172.31.1.147)"),
+    ("right_port = 30201", "right_port = 30200", "arm_link.fri.right_port", 30200,
+     "a port other than arm_link.fri.left_port = 30200 (one session per port)"),
+    ("malformed_streak = 3", "malformed_streak = 0", "arm_link.fri.malformed_streak", 0,
+     "an integer in [1, 1000] [datagrams]"),
+    ("malformed_streak = 3", "malformed_steak = 3", "arm_link.fri.malformed_steak", 3, None),
+])
+def test_fri_key_errors_name_key_value_and_what_is_allowed(cfgdir: Path, old, new, key, value, allowed) -> None:
+    e = error_of(edit(cfgdir, old, new))
+    assert (e.key, e.value) == (key, value)
+    if allowed is not None:
+        assert e.allowed == allowed
+    else:
+        assert "unknown key" in e.allowed and "malformed_streak" in str(e)

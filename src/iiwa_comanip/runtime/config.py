@@ -40,7 +40,8 @@ from iiwa_comanip import resources
 from iiwa_comanip.errors import ConfigError, FieldError
 
 __all__ = [
-    "ArmLinkSection", "ArmSection", "AudioSection", "CanSection", "Config", "LedLinesSection", "LedsSection",
+    "ArmLinkSection", "ArmSection", "AudioSection", "CanSection", "Config", "FriSection", "LedLinesSection",
+    "LedsSection",
     "LoopSection", "PathsSection", "PlatformSection", "PoseSection", "ProfilesSection", "RealtimeSection",
     "RecorderSection", "RobotSection", "SafetySection", "ToolFile", "UiSection", "UI_TOKEN_ENV",
     "UI_TOKEN_PLACEHOLDER", "default_config_path", "load_config", "load_tool_file", "schema_markdown",
@@ -257,11 +258,39 @@ class UiSection:
 
 
 @dataclass(frozen=True, kw_only=True)
+class FriSection:
+    """``[arm_link.fri]``: KUKA FRI sessions with the two Sunrise controllers (`hw/fri.md`)."""
+
+    bind_host: str = opt("127.0.0.1", doc="address the FRI client binds (the robot PC's address on the KONI "
+                         "network, or 0.0.0.0)")
+    left_port: int = opt(30200, doc="UDP port of the left arm's session (the client port of its Sunrise "
+                         "application)", lo=1, hi=65535)
+    right_port: int = opt(30201, doc="UDP port of the right arm's session", lo=1, hi=65535)
+    left_robot_host: str = opt("127.0.0.1", doc="IPv4 address of the left arm's Sunrise controller (KONI); "
+                               "datagrams from any other address are counted and dropped")
+    right_robot_host: str = opt("127.0.0.1", doc="IPv4 address of the right arm's Sunrise controller (KONI)")
+    torque: Literal["measured", "external"] = opt(
+        "measured", doc="measured: tau = measured_torque_sign * measuredTorque; external: tau = g(q) - "
+        "externalTorque with g from our model (see sunrise_load)")
+    measured_torque_sign: int = opt(-1, doc="sign from measuredTorque to our tau (the iiwa reports it negated; "
+                                    "confirm with the push test of hw/bring-up.md)", choices=(-1, 1))
+    sunrise_load: Literal["none", "tool"] = opt(
+        "none", doc="load data configured on the Sunrise side, which externalTorque already accounts for: "
+        "none -> tau = g_arm(q) - externalTorque; tool -> tau = g_arm+tool(q) - externalTorque")
+    malformed_streak: int = opt(3, doc="malformed datagrams in a row from a robot that latch FRI_MALFORMED "
+                                "while the platform moves", unit="datagrams", lo=1, hi=1000)
+
+
+@dataclass(frozen=True, kw_only=True)
 class ArmLinkSection:
     """``[arm_link]``: UDP stream of arm samples (q, tau) from the two iiwa controllers."""
 
     bind_host: str = opt("127.0.0.1", doc="address the receiver binds")
     port: int = opt(30300, doc="UDP port of the receiver", lo=1, hi=65535)
+    protocol: Literal["udp", "fri"] = opt("udp", doc="udp: our arm-link datagram (hw/armlink.md, "
+                                          "bind_host/port); fri: KUKA FRI with each Sunrise controller "
+                                          "([arm_link.fri], hw/fri.md)")
+    fri: FriSection = derived(FriSection())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -370,6 +399,7 @@ SECTIONS: dict[str, type] = {
 SUBSECTIONS: dict[tuple[type, str], type] = {
     (LoopSection, "realtime"): RealtimeSection,
     (LedsSection, "lines"): LedLinesSection,
+    (ArmLinkSection, "fri"): FriSection,
 }
 
 
@@ -662,6 +692,7 @@ def _cross_checks(cfg: Config, ctx: _Ctx) -> None:
             raise ctx.error("leds.lines", dataclasses.asdict(lines), "four different line offsets")
     if cfg.audio.backend == "speaker" and not cfg.audio.cue_dir.is_dir():
         raise ctx.error("audio.cue_dir", str(cfg.audio.cue_dir), "an existing directory with backend = speaker")
+    _check_fri(cfg, ctx)
     ui = cfg.ui
     if ui.enabled:
         if not ui.token:
@@ -672,6 +703,24 @@ def _cross_checks(cfg: Config, ctx: _Ctx) -> None:
         if ui.token == UI_TOKEN_PLACEHOLDER and not _is_loopback(ui.bind_host):
             raise ctx.error("ui.token", ui.token, f"a real token when ui.bind_host = {ui.bind_host!r} is not "
                             f"loopback (set it here or in ${UI_TOKEN_ENV})")
+
+
+def _check_fri(cfg: Config, ctx: _Ctx) -> None:
+    """``[arm_link.fri]``: IPv4 robot addresses, two different ports (checked whatever the protocol, so a
+    file is valid before it is switched to FRI); with protocol = "fri" the arms must be left and right."""
+    f = cfg.arm_link.fri
+    for key in ("bind_host", "left_robot_host", "right_robot_host"):
+        value = getattr(f, key)
+        try:
+            ipaddress.IPv4Address(value)
+        except ValueError:
+            raise ctx.error(f"arm_link.fri.{key}", value, "an IPv4 address (e.g. 172.31.1.147)") from None
+    if f.left_port == f.right_port:
+        raise ctx.error("arm_link.fri.right_port", f.right_port, f"a port other than arm_link.fri.left_port = "
+                        f"{f.left_port} (one session per port)")
+    if cfg.arm_link.protocol == "fri" and set(cfg.robot.arms) != {"left", "right"}:
+        raise ctx.error("arm_link.protocol", "fri", "arms named left and right ([robot.arms.left], "
+                        "[robot.arms.right]) with FRI", f"configured: {', '.join(cfg.robot.arms)}")
 
 
 def default_config_path() -> Path:

@@ -229,11 +229,22 @@ class SimulatedArms:
 
     def sample(self, operator_wrench: Sequence[float]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """What the arm link carries this cycle: per arm ``(q (7,), tau (7,))`` [rad, N·m]."""
+        return {a: (q, tau) for a, (q, tau, _d) in self.sample_with_disturbance(operator_wrench).items()}
+
+    def sample_with_disturbance(self, operator_wrench: Sequence[float]
+                                ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`sample` with each arm's disturbance (7,) [N·m], the bias + noise part of ``tau``:
+        ``tau = g(q) - J^T W_tcp + disturbance`` (the FRI robot emulator forms KUKA's external torque)."""
         w_c = self.centre_wrench(operator_wrench)
         out = {}
         for arm in self.arm_names:
-            tau = self._tau0[arm] + self._tau_of_part[arm] @ w_c + self.bias[arm]
+            disturbance = self.bias[arm]
             if self.torque_noise_nm > 0.0:
-                tau = tau + self._rng.normal(0.0, self.torque_noise_nm, tau.shape[0])
-            out[arm] = (self.q[arm].copy(), tau)
+                disturbance = disturbance + self._rng.normal(0.0, self.torque_noise_nm, disturbance.shape[0])
+            tau = self._tau0[arm] + self._tau_of_part[arm] @ w_c + disturbance
+            out[arm] = (self.q[arm].copy(), tau, disturbance)
         return out
+
+    def tool_wrench(self, arm: str) -> np.ndarray:
+        """(6,) the weight of ``arm``'s tool at the TCP, TCP frame ``[F; T]`` (zeros without a tool)."""
+        return self._tool_w[arm].copy()
