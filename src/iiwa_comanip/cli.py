@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "experiment": "experiment",
     "mock-drives": "mock_drives",
     "sim-arms": "sim_arms",
+    "fri-robot": "fri_robot",
     "calibrate-tool": "calibrate_tool",
     "teach-path": "teach_path",
     "bench": "bench",

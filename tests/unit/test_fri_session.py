@@ -92,7 +92,7 @@ def test_only_the_configured_robot_address_is_accepted_and_answered():
     s = FriSession("left", ROBOT)
     assert s.on_datagram(mon(1), "172.31.1.99", 0.0) is None
     assert s.on_datagram(mon(1), "127.0.0.1", 0.0) is None
-    assert (s.stats.foreign_source, s.stats.accepted, s.stats.received) == (2, 0, 2)
+    assert (s.stats.bad_sender, s.stats.accepted, s.stats.received) == (2, 0, 2)
     assert s.last is None
     assert s.on_datagram(mon(1), ROBOT, 0.0) is not None
 
@@ -122,7 +122,7 @@ def test_foreign_datagrams_do_not_make_a_malformed_streak():
     s = FriSession("left", ROBOT, malformed_streak=2)
     for _ in range(5):
         s.on_datagram(b"\x00", "10.0.0.9", 0.0)
-    assert s.stats.malformed_streaks == 0 and s.stats.foreign_source == 5
+    assert s.stats.malformed_streaks == 0 and s.stats.bad_sender == 5
 
 
 def test_reordered_dropped_unless_silent_then_resync():

@@ -15,6 +15,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real: the [can] bus (SocketCAN), the UDP arm link, LEDs and audio as configured "
                         "([leds] backend, [audio] backend); mock: emulated drives on a virtual CAN bus, simulated "
                         "arms and platform, recording LEDs and audio (default: real)")
+    p.add_argument("--arms", choices=("udp", "fri"), default=None,
+                   help="where the arm samples come from: udp (the arm link, [arm_link] bind_host/port) or fri "
+                        "(KUKA FRI sessions with the Sunrise controllers, [arm_link.fri]; with --hw mock: to real "
+                        "robots or to 'iiwa-comanip fri-robot'); default: [arm_link] protocol with --hw real, "
+                        "the simulated arms with --hw mock")
     p.add_argument("--ui-bind", metavar="HOST:PORT", default=None,
                    help="serve the operator interface here instead of the config's ui.bind_host:ui.port "
                         "(the token comes from the config or $IIWA_COMANIP_UI_TOKEN)")
@@ -50,5 +55,5 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     options = DaemonOptions(hw=args.hw, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
                             realtime=False if args.no_realtime else None, max_time_s=args.max_time,
-                            run_dir=args.run_dir, injections=tuple(injections))
+                            run_dir=args.run_dir, injections=tuple(injections), arms=args.arms)
     return Daemon(config, options).run()

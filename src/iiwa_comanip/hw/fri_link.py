@@ -76,7 +76,7 @@ class FriSessionStats:
     received: int = 0            #: datagrams read on this arm's port
     accepted: int = 0            #: monitoring messages accepted
     answered: int = 0            #: command messages sent
-    foreign_source: int = 0      #: from another address than the configured robot host: dropped, never answered
+    bad_sender: int = 0      #: from another address than the configured robot host: dropped, never answered
     oversize: int = 0
     bad_encoding: int = 0
     missing_required: int = 0
@@ -172,7 +172,7 @@ class FriSession:
         st = self.stats
         st.received += 1
         if self.robot_host is not None and host != self.robot_host:
-            st.foreign_source += 1
+            st.bad_sender += 1
             return None
         try:
             m = fri.decode_monitoring(data)

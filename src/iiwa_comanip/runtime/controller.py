@@ -41,7 +41,8 @@ from iiwa_comanip.layers.filter import MovingAverage
 from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.path import Braking, Lane, Path
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
-from iiwa_comanip.runtime.supervisor import ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor
+from iiwa_comanip.runtime.supervisor import (ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor,
+                                             fri_start_refusal)
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +115,7 @@ class CycleInputs:
     overrun_streak: int = 0
     pose_faults: Sequence[str] = ()
     vacuum_ok: bool | None = None                     #: None = no vacuum inputs wired
+    fri: Mapping[str, Any] | None = None              #: FRI sessions per arm (hw.fri_link.FriArmStatus); None: no FRI
 
 
 @dataclass(slots=True)
@@ -178,6 +180,8 @@ class Controller:
         self.last_command_result: dict[str, Any] | None = None
         self._pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._vacuum_ok: bool | None = None
+        self._fri: Mapping[str, Any] | None = None
+        self._fri_floor: dict[str, Any] = {}         # per arm: lowest FRI session state allowed while moving
         self._events: list[FeedbackEvent] = []
         self.last_output: CycleOutputs | None = None
         self._conditions_clear = True
@@ -219,6 +223,7 @@ class Controller:
                                f"{self.params.max_lane_half_width_m}] m")
         if self.params.require_vacuum and vacuum_ok is not True:
             raise StartRefused("the grippers' vacuum is not established on both arms")
+        self._check_fri_start()
         if profile is not None:
             self._apply_profile(profile)
         margin = self.params.pose_margin_m
@@ -257,6 +262,7 @@ class Controller:
                 raise StartRefused(f"already {self.state.value.lower()}: cancel it first")
             if profile is not None and profile not in self.profiles:
                 raise StartRefused(f"unknown profile {profile!r}; known: {', '.join(sorted(self.profiles))}")
+            self._check_fri_start()
         except StartRefused as exc:
             self.last_command_result = {"kind": "teach", "accepted": False, "reason": exc.reason}
             raise
@@ -316,6 +322,7 @@ class Controller:
         p = self.params
         self._pose = inp.pose
         self._vacuum_ok = inp.vacuum_ok
+        self._fri = inp.fri
         arm_checks: dict[str, ArmCheck] = {}
         rotations: dict[str, np.ndarray] = {}
         wrenches: dict[str, np.ndarray] = {}
@@ -382,8 +389,13 @@ class Controller:
             other_finite=pose_finite and all(math.isfinite(c) for c in V_p),
             drive_faults=inp.drive_faults, can_errors=inp.can_errors, overrun_streak=inp.overrun_streak,
             pose_faults=inp.pose_faults, comanipulating=comanip, deviation_m=deviation,
-            lane_half_width_m=mission.lane_half_width_m if mission else math.inf))
+            lane_half_width_m=mission.lane_half_width_m if mission else math.inf, fri=inp.fri,
+            fri_floor=self._fri_floor, moving=comanip or self.state is ControllerState.TEACHING))
         self._conditions_clear = fault is None
+        if fault is None and inp.fri is not None:       # a session moving on to commanding raises its floor
+            for arm, st in inp.fri.items():
+                if st.session_state is not None and st.session_state > self._fri_floor.get(arm, -1):
+                    self._fri_floor[arm] = st.session_state
         if fault is not None and self.state is not ControllerState.FAULT:
             self._latch(fault)
 
@@ -452,6 +464,15 @@ class Controller:
         return st
 
     # ------------------------------------------------------------------ internals
+    def _check_fri_start(self) -> None:
+        """With the arms on FRI: both sessions ready, GOOD or better, NORMAL_OPERATION (supervisor rules)."""
+        if self._fri is None:
+            return
+        reason = fri_start_refusal(self._fri, self.arms)
+        if reason is not None:
+            raise StartRefused(reason)
+        self._fri_floor = {a: st.session_state for a, st in self._fri.items()}
+
     def _transition(self, new: ControllerState, reason: str) -> None:
         log.info("state %s -> %s: %s", self.state.value, new.value, reason)
         self.state = new

@@ -35,6 +35,7 @@ import numpy.ma  # noqa: E402,F401  (imported at start-up instead)
 
 from iiwa_comanip.errors import DriveError, HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
+from iiwa_comanip.hw.fri_link import FriLink
 from iiwa_comanip.layers.feedback import FeedbackEvent
 from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
 from iiwa_comanip.runtime.supervisor import FaultCode
@@ -162,6 +163,9 @@ class Runtime:
         malformed = link.stats.malformed
         new_malformed = malformed - self._malformed_seen
         self._malformed_seen = malformed
+        fri = link.session_status() if isinstance(link, FriLink) else None
+        if fri is not None:
+            new_malformed = 0       # FRI: single malformed datagrams are counted; a streak is FRI_MALFORMED
         samples = {a: link.latest(a) for a in self.arms}
         ages = {a: (link.age_s(a, t_s) if samples[a] is not None else None) for a in self.arms}
 
@@ -177,7 +181,7 @@ class Runtime:
         out = ctl.step(CycleInputs(t_s=t_s, arm_samples=samples, arm_ages_s=ages, pose=pose,
                                    malformed_packets=new_malformed, drive_faults=drive_faults,
                                    can_errors=can_errors, overrun_streak=self.overrun_streak,
-                                   pose_faults=est.faults))
+                                   pose_faults=est.faults, fri=fri))
         if out.quick_stop and not self._quick_stopped:
             self._stop_drives()
         hw.drives.send(out.wheel_rad_s)
@@ -237,6 +241,9 @@ class Runtime:
         st["last_command_result"] = self._last_result
         st["stamp"] = t_s
         st["healthy"] = self.healthy
+        link = self.hw.arm_link
+        if isinstance(link, FriLink):
+            st["fri"] = {arm: s.as_dict() for arm, s in link.session_status().items()}
         return st
 
     def status_line(self) -> str:
@@ -291,6 +298,7 @@ class DaemonOptions:
     injections: tuple[tuple[str, float], ...] = ()  #: (kind, seconds after READY), --hw mock only
     stop_when: Callable[[Runtime, float], bool] | None = None  #: controlled stop once this is true (demo)
     ui_optional: bool = False              #: a UI that cannot start is a warning, not an error (demo)
+    arms: str | None = None                #: "udp" | "fri": where the arm samples come from (None: see open_hardware)
 
 
 class Daemon:
@@ -333,17 +341,21 @@ class Daemon:
             if opt.hw == "mock" and controller.paths:
                 # the simulated platform starts at the first pose of the first shipped path
                 pose0 = tuple(controller.paths[sorted(controller.paths)[0]].poses[0])
+            rt = cfg.loop.realtime
+            rt_enabled = rt.enabled if opt.realtime is None else opt.realtime
             hw = open_hardware(cfg, opt.hw, model=controller.model, tools=controller.tools,
                                geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
-                               operator=opt.operator)
+                               operator=opt.operator, arms_link=opt.arms, realtime=rt_enabled)
             # Everything slow happens before the drives are enabled: once enabled they expect an
             # RPDO every cycle and stop themselves (RPDO timeout) if the loop does not start at once.
             if hw.world is not None:
                 hw.world.start()
             notifier.status("waiting for arm samples")
             if not wait_for_arm_samples(hw.arm_link, controller.arms, opt.arm_wait_s):
-                raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on UDP "
-                                    f"{cfg.arm_link.bind_host}:{hw.arm_link.port} within {opt.arm_wait_s:g} s")
+                where = (hw.arm_link.describe() + "; counters " + str(hw.arm_link.stats.as_dict())
+                         if isinstance(hw.arm_link, FriLink) else f"UDP {cfg.arm_link.bind_host}:{hw.arm_link.port}")
+                raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on {where} "
+                                    f"within {opt.arm_wait_s:g} s")
             ui_enabled = cfg.ui.enabled if opt.ui is None else opt.ui
             if ui_enabled:
                 from iiwa_comanip.ui.bridge import UiBridge, UiConfig, apply_overrides
@@ -373,8 +385,7 @@ class Daemon:
             runtime = Runtime(cfg, controller, hw, pose_source, recorder=recorder, ui=ui, watchdog=pinger,
                               notifier=notifier)
             self.runtime = runtime
-            rt = cfg.loop.realtime
-            if (rt.enabled if opt.realtime is None else opt.realtime):
+            if rt_enabled:
                 report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None,
                                         lock_memory=rt.lock_memory, timer_slack_ns=rt.timer_slack_ns,
                                         freeze_gc=rt.freeze_gc)

@@ -21,6 +21,7 @@ import can
 
 from iiwa_comanip.errors import ConfigError, HardwareError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
+from iiwa_comanip.hw.fri_link import FriLink
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
@@ -118,7 +119,7 @@ class MockWorld:
     """
 
     def __init__(self, model: Any, tools: Any, mock_drives: Any, drive_cfg: DriveConfig, geometry: Any,
-                 arm_port: int, rate_hz: float, params: MockWorldParams, operator: Any = None,
+                 arm_port: int | None, rate_hz: float, params: MockWorldParams, operator: Any = None,
                  pose_port: int | None = None) -> None:
         import numpy as np
 
@@ -130,7 +131,8 @@ class MockWorld:
         self.plant = PlatformPlant(PlatformParams.from_geometry(geometry), params.start_pose)
         self.arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=params.torque_noise_nm,
                                   torque_bias_nm=params.torque_bias_nm, rng=np.random.default_rng(params.seed))
-        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names))
+        #: the simulated arms' UDP stream (None when the arms are real or emulated elsewhere: --arms fri|udp)
+        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names)) if arm_port else None
         self.operator = operator
         self.period_s = 1.0 / rate_hz
         #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one
@@ -152,7 +154,8 @@ class MockWorld:
         self.tick(0.0)
 
     def stop(self) -> None:
-        self.sender.close()
+        if self.sender is not None:
+            self.sender.close()
         if self.pose_sender is not None:
             self.pose_sender.close()
 
@@ -169,7 +172,7 @@ class MockWorld:
                 wrench = self.operator.wrench(self.t_s, self.plant.true_pose, self.plant.true_twist)
             samples = self.arms.sample(wrench)
             stamp = time.monotonic()
-            if self.arm_link_enabled:
+            if self.arm_link_enabled and self.sender is not None:
                 self._seq += 1
                 for arm, (q, tau) in samples.items():
                     self.sender.send(arm, self._seq, stamp, q, tau)
@@ -185,7 +188,7 @@ class Hardware:
 
     bus: can.BusABC
     drives: WheelDrives
-    arm_link: ArmLinkReceiver
+    arm_link: ArmLinkReceiver | FriLink      #: the UDP arm link, or both arms' FRI sessions (hw.fri_link)
     leds: LedBackend
     audio: AudioBackend
     mode: str
@@ -223,10 +226,19 @@ class Hardware:
 
 def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = None, geometry: Any = None,
                   world: MockWorldParams | None = None, operator: Any = None,
-                  drive_overrides: dict[str, Any] | None = None) -> Hardware:
-    """Open the devices of ``mode`` (``"real"`` or ``"mock"``); the drives are not started yet."""
+                  drive_overrides: dict[str, Any] | None = None, arms_link: str | None = None,
+                  realtime: bool = True) -> Hardware:
+    """Open the devices of ``mode`` (``"real"`` or ``"mock"``); the drives are not started yet.
+
+    ``arms_link``: where the arm samples come from: ``"udp"`` (the arm link of ``[arm_link]``), ``"fri"``
+    (KUKA FRI, ``[arm_link.fri]``), None: ``[arm_link] protocol`` for ``real``, the mock world's simulated
+    arms (UDP on loopback) for ``mock``. ``realtime``: the FRI responder may ask for SCHED_FIFO.
+    """
     if mode not in ("real", "mock"):
         raise HardwareError(f"--hw {mode!r}: allowed 'real' or 'mock'")
+    if arms_link not in (None, "udp", "fri"):
+        raise HardwareError(f"--arms {arms_link!r}: allowed 'udp' or 'fri'")
+    link_kind = arms_link or (config.arm_link.protocol if mode == "real" else "sim")
     arms = tuple(config.robot.arms)
     overrides = dict(MOCK_TIMING if mode == "mock" else {})
     overrides.update(blocking_timeout_overrides())
@@ -246,11 +258,15 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
         from iiwa_comanip.hw.mock_drives import MockDrives
 
         mock = MockDrives(mock_bus, dcfg).start()
-        arm_host, arm_port = "127.0.0.1", 0
+        arm_host, arm_port = ("127.0.0.1", 0) if link_kind == "sim" else (config.arm_link.bind_host,
+                                                                           config.arm_link.port)
     try:
         drives = WheelDrives(bus, dcfg)
-        arm_link = ArmLinkReceiver(arm_host, arm_port, arms=arms,
-                                   max_age_s=config.safety.arm_sample_max_age_s)
+        arm_link: ArmLinkReceiver | FriLink
+        if link_kind == "fri":
+            arm_link = open_fri_link(config, model, tools, realtime=realtime)
+        else:
+            arm_link = ArmLinkReceiver(arm_host, arm_port, arms=arms, max_age_s=config.safety.arm_sample_max_age_s)
         leds: LedBackend
         if mode == "real" and config.leds.backend == "gpiod":
             leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
@@ -279,7 +295,8 @@ def open_hardware(config: Any, mode: str, *, model: Any = None, tools: Any = Non
             hw.close()
             raise
     if mode == "mock":
-        hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
+        hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port if link_kind == "sim" else None,
+                             config.loop.rate_hz,
                              world or MockWorldParams(), operator,
                              pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None)
     return hw
@@ -294,9 +311,11 @@ def inject(hw: Hardware, kind: str) -> None:
     if hw.world is None or hw.mock_drives is None:
         raise HardwareError(f"--inject {kind}: only with --hw mock")
     node = hw.drives.config.node_ids[1]
+    if kind in ("arm-link-cut", "arm-link-garbage") and hw.world.sender is None:
+        raise HardwareError(f"--inject {kind}: only with the mock world's simulated arms (not --arms fri|udp)")
     if kind == "arm-link-cut":
         hw.world.arm_link_enabled = False
-    elif kind == "arm-link-garbage":
+    elif kind == "arm-link-garbage" and hw.world.sender is not None:
         hw.world.sender.send_raw(b"\x00" * 17)
     elif kind == "drive-fault":
         hw.mock_drives.inject_fault(node, 0x2310)
@@ -309,7 +328,26 @@ def inject(hw: Hardware, kind: str) -> None:
     log.warning("mock fault injection: %s", kind)
 
 
-def wait_for_arm_samples(arm_link: ArmLinkReceiver, arms: tuple[str, ...], timeout_s: float,
+def open_fri_link(config: Any, model: Any, tools: Any, *, realtime: bool = True) -> FriLink:
+    """Both arms' FRI sessions from ``[arm_link.fri]`` (torque source and Sunrise load from there, g(q) from
+    ``model`` and the ``tools``), answered by a responder process at the loop's real-time priority."""
+    from iiwa_comanip.hw.fri_link import FriArmConfig, torque_sources
+
+    f = config.arm_link.fri
+    arms = tuple(config.robot.arms)
+    sources = torque_sources(model, tools or {}, arms, torque=f.torque, measured_sign=f.measured_torque_sign,
+                             sunrise_load=f.sunrise_load)
+    rt = config.loop.realtime
+    endpoints = [FriArmConfig("left", f.bind_host, f.left_port, f.left_robot_host),
+                 FriArmConfig("right", f.bind_host, f.right_port, f.right_robot_host)]
+    link = FriLink(endpoints, sources=sources, max_age_s=config.safety.arm_sample_max_age_s,
+                   malformed_streak=f.malformed_streak, rt_priority=rt.priority if realtime and rt.enabled else None)
+    log.info("KUKA FRI: %s (torque %s, Sunrise load %s, responder %s)", link.describe(), f.torque,
+             f.sunrise_load, link.realtime)
+    return link
+
+
+def wait_for_arm_samples(arm_link: ArmLinkReceiver | FriLink, arms: tuple[str, ...], timeout_s: float,
                          clock: Callable[[], float] = time.monotonic) -> bool:
     """Poll the arm link until every arm has a fresh sample (before the loop starts)."""
     deadline = clock() + timeout_s

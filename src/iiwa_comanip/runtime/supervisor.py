@@ -7,12 +7,22 @@ Reset, which is only accepted once no rule is violated any more.
 
 An operator who lets go gives zero force: the platform stays still. That is not a fault.
 
+With the arms over KUKA FRI (``hw/fri.md``), :func:`fri_start_refusal` refuses a Start unless both
+sessions are MONITORING_READY or a commanding state, at quality GOOD or better and NORMAL_OPERATION;
+while the platform moves (co-manipulating or teaching) the ``FRI_*`` rules look at every message
+received since the previous cycle (:class:`~iiwa_comanip.hw.fri_link.FriArmStatus`), so a fault the
+robot reports for one message only still stops the platform in the cycle that receives it.
+
 Rules, in the order they are checked (the first one found is reported):
 
 ====================  ==========================================================================
 code                  condition
 ====================  ==========================================================================
 ``ARM_STALE``         an arm's latest sample is missing or older than ``arm_sample_max_age_s``
+``FRI_SAFETY_STOP``   while moving: an arm's FRI ``safetyState`` is not NORMAL_OPERATION (or not reported)
+``FRI_QUALITY``       while moving: an arm's FRI connection quality fell below GOOD
+``FRI_SESSION``       while moving: an arm's FRI session left its state (below the one at Start, e.g. IDLE)
+``FRI_MALFORMED``     while moving: ``malformed_streak`` malformed FRI datagrams in a row from an arm
 ``ARM_MALFORMED``     the arm link rejected a malformed packet since the last cycle
 ``NON_FINITE``        NaN or inf in q, tau, an estimated wrench, the pose or a commanded twist
 ``FORCE_LIMIT``       an arm's estimated external force ``|F_e|`` > ``max_force_n`` [N]
@@ -33,12 +43,22 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Mapping, Sequence
 
+from iiwa_comanip.hw.fri import Quality, SafetyState, SessionState
+from iiwa_comanip.hw.fri_link import FriArmStatus
+
+#: session states in which the platform may start (the robot streams; commanding or ready to)
+FRI_START_STATES = (SessionState.MONITORING_READY, SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+
 
 class FaultCode(str, Enum):
     """Why the supervisor stopped the platform."""
 
     ARM_STALE = "ARM_STALE"
     ARM_MALFORMED = "ARM_MALFORMED"
+    FRI_SAFETY_STOP = "FRI_SAFETY_STOP"
+    FRI_QUALITY = "FRI_QUALITY"
+    FRI_SESSION = "FRI_SESSION"
+    FRI_MALFORMED = "FRI_MALFORMED"
     NON_FINITE = "NON_FINITE"
     FORCE_LIMIT = "FORCE_LIMIT"
     ARM_DISAGREEMENT = "ARM_DISAGREEMENT"
@@ -110,6 +130,11 @@ class SafetyInputs:
     deviation_m: float = 0.0
     lane_half_width_m: float = math.inf
     extra: dict[str, object] = field(default_factory=dict)
+    #: FRI sessions per arm (None: the arms are not on FRI), and the lowest session state each may be in
+    #: (the state at Start, raised as the session moves on to commanding); the rules apply while ``moving``
+    fri: Mapping[str, FriArmStatus] | None = None
+    fri_floor: Mapping[str, SessionState] = field(default_factory=dict)
+    moving: bool = False
 
 
 class Supervisor:
@@ -129,6 +154,10 @@ class Supervisor:
                 return Fault(FaultCode.ARM_STALE,
                              f"{arm} arm sample is {a.age_s * 1e3:.0f} ms old "
                              f"(limit {lim.arm_sample_max_age_s * 1e3:.0f} ms)", t)
+        if inp.fri is not None and inp.moving:
+            fault = _fri_fault(inp.fri, inp.fri_floor, t)
+            if fault is not None:
+                return fault
         if inp.malformed_packets > 0:
             return Fault(FaultCode.ARM_MALFORMED,
                          f"arm link rejected {inp.malformed_packets} malformed packet(s)", t)
@@ -170,3 +199,46 @@ class Supervisor:
                          f"platform {inp.deviation_m:.3f} m from the path, outside the lane "
                          f"(d = {inp.lane_half_width_m:.3f} m + {lim.lane_tolerance_m:.3f} m)", t)
         return None
+
+
+def fri_start_refusal(sessions: Mapping[str, FriArmStatus], arms: Sequence[str]) -> str | None:
+    """Why a co-manipulation Start must be refused with these FRI sessions, or None (module docstring)."""
+    for arm in arms:
+        s = sessions.get(arm)
+        if s is None or s.session_state is None:
+            return f"no FRI session with the {arm} arm yet: start the FRI application on its Sunrise controller"
+        if s.safety_state is not SafetyState.NORMAL_OPERATION:
+            state = s.safety_state.name if s.safety_state is not None else "not reported"
+            return f"{arm} arm: FRI safety state {state}, NORMAL_OPERATION needed"
+        if s.quality is None or s.quality < Quality.GOOD:
+            return f"{arm} arm: FRI connection quality {s.quality.name if s.quality else '?'}, GOOD or EXCELLENT needed"
+        if s.session_state not in FRI_START_STATES:
+            return (f"{arm} arm: FRI session {s.session_state.name}, needs MONITORING_READY, COMMANDING_WAIT or "
+                    "COMMANDING_ACTIVE")
+    return None
+
+
+def _fri_fault(sessions: Mapping[str, FriArmStatus], floor: Mapping[str, SessionState], t: float) -> Fault | None:
+    for arm, s in sessions.items():
+        if s.unsafe_seen or s.safety_state is not SafetyState.NORMAL_OPERATION:
+            what = ", ".join(s.unsafe_seen) or (s.safety_state.name if s.safety_state else "absent")
+            what = what.replace("absent", "not reported")
+            return Fault(FaultCode.FRI_SAFETY_STOP, f"{arm} arm: robot safety state {what}", t)
+    for arm, s in sessions.items():
+        low = s.lowest_quality_seen if s.lowest_quality_seen is not None else s.quality
+        if low is None or low < Quality.GOOD:
+            return Fault(FaultCode.FRI_QUALITY,
+                         f"{arm} arm: FRI connection quality fell to {low.name if low is not None else '?'} "
+                         "(GOOD needed)", t)
+    for arm, s in sessions.items():
+        low_state = s.lowest_state_seen if s.lowest_state_seen is not None else s.session_state
+        need = floor.get(arm, SessionState.MONITORING_READY)
+        if low_state is None or low_state < need:
+            return Fault(FaultCode.FRI_SESSION,
+                         f"{arm} arm: FRI session left {need.name} "
+                         f"(now {low_state.name if low_state is not None else '?'})", t)
+    for arm, s in sessions.items():
+        if s.malformed_streaks_new > 0:
+            return Fault(FaultCode.FRI_MALFORMED,
+                         f"{arm} arm: malformed FRI datagrams in a row (last: {s.malformed_reason})", t)
+    return None
