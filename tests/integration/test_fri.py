@@ -1,0 +1,258 @@
+"""FRI end to end on loopback: the robot emulator (sim.fri_robot) against the client (hw.fri_link.FriLink,
+its responder process) and the daemon's cycle.
+
+Must hold (#13, #18 item 4):
+* the TCP wrench estimated from FRI samples equals the one from the UDP arm link for the same q and tau
+  to 1e-9, for the measured torque and for the external torque with Sunrise load "none" and "tool";
+* every robot fault of the supervisor's FRI rules stops the platform in the cycle that receives it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
+from iiwa_comanip.hw.fri import Quality, SessionState
+from iiwa_comanip.hw.fri_link import FriArmConfig, FriLink, torque_sources
+from iiwa_comanip.model import RobotModel
+from iiwa_comanip.runtime.config import load_config
+from iiwa_comanip.runtime.supervisor import FaultCode
+from iiwa_comanip.sim.arms import PartParams, SimulatedArms
+from iiwa_comanip.sim.fri_robot import Endpoint, FriRobot, FriRobotParams
+
+ARMS = ("left", "right")
+#: every wait below that depends on this machine's speed is stretched by this one factor
+SCALE = float(os.environ.get("IIWA_TEST_TIME_SCALE", "1") or 1)
+
+
+def wait_for(predicate, timeout_s: float, step_s: float = 0.01):
+    end = time.monotonic() + timeout_s * SCALE
+    while time.monotonic() < end:
+        v = predicate()
+        if v:
+            return v
+        time.sleep(step_s)
+    return predicate()
+
+
+class Emulator:
+    """A FriRobot in a thread of this process."""
+
+    def __init__(self, arms, model, ports, params: FriRobotParams, push=(0.0, 0.0, 0.0)) -> None:
+        eps = [Endpoint(a, "127.0.0.1", "127.0.0.1", ports[a]) for a in ARMS]
+        self.robot = FriRobot(arms, model, eps, params, push=push)
+        self.thread = threading.Thread(target=self.robot.run, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.robot.stop()
+        self.thread.join(timeout=5.0)
+        self.robot.close()
+
+
+@pytest.fixture(scope="module")
+def setup():
+    config = load_config(env={})
+    model = RobotModel.from_config(config.robot)
+    return config, model
+
+
+def _link(model, tools, torque, load, robot_host="127.0.0.1") -> FriLink:
+    eps = [FriArmConfig(a, "127.0.0.1", 0, robot_host) for a in ARMS]
+    return FriLink(eps, sources=torque_sources(model, tools, ARMS, torque=torque, sunrise_load=load), max_age_s=0.2)
+
+
+# ------------------------------------------------------------------ the session with the emulator
+def test_session_reaches_commanding_active_with_hold_commands_only(setup):
+    config, model = setup
+    arms = SimulatedArms(model, config.tools, PartParams())
+    with _link(model, config.tools, "measured", "none") as link:
+        emu = Emulator(arms, model, link.ports, FriRobotParams(receive_multiplier=2))
+        try:
+            def active():
+                link.poll(time.monotonic())
+                st = link.session_status()
+                return all(s.session_state is SessionState.COMMANDING_ACTIVE and s.quality >= Quality.GOOD
+                           for s in st.values()) and st
+            assert wait_for(active, 10.0), link.session_status()
+            time.sleep(0.2)
+        finally:
+            emu.close()
+        status = emu.robot.status()["arms"]
+        for arm in ARMS:
+            s = status[arm]
+            assert s["violations"] == {}, s                  # header, counters, hold = ipo, nothing else
+            assert s["valid"] == s["commands"] > 0
+            link.poll(time.monotonic())
+            stats = link.stats.by_arm[arm]
+            assert stats.accepted == s["sent"] or stats.accepted >= s["sent"] - 2     # the last may be in flight
+            # receive multiplier 2: one answer per two messages
+            assert abs(stats.answered - stats.accepted / 2) <= 1, stats
+            assert stats.malformed == 0 and stats.bad_sender == 0
+
+
+def test_datagrams_from_another_address_are_never_answered(setup):
+    config, model = setup
+    arms = SimulatedArms(model, config.tools, PartParams())
+    with _link(model, config.tools, "measured", "none", robot_host="127.0.0.2") as link:
+        emu = Emulator(arms, model, link.ports, FriRobotParams())
+        try:
+            assert wait_for(lambda: link.poll(time.monotonic()) or link.stats.by_arm["left"].bad_sender > 50, 5.0)
+        finally:
+            emu.close()
+        link.poll(time.monotonic())
+        assert all(link.stats.by_arm[a].answered == 0 and link.stats.by_arm[a].accepted == 0 for a in ARMS)
+        assert link.latest("left") is None and math.isinf(link.age_s("left", time.monotonic()))
+        assert emu.robot.status()["arms"]["left"]["commands"] == 0
+
+
+# ------------------------------------------------------------------ Must hold: the same wrench as the UDP link
+@pytest.mark.parametrize("torque, load", [("measured", "none"), ("external", "none"), ("external", "tool")])
+def test_wrench_from_fri_equals_the_udp_arm_links_to_1e_9(setup, torque, load):
+    config, model = setup
+    rng = np.random.default_rng(7)
+    arms = SimulatedArms(model, config.tools, PartParams(), torque_noise_nm=0.3, torque_bias_nm=0.2, rng=rng)
+    samples = {a: [] for a in ARMS}
+    with _link(model, config.tools, torque, load) as link:
+        emu = Emulator(arms, model, link.ports, FriRobotParams(sunrise_load=load), push=(25.0, -12.0, 4.0))
+        try:
+            def collect():
+                link.poll(time.monotonic())
+                for a in ARMS:
+                    s = link.latest(a)
+                    if s is not None and (not samples[a] or samples[a][-1].seq != s.seq):
+                        samples[a].append(s)
+                return all(len(v) >= 40 for v in samples.values())
+            assert wait_for(collect, 15.0, step_s=0.004), {a: len(v) for a, v in samples.items()}
+        finally:
+            emu.close()
+    receiver = ArmLinkReceiver("127.0.0.1", 0, arms=ARMS, max_age_s=10.0)
+    sender = ArmLinkSender("127.0.0.1", receiver.port, arms=ARMS)
+    worst = 0.0
+    wrong_load = torque_sources(model, config.tools, ARMS, torque="external",
+                                sunrise_load="none" if load == "tool" else "tool")
+    worst_wrong = 0.0
+    try:
+        for a in ARMS:
+            truth = emu.robot.truth(a)
+            for k, s in enumerate(samples[a]):
+                q, tau = truth[s.seq]
+                sender.send(a, k + 1, time.monotonic(), q, tau)
+                assert wait_for(lambda: receiver.poll(time.monotonic()) or
+                                (receiver.latest(a) is not None and receiver.latest(a).seq == k + 1), 2.0)
+                u = receiver.latest(a)
+                w_udp = model.compute(a, u.q, u.tau).tcp_wrench
+                w_fri = model.compute(a, s.q, s.tau).tcp_wrench
+                worst = max(worst, float(np.max(np.abs(w_fri - w_udp))))
+                if torque == "external":                     # the other Sunrise load: off by the tool weight
+                    tau_wrong = wrong_load[a].tau(s.q, s.measured_torque, s.external_torque)
+                    worst_wrong = max(worst_wrong, float(np.max(np.abs(model.compute(a, s.q, tau_wrong).tcp_wrench
+                                                                       - w_udp))))
+    finally:
+        sender.close()
+        receiver.close()
+    assert worst <= 1e-9, worst
+    if torque == "external":
+        assert worst_wrong > 1.0, worst_wrong           # the test sees a wrong load setting
+
+
+# ------------------------------------------------------------------ Must hold: faults stop within one cycle
+def _free_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _seen(kind: str, link: FriLink, now: float, floor: SessionState) -> bool:
+    s = link.session_status()["left"]
+    if kind == "safety-stop":
+        return bool(s.unsafe_seen)
+    if kind == "quality-drop":
+        return s.lowest_quality_seen is not None and s.lowest_quality_seen < Quality.GOOD
+    if kind == "session-idle":
+        return s.lowest_state_seen is not None and s.lowest_state_seen < floor
+    if kind == "malformed":
+        return s.malformed_streaks_new > 0
+    return link.age_s("left", now) > link.max_age_s           # silence
+
+
+@pytest.mark.parametrize("kind, code", [
+    ("safety-stop", FaultCode.FRI_SAFETY_STOP), ("quality-drop", FaultCode.FRI_QUALITY),
+    ("session-idle", FaultCode.FRI_SESSION), ("silence", FaultCode.ARM_STALE), ("malformed", FaultCode.FRI_MALFORMED),
+])
+def test_each_robot_fault_stops_the_platform_in_the_cycle_that_receives_it(setup, kind, code):
+    from iiwa_comanip.runtime.controller import ControllerState, build_controller
+    from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+    from iiwa_comanip.runtime.loop import RateLoop
+    from iiwa_comanip.runtime.pose import OdometryPose
+
+    config, model = setup
+    lp, rp = _free_ports(2)
+    cfg = relax_for_mock(config)
+    cfg = dataclasses.replace(cfg, arm_link=dataclasses.replace(
+        cfg.arm_link, protocol="fri", fri=dataclasses.replace(cfg.arm_link.fri, left_port=lp, right_port=rp)))
+    ctl = build_controller(cfg, model)
+    path_name = sorted(ctl.paths)[0]
+    pose0 = tuple(ctl.paths[path_name].poses[0])
+    hw = open_hardware(cfg, "mock", model=model, tools=ctl.tools, geometry=ctl.params.geometry,
+                       world=MockWorldParams(start_pose=pose0), arms_link="fri", realtime=False)
+    emu = None
+    try:
+        link = hw.arm_link
+        assert isinstance(link, FriLink)
+        emu = Emulator(SimulatedArms(model, cfg.tools, PartParams()), model, link.ports, FriRobotParams(),
+                       push=(30.0, 0.0, 0.0))
+        assert wait_for_arm_samples(link, ctl.arms, 10.0 * SCALE)
+        runtime = Runtime(cfg, ctl, hw, OdometryPose(ctl.params.geometry, pose0))
+        hw.world.start()
+        hw.drives.start()
+        loop = RateLoop(cfg.loop.rate_hz)
+        started = injected = False
+        received_at = None
+        t_end = time.monotonic() + 20.0 * SCALE
+        for tick in loop:
+            out = runtime.loop_cycle(tick, loop)
+            now = time.monotonic()
+            assert now < t_end, (kind, ctl.state, ctl.last_command_result, link.session_status())
+            st = link.session_status()
+            if not started:
+                if all(s.session_state is SessionState.COMMANDING_ACTIVE for s in st.values()):
+                    runtime.apply_command("start", {"path": path_name, "lane_half_width_m": 0.5})
+                    assert ctl.state is ControllerState.COMANIPULATING, ctl.last_command_result
+                    started, t_start = True, now
+                continue
+            if not injected:
+                assert ctl.fault is None, ctl.fault
+                if now - t_start > 0.3:
+                    if kind == "malformed":
+                        for _ in range(3):
+                            emu.robot.socks["left"].sendto(b"\x0a\x05\x08", ("127.0.0.1", lp))
+                    else:
+                        emu.robot.controllers["left"].inject(kind)
+                    injected = True
+                continue
+            if _seen(kind, link, now, SessionState.COMMANDING_ACTIVE):
+                received_at = tick.index
+                # the cycle that received the fault latched it and asked the drives to stop
+                assert out.quick_stop and ctl.state is ControllerState.FAULT, (kind, ctl.state, st["left"])
+                assert ctl.fault.code is code and "left" in ctl.fault.message, ctl.fault
+                break
+            assert ctl.fault is None, (kind, ctl.fault)          # no fault before the robot's is received
+        assert received_at is not None
+    finally:
+        if emu is not None:
+            emu.close()
+        hw.close()

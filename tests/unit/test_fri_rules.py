@@ -1,0 +1,147 @@
+"""Supervisor FRI rules (#13 item 3): Start refusal, and every robot fault latched in the cycle that receives it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from iiwa_comanip.errors import StartRefused
+from iiwa_comanip.hw.fri import Quality, SafetyState, SessionState
+from iiwa_comanip.hw.fri_link import FriArmStatus
+from iiwa_comanip.runtime.controller import ControllerState, CycleInputs, build_controller
+from iiwa_comanip.runtime.config import load_config
+from iiwa_comanip.runtime.supervisor import FaultCode, fri_start_refusal
+
+OK = dict(messages=100, session_state=SessionState.COMMANDING_ACTIVE, quality=Quality.EXCELLENT,
+          safety_state=SafetyState.NORMAL_OPERATION, lowest_state_seen=SessionState.COMMANDING_ACTIVE,
+          lowest_quality_seen=Quality.EXCELLENT)
+
+
+def status(arm: str, **kw) -> FriArmStatus:
+    return FriArmStatus(arm=arm, **{**OK, **kw})
+
+
+def both(**right) -> dict[str, FriArmStatus]:
+    return {"left": status("left"), "right": status("right", **right)}
+
+
+@pytest.mark.parametrize("right, words", [
+    (dict(quality=Quality.FAIR), ["right arm", "quality FAIR"]),
+    (dict(safety_state=SafetyState.SAFETY_STOP_LEVEL_0), ["right arm", "SAFETY_STOP_LEVEL_0"]),
+    (dict(safety_state=None), ["right arm", "not reported"]),
+    (dict(session_state=SessionState.MONITORING_WAIT), ["right arm", "MONITORING_WAIT"]),
+    (dict(session_state=SessionState.IDLE), ["right arm", "IDLE"]),
+    (dict(messages=0, session_state=None, quality=None), ["right arm", "no FRI session"]),
+])
+def test_start_refused_unless_both_sessions_good_and_normal(right, words):
+    reason = fri_start_refusal(both(**right), ("left", "right"))
+    assert reason is not None and all(w in reason for w in words), reason
+
+
+@pytest.mark.parametrize("state", [SessionState.MONITORING_READY, SessionState.COMMANDING_WAIT,
+                                   SessionState.COMMANDING_ACTIVE])
+@pytest.mark.parametrize("quality", [Quality.GOOD, Quality.EXCELLENT])
+def test_start_allowed_when_ready_good_and_normal(state, quality):
+    assert fri_start_refusal(both(session_state=state, quality=quality), ("left", "right")) is None
+
+
+# ------------------------------------------------------------------ the controller, one cycle at a time
+@pytest.fixture(scope="module")
+def config():
+    return load_config(env={})
+
+
+def sample(ctl, arm):
+    q = np.asarray(ctl.model.hold_q(arm))
+    return type("S", (), {"q": q, "tau": np.asarray(ctl.model.gravity_torques(arm, q))})()
+
+
+def inputs(ctl, t, fri, pose):
+    return CycleInputs(t_s=t, arm_samples={a: sample(ctl, a) for a in ctl.arms},
+                       arm_ages_s={a: 0.001 for a in ctl.arms}, pose=pose, fri=fri)
+
+
+def started(config):
+    ctl = build_controller(config)
+    name = sorted(ctl.paths)[0]
+    pose = tuple(ctl.paths[name].poses[0])
+    ctl.step(inputs(ctl, 0.0, both(), pose))
+    ctl.start(name, lane_half_width_m=0.5)
+    out = ctl.step(inputs(ctl, 0.005, both(), pose))
+    assert out.state is ControllerState.COMANIPULATING and not out.quick_stop
+    return ctl, pose
+
+
+@pytest.mark.parametrize("right, code, words", [
+    (dict(safety_state=SafetyState.SAFETY_STOP_LEVEL_1), FaultCode.FRI_SAFETY_STOP, ["SAFETY_STOP_LEVEL_1"]),
+    (dict(unsafe_seen=("SAFETY_STOP_LEVEL_2",)), FaultCode.FRI_SAFETY_STOP, ["SAFETY_STOP_LEVEL_2"]),  # one message
+    (dict(quality=Quality.FAIR, lowest_quality_seen=Quality.FAIR), FaultCode.FRI_QUALITY, ["FAIR"]),
+    (dict(lowest_quality_seen=Quality.POOR), FaultCode.FRI_QUALITY, ["POOR"]),          # between two cycles
+    (dict(session_state=SessionState.IDLE, lowest_state_seen=SessionState.IDLE), FaultCode.FRI_SESSION,
+     ["left COMMANDING_ACTIVE", "IDLE"]),
+    (dict(lowest_state_seen=SessionState.MONITORING_WAIT), FaultCode.FRI_SESSION, ["MONITORING_WAIT"]),
+    (dict(malformed_streaks_new=1, malformed_reason="bad_encoding"), FaultCode.FRI_MALFORMED, ["bad_encoding"]),
+])
+def test_each_robot_fault_latches_and_stops_in_the_cycle_that_receives_it(config, right, code, words):
+    ctl, pose = started(config)
+    out = ctl.step(inputs(ctl, 0.010, both(**right), pose))
+    assert out.state is ControllerState.FAULT and out.quick_stop
+    assert ctl.fault.code is code
+    assert "right arm" in ctl.fault.message and all(w in ctl.fault.message for w in words), ctl.fault.message
+
+
+def test_moving_on_to_commanding_is_no_fault_but_falling_back_is(config):
+    ctl = build_controller(config)
+    name = sorted(ctl.paths)[0]
+    pose = tuple(ctl.paths[name].poses[0])
+    ready = {a: status(a, session_state=SessionState.MONITORING_READY,
+                       lowest_state_seen=SessionState.MONITORING_READY) for a in ("left", "right")}
+    ctl.step(inputs(ctl, 0.0, ready, pose))
+    ctl.start(name, lane_half_width_m=0.5)
+    t = 0.005
+    for state in (SessionState.MONITORING_READY, SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE):
+        s = {a: status(a, session_state=state, lowest_state_seen=state) for a in ("left", "right")}
+        assert not ctl.step(inputs(ctl, t, s, pose)).quick_stop, ctl.fault
+        t += 0.005
+    back = {a: status(a, session_state=SessionState.COMMANDING_WAIT, lowest_state_seen=SessionState.COMMANDING_WAIT)
+            for a in ("left", "right")}
+    ctl.step(inputs(ctl, t, back, pose))
+    assert ctl.fault is not None and ctl.fault.code is FaultCode.FRI_SESSION and "left arm" in ctl.fault.message
+
+
+def test_while_idle_a_robot_fault_refuses_start_but_latches_nothing(config):
+    ctl = build_controller(config)
+    name = sorted(ctl.paths)[0]
+    pose = tuple(ctl.paths[name].poses[0])
+    out = ctl.step(inputs(ctl, 0.0, both(safety_state=SafetyState.SAFETY_STOP_LEVEL_0), pose))
+    assert out.state is ControllerState.IDLE and ctl.fault is None
+    with pytest.raises(StartRefused, match="right arm: FRI safety state SAFETY_STOP_LEVEL_0"):
+        ctl.start(name, lane_half_width_m=0.5)
+    with pytest.raises(StartRefused, match="right arm"):
+        ctl.start_teaching()
+
+
+def test_teaching_is_stopped_by_the_fri_rules_too(config):
+    ctl = build_controller(config)
+    pose = (0.0, 0.0, 0.0)
+    ctl.step(inputs(ctl, 0.0, both(), pose))
+    ctl.start_teaching()
+    ctl.step(inputs(ctl, 0.005, both(unsafe_seen=("SAFETY_STOP_LEVEL_0",)), pose))
+    assert ctl.fault is not None and ctl.fault.code is FaultCode.FRI_SAFETY_STOP
+
+
+def test_without_fri_the_rules_are_silent(config):
+    ctl = build_controller(config)
+    name = sorted(ctl.paths)[0]
+    pose = tuple(ctl.paths[name].poses[0])
+    ctl.step(inputs(ctl, 0.0, None, pose))
+    ctl.start(name, lane_half_width_m=0.5)
+    assert not ctl.step(inputs(ctl, 0.005, None, pose)).quick_stop
+
+
+def test_status_as_dict_names_the_enums():
+    d = status("left").as_dict()
+    assert d["session_state"] == "COMMANDING_ACTIVE" and d["quality"] == "EXCELLENT"
+    assert dataclasses.replace(status("left"), safety_state=None).as_dict()["safety_state"] is None
