@@ -146,8 +146,11 @@ def test_wrench_from_fri_equals_the_udp_arm_links_to_1e_9(setup, torque, load):
             for k, s in enumerate(samples[a]):
                 q, tau = truth[s.seq]
                 sender.send(a, k + 1, time.monotonic(), q, tau)
-                assert wait_for(lambda: receiver.poll(time.monotonic()) or
-                                (receiver.latest(a) is not None and receiver.latest(a).seq == k + 1), 2.0)
+                def arrived(a: str = a, seq: int = k + 1) -> bool:
+                    receiver.poll(time.monotonic())
+                    u = receiver.latest(a)
+                    return u is not None and u.seq == seq
+                assert wait_for(arrived, 2.0)
                 u = receiver.latest(a)
                 w_udp = model.compute(a, u.q, u.tau).tcp_wrench
                 w_fri = model.compute(a, s.q, s.tau).tcp_wrench
