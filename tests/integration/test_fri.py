@@ -259,3 +259,31 @@ def test_each_robot_fault_stops_the_platform_in_the_cycle_that_receives_it(setup
         if emu is not None:
             emu.close()
         hw.close()
+
+
+def test_one_port_serves_both_arms_told_apart_by_the_robot_host(setup):
+    """LBRServer unchanged sends both arms to the client's port 30200: the sender's address picks the session."""
+    config, model = setup
+    port = _free_ports(1)[0]
+    eps = [FriArmConfig("left", "127.0.0.1", port, "127.0.0.1"), FriArmConfig("right", "127.0.0.1", port, "127.0.0.2")]
+    with FriLink(eps, max_age_s=0.2) as link:
+        assert link.ports == {"left": port, "right": port}
+        robot = FriRobot(SimulatedArms(model, config.tools, PartParams()), model,
+                         [Endpoint("left", "127.0.0.1", "127.0.0.1", port),
+                          Endpoint("right", "127.0.0.2", "127.0.0.1", port)], FriRobotParams())
+        thread = threading.Thread(target=robot.run, daemon=True)
+        thread.start()
+        try:
+            def active():
+                link.poll(time.monotonic())
+                return all(s.session_state is SessionState.COMMANDING_ACTIVE for s in link.session_status().values())
+            assert wait_for(active, 10.0), link.session_status()
+        finally:
+            robot.stop()
+            thread.join(timeout=5.0)
+            robot.close()
+        link.poll(time.monotonic())
+        for a in ARMS:
+            assert link.stats.by_arm[a].bad_sender == 0 and link.stats.by_arm[a].answered > 0
+            assert robot.status()["arms"][a]["violations"] == {}
+        assert np.allclose(link.latest("right").q, model.hold_q("right"))

@@ -269,7 +269,8 @@ def test_fri_protocol_and_keys_load(cfgdir: Path) -> None:
     ('left_robot_host = "127.0.0.1"', 'left_robot_host = "kuka-left"', "arm_link.fri.left_robot_host",
      "kuka-left", "an IPv4 address (e.g. 172.31.1.147)"),
     ("right_port = 30201", "right_port = 30200", "arm_link.fri.right_port", 30200,
-     "a port other than arm_link.fri.left_port = 30200 (one session per port)"),
+     "a port other than arm_link.fri.left_port = 30200, or two different robot hosts (one port serves both arms "
+     "only when the sender's address tells them apart)"),
     ("malformed_streak = 3", "malformed_streak = 0", "arm_link.fri.malformed_streak", 0,
      "an integer in [1, 1000] [datagrams]"),
     ("malformed_streak = 3", "malformed_steak = 3", "arm_link.fri.malformed_steak", 3, None),
@@ -281,3 +282,10 @@ def test_fri_key_errors_name_key_value_and_what_is_allowed(cfgdir: Path, old, ne
         assert e.allowed == allowed
     else:
         assert "unknown key" in e.allowed and "malformed_streak" in str(e)
+
+
+def test_one_fri_port_for_both_arms_with_two_robot_hosts(cfgdir: Path) -> None:
+    edit(cfgdir, "right_port = 30201", "right_port = 30200")
+    path = edit(cfgdir, 'right_robot_host = "127.0.0.1"', 'right_robot_host = "172.31.1.149"')
+    f = load_config(path, env={}).arm_link.fri
+    assert (f.left_port, f.right_port, f.right_robot_host) == (30200, 30200, "172.31.1.149")

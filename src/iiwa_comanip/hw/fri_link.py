@@ -388,22 +388,36 @@ def _kernel_rx_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
 
 def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn: Connection, max_age_s: float,
                     malformed_streak: int, torque: str, rt_priority: int | None) -> None:
-    """The responder process: bind, say ready, answer every monitoring message at once until told to stop."""
+    """The responder process: bind, say ready, answer every monitoring message at once until told to stop.
+
+    Arms with the same ``(bind_host, port)`` (and different robot hosts) share one socket: a datagram goes
+    to the session of the arm whose robot host sent it (LBRServer unchanged sends every arm to port 30200).
+    """
+    groups: dict[tuple[str, int], list[int]] = {}
+    for i, a in enumerate(arms):
+        key = (a.bind_host, a.port) if a.port else (a.bind_host, -i - 1)     # port 0: one free port per arm
+        groups.setdefault(key, []).append(i)
     socks: list[socket.socket] = []
+    members: list[list[int]] = []
     try:
-        for a in arms:
+        for (host, port), idx in groups.items():
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((a.bind_host, a.port))
+            socks.append(s)
+            members.append(idx)
+            s.bind((host, max(0, port)))
             s.setblocking(False)
             if _KERNEL_STAMPS:
                 try:
                     s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
                 except OSError:
                     pass
-            socks.append(s)
     except OSError as exc:
-        conn.send(("error", f"cannot bind UDP {a.bind_host}:{a.port} for the {a.arm} arm: {exc}"))
+        names = " and ".join(arms[i].arm for i in idx)
+        conn.send(("error", f"cannot bind UDP {host}:{max(0, port)} for the {names} arm: {exc}"))
+        for s in socks:
+            s.close()
         return
+    by_host = [{arms[i].robot_host: i for i in idx} for idx in members]
     rt = "not requested"
     if rt_priority:
         try:
@@ -419,7 +433,11 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
                                            measured_torque=_ZEROS7, external_torque=_ZEROS7, ipo_q=_ZEROS7,
                                            client_command_mode=ClientCommandMode.TORQUE,
                                            safety_state=SafetyState.NORMAL_OPERATION, timestamp_s=0.0), "", 0.0)
-    conn.send(("ready", [s.getsockname()[1] for s in socks], rt))
+    ports = [0] * len(arms)
+    for s, idx in zip(socks, members):
+        for i in idx:
+            ports[i] = s.getsockname()[1]
+    conn.send(("ready", ports, rt))
     gc.collect()
     gc.freeze()
     sel = selectors.DefaultSelector()
@@ -440,7 +458,7 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
                     except (EOFError, OSError):
                         return                       # the daemon is gone
                     continue
-                sock, session, block = socks[i], sessions[i], blocks[i]
+                sock, hosts, first = socks[i], by_host[i], members[i][0]
                 while True:
                     try:
                         data, anc, flags, addr = sock.recvmsg(bufsize, ancsize)
@@ -454,6 +472,8 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
                         rx_ns = time_ns()
                     if flags & socket.MSG_TRUNC:
                         data = data + b"\0"          # more than the buffer: oversize
+                    k = hosts.get(addr[0], hosts.get(None, first))   # unknown sender: the first arm counts it
+                    session, block = sessions[k], blocks[k]
                     reply = session.on_datagram(data, addr[0], monotonic())
                     latency = None
                     if reply is not None:

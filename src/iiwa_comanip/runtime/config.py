@@ -265,7 +265,8 @@ class FriSection:
                          "network, or 0.0.0.0)")
     left_port: int = opt(30200, doc="UDP port of the left arm's session (the client port of its Sunrise "
                          "application)", lo=1, hi=65535)
-    right_port: int = opt(30201, doc="UDP port of the right arm's session", lo=1, hi=65535)
+    right_port: int = opt(30201, doc="UDP port of the right arm's session; may equal left_port when the robot "
+                          "hosts differ (LBRServer unchanged sends both arms to 30200)", lo=1, hi=65535)
     left_robot_host: str = opt("127.0.0.1", doc="IPv4 address of the left arm's Sunrise controller (KONI); "
                                "datagrams from any other address are counted and dropped")
     right_robot_host: str = opt("127.0.0.1", doc="IPv4 address of the right arm's Sunrise controller (KONI)")
@@ -715,9 +716,10 @@ def _check_fri(cfg: Config, ctx: _Ctx) -> None:
             ipaddress.IPv4Address(value)
         except ValueError:
             raise ctx.error(f"arm_link.fri.{key}", value, "an IPv4 address (e.g. 172.31.1.147)") from None
-    if f.left_port == f.right_port:
+    if f.left_port == f.right_port and f.left_robot_host == f.right_robot_host:
         raise ctx.error("arm_link.fri.right_port", f.right_port, f"a port other than arm_link.fri.left_port = "
-                        f"{f.left_port} (one session per port)")
+                        f"{f.left_port}, or two different robot hosts (one port serves both arms only when "
+                        "the sender's address tells them apart)")
     if cfg.arm_link.protocol == "fri" and set(cfg.robot.arms) != {"left", "right"}:
         raise ctx.error("arm_link.protocol", "fri", "arms named left and right ([robot.arms.left], "
                         "[robot.arms.right]) with FRI", f"configured: {', '.join(cfg.robot.arms)}")
