@@ -26,6 +26,11 @@ Three measurements, made in one run on one machine (``iiwa-comanip bench``):
    for the virtual bus and the result says so.
 3. **Bus load** (:func:`bus_load_of`): :func:`~iiwa_comanip.hw.busload.bus_load` of the shipped
    config's drive cycle (worst-case bit stuffing) at the configured rate and bitrate.
+4. **FRI answer latency** (:func:`bench_fri`, one child process per send period, :func:`run_fri_child`):
+   the daemon's ``--hw mock --arms fri`` wiring with the loop at 200 Hz, both arms emulated by
+   ``iiwa-comanip fri-robot`` in its own process; per answer, the time from the kernel receiving the
+   monitoring message to our ``sendto`` returning (:meth:`~iiwa_comanip.hw.fri_link.FriLink.reply_latencies_us`),
+   p50/p99/max over both arms, and the emulator's count of answers on time, late and missed.
 
 :func:`run_bench` runs all three and returns one JSON-ready dict (schema in its docstring).
 Nothing here asserts a number: the targets are reported with ``pass`` flags, the caller decides.
@@ -55,8 +60,8 @@ from iiwa_comanip.errors import BenchError
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "LoopResult", "StepResult", "TARGETS", "bench_loop", "bench_step", "bus_load_of", "format_report",
-    "machine_info", "raw_model_calls", "run_bench", "run_loop_child",
+    "LoopResult", "StepResult", "TARGETS", "bench_fri", "bench_loop", "bench_step", "bus_load_of", "format_report",
+    "machine_info", "raw_model_calls", "run_bench", "run_fri_child", "run_loop_child",
 ]
 
 #: The issue's targets on the 2-core development machine.
@@ -72,6 +77,7 @@ DEFAULT_RATES_HZ: tuple[float, ...] = (200.0, 500.0, 1000.0)
 DEFAULT_LOOP_S = 20.0
 QUICK_LOOP_S = 3.0
 DEFAULT_STEP_ITERATIONS = 20_000
+DEFAULT_FRI_PERIODS_MS: tuple[int, ...] = (5, 1)
 
 
 # --------------------------------------------------------------------------- statistics
@@ -493,10 +499,129 @@ def _rate_key(rate_hz: float) -> str:
     return f"{rate_hz:g}"
 
 
+def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: float = 200.0,
+              realtime: bool | None = None) -> dict[str, Any]:
+    """The FRI answer latency with two emulated arms (see the module docstring); run it in a child process.
+
+    Returns ``send_period_ms``, ``loop_hz``, ``answers``, ``p50_us``, ``p99_us``, ``max_us`` (both arms),
+    ``by_arm`` (the same per arm), ``robot`` (per arm: ``on_time``, ``late``, ``missed``, ``violations``),
+    ``loop`` (lateness p99, skipped ticks), ``state``/``fault`` of the controller, ``realtime`` (responder).
+    """
+    import socket as _socket
+    import tempfile
+
+    from iiwa_comanip.errors import HardwareError
+    from iiwa_comanip.hw.fri_link import FriLink
+    from iiwa_comanip.runtime.controller import build_controller
+    from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+    from iiwa_comanip.runtime.loop import RateLoop
+    from iiwa_comanip.runtime.pose import OdometryPose
+    from iiwa_comanip.runtime.rt import setup_realtime
+
+    socks = [_socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) for _ in range(2)]
+    for sk in socks:
+        sk.bind(("127.0.0.1", 0))
+    ports = [sk.getsockname()[1] for sk in socks]
+    for sk in socks:
+        sk.close()
+    cfg = relax_for_mock(_with_rate(config, rate_hz))
+    fri_cfg = dataclasses.replace(cfg.arm_link.fri, bind_host="127.0.0.1", left_port=ports[0], right_port=ports[1],
+                                  left_robot_host="127.0.0.1", right_robot_host="127.0.0.1")
+    cfg = dataclasses.replace(cfg, arm_link=dataclasses.replace(cfg.arm_link, protocol="fri", fri=fri_cfg))
+    controller = build_controller(cfg)
+    pose0 = (cfg.pose.initial_x_m, cfg.pose.initial_y_m, math.radians(cfg.pose.initial_yaw_deg))
+    rt = cfg.loop.realtime
+    rt_on = rt.enabled if realtime is None else realtime
+    hw = open_hardware(cfg, "mock", model=controller.model, tools=controller.tools,
+                       geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
+                       arms_link="fri", realtime=rt_on)
+    robot_out = tempfile.TemporaryFile("w+")
+    robot = subprocess.Popen([sys.executable, "-m", "iiwa_comanip", "fri-robot", "--config", str(cfg.file),
+                              "--ports", f"{ports[0]},{ports[1]}", "--robot-host", "127.0.0.1",
+                              "--client-host", "127.0.0.1", "--send-period-ms", str(int(send_period_ms)),
+                              "--seconds", repr(float(duration_s) + 60.0)],
+                             stdin=subprocess.DEVNULL, stdout=robot_out, stderr=subprocess.DEVNULL, text=True)
+    try:
+        link = hw.arm_link
+        assert isinstance(link, FriLink)
+        if not wait_for_arm_samples(link, controller.arms, 30.0):
+            raise HardwareError(f"bench FRI {send_period_ms} ms: no samples from fri-robot within 30 s")
+        runtime = Runtime(cfg, controller, hw, OdometryPose(controller.params.geometry, pose0))
+        if rt_on:
+            setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None, lock_memory=rt.lock_memory,
+                           timer_slack_ns=rt.timer_slack_ns, freeze_gc=False)
+        loop = RateLoop(cfg.loop.rate_hz, busy_wait_s=cfg.loop.busy_wait_us * 1e-6)
+        hw.drives.start()
+        counts0 = {a: len(link.reply_latencies_us(a)) for a in controller.arms}
+        t0 = None
+        for tick in loop:
+            if t0 is None:
+                t0 = tick.t_s
+            runtime.loop_cycle(tick, loop)
+            if tick.t_s - t0 >= duration_s:
+                break
+        st = loop.stats()
+        lat = {a: link.reply_latencies_us(a)[counts0[a]:] for a in controller.arms}
+        state = controller.state.value
+        fault = controller.fault.as_dict() if controller.fault else None
+        responder_rt = link.realtime
+    finally:
+        robot.terminate()
+        try:
+            robot.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            robot.kill()
+        hw.close()
+    robot_out.seek(0)
+    lines = [ln for ln in robot_out.read().splitlines() if ln.startswith("{")]
+    robot_out.close()
+    robot_status = json.loads(lines[-1])["arms"] if lines else {}
+    every = np.concatenate([v for v in lat.values()]) if lat else np.zeros(0)
+
+    def figures(v: np.ndarray) -> dict[str, Any]:
+        if len(v) == 0:
+            return {"answers": 0, "p50_us": math.nan, "p99_us": math.nan, "max_us": math.nan}
+        return {"answers": int(len(v)), "p50_us": round(float(np.percentile(v, 50)), 1),
+                "p99_us": round(float(np.percentile(v, 99)), 1), "max_us": round(float(np.max(v)), 1)}
+
+    return {"send_period_ms": int(send_period_ms), "loop_hz": float(rate_hz), "duration_s": float(duration_s),
+            **figures(every), "by_arm": {a: figures(v) for a, v in lat.items()},
+            "robot": {a: {k: s.get(k) for k in ("on_time", "late", "missed", "violations")}
+                      for a, s in robot_status.items()},
+            "loop": {"p99_us": st.lateness_p99_us, "skipped": st.skipped, "overruns": st.overruns},
+            "state": state, "fault": fault, "realtime": responder_rt}
+
+
+def run_fri_child(send_period_ms: int, duration_s: float, *, config_path: str | os.PathLike[str] | None = None,
+                  realtime: bool | None = None) -> dict[str, Any]:
+    """:func:`bench_fri` in a fresh ``python -m iiwa_comanip.bench --fri-period MS`` process."""
+    cmd = [sys.executable, "-m", "iiwa_comanip.bench", "--fri-period", str(int(send_period_ms)),
+           "--rate", "200", "--duration", repr(float(duration_s))]
+    if config_path is not None:
+        cmd += ["--config", str(config_path)]
+    if realtime is not None:
+        cmd += ["--realtime" if realtime else "--no-realtime"]
+    part = f"FRI {send_period_ms} ms"
+    timeout = duration_s + 120.0
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        raise BenchError(part, f"no result within {timeout:g} s") from None
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
+        raise BenchError(part, f"child exited with {proc.returncode}: {tail}")
+    try:
+        return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+    except (IndexError, ValueError, TypeError) as exc:
+        raise BenchError(part, f"unreadable result {proc.stdout[-200:]!r}: {exc}") from None
+
+
 def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Sequence[float] = DEFAULT_RATES_HZ,
               loop_s: float = DEFAULT_LOOP_S, step_iterations: int = DEFAULT_STEP_ITERATIONS,
               realtime: bool | None = None, baseline_s: float = 0.0,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+              progress: Callable[[str], None] | None = None,
+              fri_periods_ms: Sequence[int] = DEFAULT_FRI_PERIODS_MS) -> dict[str, Any]:
     """Step, loop (one child per rate) and bus load; one JSON-ready dict.
 
     Keys: ``step_median_us``, ``step_p99_us``, ``pinocchio_median_us``, ``pinocchio_p99_us``,
@@ -521,6 +646,10 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
         res = run_loop_child(rate, loop_s, config_path=config_path, realtime=realtime, baseline_s=baseline_s)
         d = res.as_dict()
         loops[_rate_key(rate)] = d
+    fri: dict[str, dict[str, Any]] = {}
+    for period in fri_periods_ms:
+        say(f"FRI: answer latency at a {period} ms send period, two emulated arms, loop at 200 Hz, {loop_s:g} s")
+        fri[str(int(period))] = run_fri_child(period, loop_s, config_path=config_path, realtime=realtime)
     load = bus_load_of(config)
     try:
         machine["load_avg_end"] = [round(v, 2) for v in os.getloadavg()]
@@ -536,6 +665,7 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
         "step_to_pinocchio_ratio": round(step.ratio, 2),
         "step_iterations": step.iterations,
         "loop": loops,
+        "fri_reply_us": fri,
         "bus_load_fraction": round(load.fraction, 4),
         "bus_load": {"rate_hz": float(config.loop.rate_hz), "bitrate": load.bitrate, "summary": load.summary()},
         "machine": machine,
@@ -606,6 +736,13 @@ def format_report(r: dict[str, Any]) -> str:
     if notes:
         lines.append("")
     lines += [f"- {n}" for n in notes]
+    if r.get("fri_reply_us"):
+        lines += ["", "| FRI send period | answers | reply p50 [us] | p99 [us] | max [us] | robot: on time / late / "
+                  "missed |", "|---:|---:|---:|---:|---:|---|"]
+        for key, v in r["fri_reply_us"].items():
+            rob = "; ".join(f"{a} {s['on_time']}/{s['late']}/{s['missed']}" for a, s in v.get("robot", {}).items())
+            lines.append(f"| {key} ms | {v['answers']} | {v['p50_us']:.0f} | {v['p99_us']:.0f} | {v['max_us']:.0f} | "
+                         f"{rob} |")
     bl = r["bus_load"]
     lines += [
         "",
@@ -633,12 +770,17 @@ def _child_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--duration", type=float, required=True)
     p.add_argument("--config", default=None)
     p.add_argument("--baseline", type=float, default=0.0)
+    p.add_argument("--fri-period", type=int, default=None, help="run bench_fri at this send period [ms] instead")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", dest="realtime", action="store_true", default=None)
     g.add_argument("--no-realtime", dest="realtime", action="store_false")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.fri_period is not None:
+            print(json.dumps(bench_fri(load_config(args.config), args.fri_period, args.duration, rate_hz=args.rate,
+                                       realtime=args.realtime)), flush=True)
+            return 0
         res = bench_loop(load_config(args.config), args.rate, args.duration, realtime=args.realtime,
                          baseline_s=args.baseline)
     except ComanipError as exc:

@@ -112,6 +112,13 @@ def test_cli_json_schema(capsys) -> None:
         assert key in data["machine"]
     assert data["targets"]["skipped_200hz"]["limit"] == 0
     assert isinstance(data["targets"]["bus_load_fraction"]["pass"], bool)
+    # FRI answer latency with two emulated arms at 5 and 1 ms send periods
+    assert set(data["fri_reply_us"]) == {"5", "1"}
+    for period, fri in data["fri_reply_us"].items():
+        assert fri["send_period_ms"] == int(period) and fri["loop_hz"] == 200.0
+        assert fri["answers"] > 0 and 0 < fri["p50_us"] <= fri["p99_us"] <= fri["max_us"]
+        assert set(fri["by_arm"]) == {"left", "right"}
+        assert all(r["violations"] == {} for r in fri["robot"].values())
 
 
 def test_format_report_lists_every_rate_and_the_machine() -> None:

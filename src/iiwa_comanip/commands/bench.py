@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 HELP = ("benchmark: full controller step vs its raw Pinocchio calls, loop lateness at 200/500/1000 Hz "
-        "with mock hardware, CAN bus load (--json for one JSON object)")
+        "with mock hardware, CAN bus load, FRI answer latency at 5 and 1 ms (--json for one JSON object)")
 
 
 def _rates(text: str) -> tuple[float, ...]:
@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline-seconds", type=float, default=0.0, metavar="S",
                    help="before each loop run, run the same loop S seconds with no work (the machine's own "
                         "wake-up jitter); default 0 (off)")
+    p.add_argument("--no-fri", action="store_true",
+                   help="skip the FRI answer latency runs (default: 5 ms and 1 ms send periods, two emulated arms)")
     p.add_argument("--no-realtime", action="store_true",
                    help="skip the real-time setup in the loop runs (default: as [loop.realtime] says)")
 
@@ -61,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
 
     result = bench.run_bench(args.config, rates_hz=args.rates or bench.DEFAULT_RATES_HZ, loop_s=loop_s,
                              step_iterations=iterations, realtime=False if args.no_realtime else None,
-                             baseline_s=max(0.0, args.baseline_seconds), progress=progress)
+                             baseline_s=max(0.0, args.baseline_seconds), progress=progress,
+                             fri_periods_ms=() if args.no_fri else bench.DEFAULT_FRI_PERIODS_MS)
     if args.json:
         print(json.dumps(result))
     else:

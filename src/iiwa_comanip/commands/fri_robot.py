@@ -41,6 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="control mode reported (default joint_impedance)")
     parser.add_argument("--client-host", default=None,
                         help="the daemon's address (default: [arm_link.fri] bind_host; 127.0.0.1 for 0.0.0.0)")
+    parser.add_argument("--ports", default=None, metavar="LEFT,RIGHT",
+                        help="the daemon's FRI ports (default: [arm_link.fri] left_port, right_port)")
+    parser.add_argument("--robot-host", default=None, metavar="HOST",
+                        help="send both arms from this address (default: [arm_link.fri] left_robot_host, "
+                             "right_robot_host)")
     parser.add_argument("--push", default="0,0,0", metavar="FX,FY,TZ",
                         help="constant operator wrench on the part [N, N, N·m], base frame (default 0,0,0)")
     parser.add_argument("--noise-nm", type=float, default=0.0, help="white joint torque noise std [N·m] (default 0)")
@@ -110,8 +115,17 @@ def run(args: argparse.Namespace) -> int:
     client = args.client_host or f.bind_host
     if client in ("0.0.0.0", ""):
         client = "127.0.0.1"
-    endpoints = [Endpoint("left", f.left_robot_host, client, f.left_port),
-                 Endpoint("right", f.right_robot_host, client, f.right_port)]
+    ports = (f.left_port, f.right_port)
+    if args.ports is not None:
+        try:
+            lp, rp = (int(v) for v in args.ports.split(","))
+        except ValueError:
+            lp = rp = 0
+        if not (1 <= lp <= 65535 and 1 <= rp <= 65535):
+            raise ConfigError("<command line>", "--ports", args.ports, "LEFT,RIGHT: two UDP ports in 1..65535")
+        ports = (lp, rp)
+    hosts = (args.robot_host, args.robot_host) if args.robot_host else (f.left_robot_host, f.right_robot_host)
+    endpoints = [Endpoint("left", hosts[0], client, ports[0]), Endpoint("right", hosts[1], client, ports[1])]
     model: Any = RobotModel.from_config(config.robot)
     arms = SimulatedArms(model, config.tools, PartParams(), torque_noise_nm=args.noise_nm,
                          rng=np.random.default_rng(args.seed) if args.noise_nm > 0 else None)

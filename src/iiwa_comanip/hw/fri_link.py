@@ -60,7 +60,7 @@ __all__ = ["FriArmConfig", "FriArmStatus", "FriLink", "FriLinkStats", "FriSample
            "FriSessionStats", "TorqueSource", "torque_sources"]
 
 N = fri.N_JOINTS
-LATENCY_RING = 4096
+LATENCY_RING = 16384
 _ZEROS7 = (0.0,) * N
 _ZEROS6 = (0.0,) * 6
 #: Linux ``SO_TIMESTAMPNS`` (asm-generic; x86, arm, arm64, riscv): kernel receive time of each datagram
