@@ -395,8 +395,8 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
     """
     groups: dict[tuple[str, int], list[int]] = {}
     for i, a in enumerate(arms):
-        key = (a.bind_host, a.port) if a.port else (a.bind_host, -i - 1)     # port 0: one free port per arm
-        groups.setdefault(key, []).append(i)
+        where = (a.bind_host, a.port) if a.port else (a.bind_host, -i - 1)   # port 0: one free port per arm
+        groups.setdefault(where, []).append(i)
     socks: list[socket.socket] = []
     members: list[list[int]] = []
     try:
@@ -449,8 +449,8 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
     monotonic, time_ns = time.monotonic, time.time_ns
     try:
         while True:
-            for key, _ in sel.select():
-                i = key.data
+            for ready, _ in sel.select():
+                i = ready.data
                 if i < 0:
                     try:
                         if conn.recv() == "stop":
