@@ -465,7 +465,7 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
                     except BlockingIOError:
                         break
                     except OSError:
-                        session.stats.socket_errors += 1
+                        sessions[first].stats.socket_errors += 1
                         break
                     rx_ns = _kernel_rx_ns(anc) if anc else None
                     if rx_ns is None:
