@@ -35,7 +35,7 @@ message that was sent; none for a message sent in IDLE; for a message sent while
 
 Fault injection (:data:`INJECTIONS`): ``safety-stop`` (safetyState SAFETY_STOP_LEVEL_1), ``quality-drop``
 (quality capped at FAIR), ``silence`` (no more messages), ``session-idle`` (the session ends: IDLE);
-:meth:`EmulatedController.clear` lifts them (after ``session-idle`` a new session starts).
+:meth:`EmulatedController.clear` lifts them (after ``session-idle`` or ``silence`` a new session starts).
 """
 
 from __future__ import annotations
@@ -177,10 +177,10 @@ class EmulatedController:
             raise ConfigError("<fri-robot>", "inject", kind, ", ".join(INJECTIONS))
 
     def clear(self, now_ns: int | None = None) -> None:
-        """Lift every injection; a session that had ended starts again."""
-        was_idle = self.state is SessionState.IDLE
+        """Lift every injection; a session that had ended (or gone silent) starts again."""
+        restart = self.state is SessionState.IDLE or self.injected.silence
         self.injected = Injected()
-        if was_idle:
+        if restart:
             self._new_session(time.time_ns() if now_ns is None else now_ns)
 
     def quality(self, now_ns: int) -> Quality:
