@@ -1,0 +1,135 @@
+"""The FRI robot emulator's controller (sim.fri_robot.EmulatedController): torques it reports, command checks,
+session states and quality, injections; and the fri-robot command's --inject parsing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from iiwa_comanip.commands.fri_robot import parse_inject
+from iiwa_comanip.errors import ConfigError
+from iiwa_comanip.hw import fri
+from iiwa_comanip.hw.fri import ClientCommandMode, Quality, SafetyState, SessionState
+from iiwa_comanip.sim.fri_robot import EmulatedController, FriRobotParams
+
+Q = np.array([0.1, 0.2, 0.3, -1.0, 0.1, 0.5, 0.0])
+TAU = np.arange(1.0, 8.0)
+D = np.full(7, 0.05)
+W = np.array([1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+TOOL = np.array([0.0, 0.0, -11.0, 0.5, 0.0, 0.0])
+J = np.arange(42.0).reshape(6, 7) / 20.0
+MS = 1_000_000
+
+
+def controller(**kw) -> EmulatedController:
+    params = FriRobotParams(**{"commanding_after_s": 0.0, "active_after_commands": 3, **kw})
+    return EmulatedController("left", params, lambda: (Q, TAU, D, W), lambda q: J, TOOL)
+
+
+def answer(c: EmulatedController, m: fri.FriMonitoring, counter: int, t_ns: int, **kw) -> None:
+    hold = {"joint_position": m.ipo_q} if m.session_state >= SessionState.COMMANDING_WAIT else {}
+    c.on_command(fri.encode_command(counter, m.sequence_counter, **{**hold, **kw}), t_ns)
+
+
+@pytest.mark.parametrize("load, w_ext", [("none", W), ("tool", W - TOOL)])
+def test_reported_torques_follow_the_sign_facts(load, w_ext):
+    m = fri.decode_monitoring(controller(sunrise_load=load).monitoring(0))
+    assert np.allclose(m.measured_torque, -TAU)                       # the iiwa's negated measured torque
+    assert np.allclose(m.external_torque, J.T @ w_ext - D)            # natural sign, KUKA's model residual
+    assert m.measured_q == tuple(Q) == m.ipo_q
+    assert m.safety_state is SafetyState.NORMAL_OPERATION and m.send_period_ms == 5
+
+
+def test_a_prompt_client_brings_the_session_to_commanding_active():
+    c = controller()
+    states = []
+    for k in range(60):
+        t = k * 5 * MS
+        m = fri.decode_monitoring(c.monitoring(t))
+        states.append(m.session_state)
+        answer(c, m, k, t + MS)
+    assert states[0] is SessionState.MONITORING_WAIT and states[-1] is SessionState.COMMANDING_ACTIVE
+    order = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    assert order == [SessionState.MONITORING_WAIT, SessionState.MONITORING_READY, SessionState.COMMANDING_WAIT,
+                     SessionState.COMMANDING_ACTIVE]
+    assert c.quality(60 * 5 * MS) is Quality.EXCELLENT and c.violations == {}
+
+
+def _active(c: EmulatedController, n: int = 60) -> int:
+    for k in range(n):
+        m = fri.decode_monitoring(c.monitoring(k * 5 * MS))
+        answer(c, m, k, k * 5 * MS + MS)
+    assert c.state is SessionState.COMMANDING_ACTIVE
+    return n
+
+
+def test_silent_client_drops_quality_and_ends_the_session():
+    c = controller()
+    n = _active(c)
+    seen = []
+    for k in range(n, n + 100):
+        seen.append(fri.decode_monitoring(c.monitoring(k * 5 * MS)))
+    assert min(m.quality for m in seen) is Quality.POOR
+    assert seen[-1].session_state is SessionState.IDLE
+    assert any(m.session_state is SessionState.MONITORING_WAIT for m in seen)    # commanding aborted first
+
+
+@pytest.mark.parametrize("kwargs, violation", [
+    (dict(joint_position=tuple(Q + 1e-3)), "moved"),
+    (dict(joint_position=None), "no_joint_position"),
+])
+def test_a_command_that_is_not_the_hold_is_a_violation(kwargs, violation):
+    c = controller()
+    n = _active(c)
+    m = fri.decode_monitoring(c.monitoring(n * 5 * MS))
+    c.on_command(fri.encode_command(n, m.sequence_counter, **{k: v for k, v in kwargs.items() if v is not None}),
+                 n * 5 * MS + MS)
+    assert c.violations == {violation: 1}
+
+
+def test_torque_mode_needs_zero_torque_and_counters_are_checked():
+    c = controller(client_command_mode=ClientCommandMode.TORQUE)
+    for k in range(60):
+        m = fri.decode_monitoring(c.monitoring(k * 5 * MS))
+        extra = {"joint_torque": (0.0,) * 7} if m.session_state >= SessionState.COMMANDING_WAIT else {}
+        answer(c, m, k, k * 5 * MS + MS, **extra)
+    assert c.state is SessionState.COMMANDING_ACTIVE and c.violations == {}
+    m = fri.decode_monitoring(c.monitoring(60 * 5 * MS))
+    answer(c, m, 62, 60 * 5 * MS + MS, joint_torque=(0.1,) * 7)          # counter jumps, torque not zero
+    assert c.violations == {"sequence_gap": 1, "torque_not_zero": 1}
+
+
+def test_answering_an_idle_message_is_a_violation():
+    c = controller()
+    _active(c)
+    c.inject("session-idle")
+    m = fri.decode_monitoring(c.monitoring(10**12))
+    assert m.session_state is SessionState.IDLE
+    answer(c, m, 60, 10**12 + MS)
+    assert c.violations == {"answered_idle": 1}
+
+
+def test_injections_and_clear():
+    c = controller()
+    n = _active(c)
+    c.inject("safety-stop")
+    c.inject("quality-drop")
+    m = fri.decode_monitoring(c.monitoring(n * 5 * MS))
+    assert m.safety_state is SafetyState.SAFETY_STOP_LEVEL_1 and m.quality is Quality.FAIR
+    assert m.session_state is SessionState.MONITORING_WAIT
+    c.inject("silence")
+    assert c.monitoring((n + 1) * 5 * MS) is None
+    c.clear()
+    m = fri.decode_monitoring(c.monitoring((n + 2) * 5 * MS))
+    assert m.safety_state is SafetyState.NORMAL_OPERATION and m.session_state is SessionState.MONITORING_WAIT
+    with pytest.raises(ConfigError):
+        c.inject("explode")
+
+
+def test_parse_inject():
+    arms = ("left", "right")
+    assert parse_inject("safety-stop@2.5", arms) == ("safety-stop", 2.5, "left")
+    assert parse_inject("silence@0:right", arms) == ("silence", 0.0, "right")
+    for bad in ("safety-stop", "boom@1", "silence@-1", "silence@x", "silence@1:middle", "silence@nan"):
+        with pytest.raises(ConfigError, match="--inject"):
+            parse_inject(bad, arms)
