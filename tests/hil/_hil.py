@@ -35,11 +35,11 @@ def hil_drive_config() -> dict[str, Any]:
 class Peer:
     """A child process speaking JSON lines on stdout (see peer.py); stderr goes to a log file."""
 
-    def __init__(self, argv: list[str], log_path: Path) -> None:
+    def __init__(self, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> None:
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log,
-                                     text=True, bufsize=1, cwd=HERE.parent.parent)
+                                     text=True, bufsize=1, cwd=HERE.parent.parent, env=env)
         self._lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._pump, daemon=True).start()
 

@@ -181,7 +181,7 @@ class NotifySocket:
                 data = self.sock.recv(4096)
                 for line in data.decode().splitlines():
                     self.messages.append((time.monotonic(), line))
-            except socket.timeout:
+            except TimeoutError:
                 pass
             if predicate(self.messages):
                 return True

@@ -1,7 +1,8 @@
-"""The daemon with its arms over KUKA FRI, as separate processes: ``iiwa-comanip run --hw real`` (arm link
-``protocol = "fri"``), ``iiwa-comanip fri-robot`` (both Sunrise controllers) and the mock drives over vcan0.
+"""The daemon with its arms over KUKA FRI, as separate processes: the daemon (``Daemon.run`` of
+``iiwa-comanip run --hw real``, arm link ``protocol = "fri"``; the tablet replaced by line commands,
+``daemon_peer.py``), ``iiwa-comanip fri-robot`` (both Sunrise controllers) and the mock drives over vcan0.
 
-* READY, then a co-manipulation Start (over the tablet API) once both sessions are COMMANDING_ACTIVE at
+* READY, then a co-manipulation Start once both sessions are COMMANDING_ACTIVE at
   quality GOOD or better; the part pushed by the emulated operator moves the platform (the drives turn);
 * each robot fault injected at the emulator (safety stop, quality drop, session to IDLE, silence) latches
   its fault with the arm in the message and stops the drives (quick stop); then ``clear``, Reset, next.
@@ -14,10 +15,8 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -26,15 +25,8 @@ import tomli_w
 from _hil import HERE, TIME_SCALE, Peer, hil_drive_config, scaled, wait_until
 from test_daemon_hil import NotifySocket, _free_udp_port, hil_robot_config
 
-TOKEN = "hil-fri-token-0123"
 FAULTS = [("safety-stop", "FRI_SAFETY_STOP"), ("quality-drop", "FRI_QUALITY"), ("session-idle", "FRI_SESSION"),
           ("silence", "ARM_STALE")]
-
-
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Rig:
@@ -45,8 +37,6 @@ class Rig:
         data["arm_link"]["fri"].update(bind_host="127.0.0.1", left_port=_free_udp_port(),
                                        right_port=_free_udp_port(), left_robot_host="127.0.0.1",
                                        right_robot_host="127.0.0.1")
-        self.ui_port = _free_tcp_port()
-        data["ui"].update(enabled=True, bind_host="127.0.0.1", port=self.ui_port, token=TOKEN)
         path.write_text(tomli_w.dumps(data))
         self.config, self.data = path, data
         self.procs: list[Peer] = []
@@ -57,53 +47,40 @@ class Rig:
                                               "--send-period-ms", str(period), "--quality-window",
                                               f"{0.25 * TIME_SCALE:g}", "--push", "40,0,0"])
         self.notify = NotifySocket(tmp / "notify.sock")
-        self.log_path = tmp / "daemon.log"
-        self._log = open(self.log_path, "wb")
-        env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), PYTHONUNBUFFERED="1",
-                   IIWA_COMANIP_CAN_TIMEOUT_SCALE=f"{max(1.0, TIME_SCALE):g}")
-        for var in ("WATCHDOG_USEC", "IIWA_COMANIP_UI_TOKEN"):
-            env.pop(var, None)
         assert self.drives.json(scaled(30.0))["ready"]
         line = self.robot.line(scaled(30.0))
         assert line.startswith("fri-robot: sending left,right"), line
-        self.daemon = subprocess.Popen([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "real", "--config",
-                                        str(path), "--no-realtime"], env=env, stdin=subprocess.DEVNULL,
-                                       stdout=self._log, stderr=subprocess.STDOUT, cwd=HERE.parent.parent)
+        env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), PYTHONUNBUFFERED="1",
+                   IIWA_COMANIP_CAN_TIMEOUT_SCALE=f"{max(1.0, TIME_SCALE):g}")
+        env.pop("WATCHDOG_USEC", None)
+        self.daemon = self._peer("daemon", [sys.executable, str(HERE / "daemon_peer.py"), str(path)], env)
 
-    def _peer(self, name: str, argv: list[str]) -> Peer:
-        p = Peer(argv, self.tmp / f"{name}.stderr.log")
+    def _peer(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Peer:
+        p = Peer(argv, self.tmp / f"{name}.stderr.log", env)
         self.procs.append(p)
         return p
 
     def tail(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors="replace")[-3000:]
+        return self.daemon.stderr()
 
-    def api(self, method: str, route: str, body: dict | None = None) -> dict:
-        req = urllib.request.Request(f"http://127.0.0.1:{self.ui_port}{route}", method=method,
-                                     data=json.dumps(body).encode() if body is not None else None,
-                                     headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
-        with urllib.request.urlopen(req, timeout=scaled(5.0)) as r:
-            return json.loads(r.read())
+    def command(self, text: str) -> dict:
+        return self.daemon.ask(text, scaled(10.0))
 
     def status(self) -> dict:
-        try:
-            return self.api("GET", "/api/status")
-        except OSError:
-            return {}
+        return self.command("status")
 
     def robot_says(self, command: str) -> dict:
         return self.robot.ask(command, scaled(5.0))
 
     def close(self) -> None:
-        if self.daemon.poll() is None:
-            self.daemon.send_signal(signal.SIGTERM)
+        proc = getattr(self, "daemon", None)
+        if proc is not None and proc.proc.poll() is None:
+            proc.proc.send_signal(signal.SIGTERM)
             try:
-                self.daemon.wait(timeout=scaled(30.0))
+                proc.proc.wait(timeout=scaled(30.0))
             except subprocess.TimeoutExpired:
-                self.daemon.kill()
-                self.daemon.wait()
-        self._log.close()
+                proc.proc.kill()
+                proc.proc.wait()
         self.notify.close()
         for p in self.procs:
             p.close()
@@ -113,9 +90,9 @@ class Rig:
 def rig(tmp_path_factory):
     r = Rig(tmp_path_factory.mktemp("fri-hil"))
     try:
-        ok = r.notify.drain_until(lambda m: any(x == "READY=1" for _, x in m) or r.daemon.poll() is not None,
+        ok = r.notify.drain_until(lambda m: any(x == "READY=1" for _, x in m) or r.daemon.proc.poll() is not None,
                                   scaled(90.0))
-        assert ok and r.notify.has("READY=1"), f"no READY=1 (exit {r.daemon.poll()}):\n{r.tail()}"
+        assert ok and r.notify.has("READY=1"), f"no READY=1 (exit {r.daemon.proc.poll()}):\n{r.tail()}"
         yield r
     finally:
         r.close()
@@ -132,12 +109,12 @@ def _start_and_move(rig: Rig) -> None:
     if st.get("state") == "FAULT":
         assert rig.robot_says("clear")["ok"]
         assert wait_until(lambda: _sessions_ready(rig), scaled(30.0)), rig.status().get("fri")
-        rig.api("POST", "/api/reset", {})
+        rig.command("reset")
         assert wait_until(lambda: rig.status().get("state") == "IDLE", scaled(20.0)), rig.status()
         assert wait_until(lambda: all(s == "OPERATION ENABLED" for s in rig.drives.ask("status")["states"]),
                           scaled(20.0))
     assert wait_until(lambda: _sessions_ready(rig), scaled(30.0)), rig.status().get("fri")
-    rig.api("POST", "/api/start", {"path": "straight_demo", "route": "forward", "lane_half_width_m": 0.5})
+    rig.command("start straight_demo")
     st = wait_until(lambda: (s := rig.status()).get("state") == "COMANIPULATING" and s, scaled(20.0))
     assert st, f"{rig.status().get('last_command_result')}\n{rig.tail()}"
     # the emulated operator pushes the part forward (40 N): the wheels turn
