@@ -117,12 +117,22 @@ def _start_and_move(rig: Rig) -> None:
     rig.command("start straight_demo")
     st = wait_until(lambda: (s := rig.status()).get("state") == "COMANIPULATING" and s, scaled(20.0))
     assert st, f"{rig.status().get('last_command_result')}\n{rig.tail()}"
-    # the emulated operator pushes the part forward (40 N): the wheels turn
-    moving = wait_until(lambda: (d := rig.drives.ask("status")) and min(abs(v) for v in d["vel_rad_s"]) > 0.2 and d,
-                        scaled(20.0))
-    assert moving, f"{rig.drives.ask('status')['vel_rad_s']} {rig.status().get('forces')}"
+    # the emulated operator pushes the part forward (40 N): the wheels turn (and nothing faults meanwhile)
+    seen: dict = {}
+
+    def moving():
+        seen["daemon"] = rig.status()
+        seen["drives"] = rig.drives.ask("status")
+        assert seen["daemon"].get("state") == "COMANIPULATING", (seen, rig.robot_says("status"))
+        return min(abs(v) for v in seen["drives"]["vel_rad_s"]) > 0.2
+    assert wait_until(moving, scaled(20.0), poll_s=0.5), (seen, rig.robot_says("status"))
 
 
+#: the module's processes start once (minutes under qemu): the tests' time limit follows the time scale
+LIMIT = pytest.mark.timeout(int(600 + scaled(60.0)))
+
+
+@LIMIT
 def test_ready_then_start_once_quality_good_and_the_push_moves_the_platform(rig):
     fri = wait_until(lambda: _sessions_ready(rig), scaled(30.0))
     assert fri, rig.status().get("fri")
@@ -131,6 +141,7 @@ def test_ready_then_start_once_quality_good_and_the_push_moves_the_platform(rig)
     assert all(robot[a]["violations"] == {} for a in ("left", "right")), robot
 
 
+@LIMIT
 @pytest.mark.parametrize("kind, code", FAULTS, ids=[k for k, _ in FAULTS])
 def test_each_injected_robot_fault_stops_the_drives_with_its_reason(rig, kind, code):
     _start_and_move(rig)
