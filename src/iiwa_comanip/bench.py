@@ -323,9 +323,10 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.daemon import Runtime
     from iiwa_comanip.runtime.pose import OdometryPose
-    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+    from iiwa_comanip.runtime.hardware import wait_for_arm_samples
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.runtime.rt import restore_gc, setup_realtime
+    from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware, relax_for_mock
     from iiwa_comanip.sim.operator import NominalOperator, draw_subjects
 
     if not (duration_s > 0.0 and math.isfinite(duration_s)):
@@ -349,9 +350,9 @@ def bench_loop(config: Any, rate_hz: float, duration_s: float, *, realtime: bool
         d = cfg.paths.lane_half_width_m
         operator = NominalOperator(draw_subjects(operator_seed, 1)[0], path, d)
         start_args = {"path": path_name, "route": "forward", "lane_half_width_m": d}
-    hw = open_hardware(cfg, "mock", model=controller.model, tools=controller.tools,
-                       geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
-                       operator=operator, drive_overrides={"max_bus_load": 1.0} if lifted else None)
+    hw = open_mock_hardware(cfg, model=controller.model, tools=controller.tools,
+                            geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
+                            operator=operator, drive_overrides={"max_bus_load": 1.0} if lifted else None)
     rt_report: dict[str, Any] = {"enabled": False}
     froze_gc = False
     baseline: dict[str, Any] = {}
@@ -514,10 +515,11 @@ def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: f
     from iiwa_comanip.hw.fri_link import FriLink
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.daemon import Runtime
-    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+    from iiwa_comanip.runtime.hardware import wait_for_arm_samples
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.runtime.pose import OdometryPose
     from iiwa_comanip.runtime.rt import setup_realtime
+    from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware, relax_for_mock
 
     socks = [_socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) for _ in range(2)]
     for sk in socks:
@@ -533,9 +535,9 @@ def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: f
     pose0 = (cfg.pose.initial_x_m, cfg.pose.initial_y_m, math.radians(cfg.pose.initial_yaw_deg))
     rt = cfg.loop.realtime
     rt_on = rt.enabled if realtime is None else realtime
-    hw = open_hardware(cfg, "mock", model=controller.model, tools=controller.tools,
-                       geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
-                       arms_link="fri", realtime=rt_on)
+    hw = open_mock_hardware(cfg, model=controller.model, tools=controller.tools,
+                            geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
+                            arms_link="fri", realtime=rt_on)
     robot_out = tempfile.TemporaryFile("w+")
     robot = subprocess.Popen([sys.executable, "-m", "iiwa_comanip", "fri-robot", "--config", str(cfg.file),
                               "--ports", f"{ports[0]},{ports[1]}", "--robot-host", "127.0.0.1",

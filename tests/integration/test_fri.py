@@ -198,7 +198,8 @@ def _seen(kind: str, link: FriLink, now: float, floor: SessionState) -> bool:
 def test_each_robot_fault_stops_the_platform_in_the_cycle_that_receives_it(setup, kind, code):
     from iiwa_comanip.runtime.controller import ControllerState, build_controller
     from iiwa_comanip.runtime.daemon import Runtime
-    from iiwa_comanip.runtime.hardware import MockWorldParams, open_hardware, relax_for_mock, wait_for_arm_samples
+    from iiwa_comanip.runtime.hardware import wait_for_arm_samples
+    from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware, relax_for_mock
     from iiwa_comanip.runtime.loop import RateLoop
     from iiwa_comanip.runtime.pose import OdometryPose
 
@@ -210,8 +211,8 @@ def test_each_robot_fault_stops_the_platform_in_the_cycle_that_receives_it(setup
     ctl = build_controller(cfg, model)
     path_name = sorted(ctl.paths)[0]
     pose0 = tuple(ctl.paths[path_name].poses[0])
-    hw = open_hardware(cfg, "mock", model=model, tools=ctl.tools, geometry=ctl.params.geometry,
-                       world=MockWorldParams(start_pose=pose0), arms_link="fri", realtime=False)
+    hw = open_mock_hardware(cfg, model=model, tools=ctl.tools, geometry=ctl.params.geometry,
+                            world=MockWorldParams(start_pose=pose0), arms_link="fri", realtime=False)
     emu = None
     try:
         link = hw.arm_link
