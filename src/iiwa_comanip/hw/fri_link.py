@@ -595,7 +595,7 @@ class FriLink:
 
     def __init__(self, arms: Sequence[FriArmConfig], *, sources: Mapping[str, TorqueSource] | None = None,
                  max_age_s: float = 0.05, malformed_streak: int = 3, rt_priority: int | None = None,
-                 start_timeout_s: float = 30.0, lock_wait_s: float = 2e-4) -> None:
+                 start_timeout_s: float = 120.0, lock_wait_s: float = 2e-4) -> None:
         if not arms or len({a.arm for a in arms}) != len(arms):
             raise FriError(f"FRI link: arms {[a.arm for a in arms]!r}: at least one, distinct names")
         if not max_age_s > 0:
