@@ -20,6 +20,7 @@ import threading
 def main(config_path: str) -> int:
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.runtime.hardware import RealHardware
 
     commands: queue.SimpleQueue[str] = queue.SimpleQueue()
 
@@ -45,7 +46,7 @@ def main(config_path: str) -> int:
             print(json.dumps({k: st.get(k) for k in ("state", "faults", "fri", "last_command_result", "forces")}),
                   flush=True)
 
-    options = DaemonOptions(hw="real", ui=False, realtime=False, on_cycle=on_cycle)
+    options = DaemonOptions(hardware=RealHardware(realtime=False), ui=False, realtime=False, on_cycle=on_cycle)
     return Daemon(load_config(config_path), options).run()
 
 
