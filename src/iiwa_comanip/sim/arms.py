@@ -238,10 +238,12 @@ class SimulatedArms:
         w_c = self.centre_wrench(operator_wrench)
         out = {}
         for arm in self.arm_names:
-            disturbance = self.bias[arm]
+            tau = self._tau0[arm] + self._tau_of_part[arm] @ w_c + self.bias[arm]   # the order of sample() since
+            disturbance = self.bias[arm]                                            # round 1: same bits
             if self.torque_noise_nm > 0.0:
-                disturbance = disturbance + self._rng.normal(0.0, self.torque_noise_nm, disturbance.shape[0])
-            tau = self._tau0[arm] + self._tau_of_part[arm] @ w_c + disturbance
+                noise = self._rng.normal(0.0, self.torque_noise_nm, tau.shape[0])
+                tau = tau + noise
+                disturbance = disturbance + noise
             out[arm] = (self.q[arm].copy(), tau, disturbance)
         return out
 
