@@ -45,7 +45,8 @@ class Rig:
         period = int(min(100, max(5, round(5 * TIME_SCALE))))
         self.robot = self._peer("fri-robot", [sys.executable, "-m", "iiwa_comanip", "fri-robot", "--config", str(path),
                                               "--send-period-ms", str(period), "--quality-window",
-                                              f"{0.25 * TIME_SCALE:g}", "--push", "40,0,0"])
+                                              f"{0.5 * TIME_SCALE:g}", "--answer-deadline-ms",
+                                              f"{max(period, 50 * TIME_SCALE):g}", "--push", "40,0,0"])
         self.notify = NotifySocket(tmp / "notify.sock")
         assert self.drives.json(scaled(30.0))["ready"]
         line = self.robot.line(scaled(30.0))

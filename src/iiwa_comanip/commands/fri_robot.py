@@ -52,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the torque noise (default 0)")
     parser.add_argument("--quality-window", type=float, default=0.25, metavar="S",
                         help="window of the quality computation [s] (default 0.25)")
+    parser.add_argument("--answer-deadline-ms", type=float, default=None, metavar="MS",
+                        help="an answer later than this counts as missed (default: receive multiplier x send period, "
+                             "as the robot; more for test rigs under software emulation)")
     parser.add_argument("--seconds", type=float, default=None, metavar="S",
                         help="stop by itself after this long [s] (default: until SIGTERM/SIGINT or 'quit')")
     parser.add_argument("--inject", action="append", default=[], metavar="KIND@SECONDS[:ARM]",
@@ -111,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
     params = FriRobotParams(send_period_ms=args.send_period_ms, receive_multiplier=args.receive_multiplier,
                             control_mode=ControlMode[args.control_mode.upper()],
                             client_command_mode=ClientCommandMode[args.command_mode.upper()],
-                            sunrise_load=f.sunrise_load, quality_window_s=args.quality_window)
+                            sunrise_load=f.sunrise_load, quality_window_s=args.quality_window,
+                            answer_deadline_ms=args.answer_deadline_ms)
     client = args.client_host or f.bind_host
     if client in ("0.0.0.0", ""):
         client = "127.0.0.1"

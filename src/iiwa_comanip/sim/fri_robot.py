@@ -79,6 +79,9 @@ class FriRobotParams:
     quality_window_s: float = 0.25
     commanding_after_s: float = 0.1
     active_after_commands: int = 10
+    #: how late an answer may arrive [ms] (None: ``receive_multiplier`` send periods, as the robot); test rigs
+    #: under software emulation allow more
+    answer_deadline_ms: float | None = None
 
     def __post_init__(self) -> None:
         src = "<fri-robot>"
@@ -266,7 +269,8 @@ class EmulatedController:
             self._n_in_session += 1
             m = p.receive_multiplier
             if self._n_in_session % m == 0:
-                deadline = now_ns + int(m * p.period_s * 1e9)
+                allowed_s = m * p.period_s if p.answer_deadline_ms is None else p.answer_deadline_ms / 1000.0
+                deadline = now_ns + int(allowed_s * 1e9)
                 self._dues.append(_Due((seq - m + 1) % (1 << 32), seq, deadline))
         return data
 
