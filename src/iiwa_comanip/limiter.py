@@ -33,11 +33,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
 
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
 
 from iiwa_comanip.errors import FieldError, LimiterError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 Twist = tuple[float, float, float]
 
@@ -133,7 +137,7 @@ class MotionLimiter:
         self._inp.current_acceleration = [0.0, 0.0, 0.0]
         self.last_result = Result.Finished
 
-    def step(self, target_twist: Sequence[float], emergency: bool = False) -> Twist:
+    def step(self, target_twist: Sequence[float] | np.ndarray, emergency: bool = False) -> Twist:
         """One cycle: the next twist toward ``target_twist`` (toward zero with e-stop limits if ``emergency``).
 
         Raises :class:`~iiwa_comanip.errors.LimiterError` for a non-finite target (the state is
@@ -184,7 +188,8 @@ def stopping_distance_m(speed_m_s: float, decel_m_s2: float, jerk_m_s3: float, l
 
 
 def max_speed_for_distance(distance_m: float, decel_m_s2: float, jerk_m_s3: float, latency_s: float = 0.0) -> float:
-    """Largest speed [m/s] whose :func:`stopping_distance_m` is ``<= distance_m`` (0 for ``distance_m <= 0``, inf for inf)."""
+    """Largest speed [m/s] whose :func:`stopping_distance_m` is ``<= distance_m``
+    (0 for ``distance_m <= 0``, inf for inf)."""
     _check_brake(decel_m_s2, jerk_m_s3, latency_s)
     if not distance_m > 0.0:
         return 0.0

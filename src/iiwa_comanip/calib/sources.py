@@ -20,17 +20,21 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from iiwa_comanip.calib.tool import GRAVITY_M_S2, Sample
 from iiwa_comanip.errors import ArmLinkError, CalibrationError
 
+if TYPE_CHECKING:
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.hw.armlink import ArmLinkReceiver
+
 __all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench"]
 
 
-def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: Sequence[float],
+def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: Sequence[float] | np.ndarray,
                 gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
     """(6,) ``[F; T]`` the tool's weight applies at the TCP, TCP frame [N, Nm]."""
     g_t = np.asarray(base_R_tcp, dtype=float).T @ np.array((0.0, 0.0, -gravity_m_s2))
@@ -53,7 +57,7 @@ class SimulatedToolArm:
         max_speed_rad_s: peak joint speed of the moves.
     """
 
-    def __init__(self, model: Any, arm: str, mass_kg: float, com_m: Sequence[float], *, rate_hz: float = 200.0,
+    def __init__(self, model: RobotModel, arm: str, mass_kg: float, com_m: Sequence[float], *, rate_hz: float = 200.0,
                  torque_noise_nm: float = 0.5, offsets_nm: Sequence[float] | None = None,
                  max_offset_nm: float = 1.0, rng: np.random.Generator | None = None,
                  q0: Sequence[float] | None = None, max_speed_rad_s: float = 0.8,
@@ -70,14 +74,15 @@ class SimulatedToolArm:
         self.rng = rng or np.random.default_rng(0)
         q_start = np.asarray(q0 if q0 is not None else model.hold_q(arm), dtype=float)
         self.n = q_start.shape[0]
-        self.offsets_nm = (np.asarray(offsets_nm, dtype=float) if offsets_nm is not None
-                           else self.rng.uniform(-max_offset_nm, max_offset_nm, self.n))
+        self.offsets_nm: np.ndarray = np.asarray(offsets_nm if offsets_nm is not None
+                                                 else self.rng.uniform(-max_offset_nm, max_offset_nm, self.n),
+                                                 dtype=float)
         self.q = q_start
         self.t_s = 0.0
         self.max_speed_rad_s = float(max_speed_rad_s)
         self.gravity_m_s2 = gravity_m_s2
 
-    def static_torque(self, q: Sequence[float]) -> np.ndarray:
+    def static_torque(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
         """(n,) noise-free torque at rest at ``q``, offsets included [Nm]."""
         R = self.model.tcp_rotation(self.arm, q)
         W = tool_wrench(R, self.mass_kg, self.com_m, self.gravity_m_s2)
@@ -131,7 +136,7 @@ class ArmLinkSource:
     ``timeout_s``.
     """
 
-    def __init__(self, receiver: Any, arm: str, *, poll_period_s: float = 0.001, timeout_s: float = 1.0,
+    def __init__(self, receiver: ArmLinkReceiver, arm: str, *, poll_period_s: float = 0.001, timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         self.receiver = receiver
         self.arm = arm

@@ -238,8 +238,12 @@ class ArmGravityModel(Protocol):
 
 
 class ToolLike(Protocol):
-    mass_kg: float
-    com_m: Sequence[float]
+    """What :func:`tool_gravity` needs of a tool (:class:`~iiwa_comanip.layers.force.ToolParams`), read-only."""
+
+    @property
+    def mass_kg(self) -> float: ...
+    @property
+    def com_m(self) -> Sequence[float]: ...
 
 
 class TorqueSource:

@@ -10,16 +10,18 @@ of ``--hw real``; :class:`Devices` the bundle it opens (a
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Mapping
 
 import can
 
-from iiwa_comanip.errors import ConfigError, HardwareError
+from iiwa_comanip.errors import CanOpenError, ConfigError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver
 from iiwa_comanip.hw.fri_link import FriLink
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
@@ -27,6 +29,12 @@ from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
 from iiwa_comanip.hw.pose_stream import PoseStreamReceiver
 from iiwa_comanip.runtime.interfaces import ArmLink, World
+
+if TYPE_CHECKING:
+    from iiwa_comanip.layers.force import ToolParams
+    from iiwa_comanip.model import RobotModel
+    from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.runtime.controller import Controller
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +63,7 @@ def blocking_timeout_overrides(environ: Any = None) -> dict[str, float]:
     return {k: getattr(base, k) * scale for k in _BLOCKING_TIMEOUTS}
 
 
-def drive_config(config: Any, **overrides: Any) -> DriveConfig:
+def drive_config(config: Config, **overrides: Any) -> DriveConfig:
     """The master's :class:`DriveConfig` from the ``[can]`` and ``[loop]`` sections."""
     c = config.can
     hb = c.heartbeat_period_ms / 1000.0
@@ -74,7 +82,7 @@ def drive_config(config: Any, **overrides: Any) -> DriveConfig:
     return DriveConfig(**kwargs)
 
 
-def initial_pose(config: Any) -> tuple[float, float, float]:
+def initial_pose(config: Config) -> tuple[float, float, float]:
     """The configured start pose ``[pose] initial_*`` as ``(x [m], y [m], yaw [rad])``, map frame."""
     p = config.pose
     return (p.initial_x_m, p.initial_y_m, math.radians(p.initial_yaw_deg))
@@ -117,8 +125,9 @@ class Devices:
         return steps
 
 
-def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
-                 arm_port: int, *, fri: bool = False, model: Any = None, tools: Any = None,
+def open_devices(config: Config, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
+                 arm_port: int, *, fri: bool = False, model: RobotModel | None = None,
+                 tools: Mapping[str, ToolParams] | None = None,
                  realtime: bool = True) -> tuple[WheelDrives, ArmLinkReceiver | FriLink, LedBackend, AudioBackend]:
     """The master on ``bus``, the arm link receiver (with ``fri``: the FRI sessions of ``[arm_link.fri]``,
     :func:`open_fri_link`), and the LEDs and audio (the configured backends in ``mode`` ``"real"``,
@@ -143,14 +152,15 @@ def open_devices(config: Any, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm
     return drives, arm_link, leds, audio
 
 
-def open_pose_receiver(config: Any, host: str, port: int) -> PoseStreamReceiver | None:
+def open_pose_receiver(config: Config, host: str, port: int) -> PoseStreamReceiver | None:
     """The localization stream's receiver when ``[pose] source`` needs one, else None."""
     if config.pose.source == "odometry":
         return None
     return PoseStreamReceiver(host, port, extra_latency_s=config.pose.external_latency_s)
 
 
-def open_fri_link(config: Any, model: Any, tools: Any, *, realtime: bool = True) -> FriLink:
+def open_fri_link(config: Config, model: RobotModel | None, tools: Mapping[str, ToolParams] | None, *,
+                  realtime: bool = True) -> FriLink:
     """Both arms' FRI sessions from ``[arm_link.fri]`` (torque source and Sunrise load from there, g(q) from
     ``model`` and the ``tools``), answered by a responder process at the loop's real-time priority."""
     from iiwa_comanip.hw.fri_link import FriArmConfig, torque_sources
@@ -169,8 +179,28 @@ def open_fri_link(config: Any, model: Any, tools: Any, *, realtime: bool = True)
     return link
 
 
-def open_real_hardware(config: Any, *, drive_overrides: dict[str, Any] | None = None, arms: str | None = None,
-                       model: Any = None, tools: Any = None, realtime: bool = True) -> Devices:
+#: what an OS error while opening the CAN socket means on this machine (``{channel}``, ``{bitrate}``)
+_CAN_OPEN_ERRNO = {
+    errno.EAFNOSUPPORT: "this machine has no SocketCAN (its kernel has no CAN support)",
+    errno.ENODEV: "there is no CAN interface {channel} on this machine (`ip link show` lists them)",
+    errno.ENETDOWN: "{channel} is down (`ip link set {channel} up type can bitrate {bitrate}`)",
+}
+
+
+def can_open_error(config: Config, exc: BaseException) -> CanOpenError:
+    """The :class:`~iiwa_comanip.errors.CanOpenError` for ``exc`` raised while opening ``[can]``."""
+    code = exc.errno if isinstance(exc, OSError) else getattr(exc.__cause__, "errno", None)
+    code = code if isinstance(code, int) else None
+    known = _CAN_OPEN_ERRNO.get(code) if code is not None else None
+    if known is None:
+        return CanOpenError(config.can.interface, config.can.channel, str(exc), code)
+    meaning = known.format(channel=config.can.channel, bitrate=config.can.bitrate)
+    return CanOpenError(config.can.interface, config.can.channel, f"{meaning} ({exc})", code)
+
+
+def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None = None, arms: str | None = None,
+                       model: RobotModel | None = None, tools: Mapping[str, ToolParams] | None = None,
+                       realtime: bool = True) -> Devices:
     """Open the robot's devices (``--hw real``); the drives are not started yet.
 
     ``arms``: ``"udp"`` (the arm link of ``[arm_link]``) or ``"fri"`` (KUKA FRI, ``[arm_link.fri]``, g(q)
@@ -182,7 +212,7 @@ def open_real_hardware(config: Any, *, drive_overrides: dict[str, Any] | None = 
     try:
         bus = can.Bus(interface=config.can.interface, channel=config.can.channel, bitrate=config.can.bitrate)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise HardwareError(f"cannot open CAN {config.can.interface}:{config.can.channel}: {exc}") from exc
+        raise can_open_error(config, exc) from exc
     try:
         drives, arm_link, leds, audio = open_devices(
             config, "real", bus, dcfg, config.arm_link.bind_host, config.arm_link.port,
@@ -207,10 +237,10 @@ class RealHardware:
     arms: str | None = None              #: "udp" | "fri": overrides [arm_link] protocol (run --arms)
     realtime: bool | None = None         #: False: the FRI responder stays at normal priority (run --no-realtime)
 
-    def configure(self, config: Any) -> Any:
+    def configure(self, config: Config) -> Config:
         return config
 
-    def open(self, config: Any, controller: Any) -> Devices:
+    def open(self, config: Config, controller: Controller) -> Devices:
         realtime = config.loop.realtime.enabled if self.realtime is None else self.realtime
         return open_real_hardware(config, arms=self.arms, model=controller.model, tools=controller.tools,
                                   realtime=realtime)
