@@ -513,6 +513,8 @@ def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: f
 
     Returns ``send_period_ms``, ``loop_hz``, ``answers``, ``p50_us``, ``p99_us``, ``max_us`` (both arms),
     ``by_arm`` (the same per arm), ``robot`` (per arm: ``on_time``, ``late``, ``missed``, ``violations``),
+    ``robot_periods`` (the emulator's send periods: ``sent``, ``skipped`` because it was itself late),
+    ``sessions`` (per arm at the end: ``session_state``, ``quality``; an ended session answers no more),
     ``loop`` (lateness p99, skipped ticks), ``state``/``fault`` of the controller, ``realtime`` (responder).
     """
     import socket as _socket
@@ -575,6 +577,10 @@ def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: f
         state = controller.state.value
         fault = controller.fault.as_dict() if controller.fault else None
         responder_rt = link.realtime
+        link.poll(time.monotonic())
+        sessions = {a: {"session_state": s.session_state.name if s.session_state is not None else None,
+                        "quality": s.quality.name if s.quality is not None else None}
+                    for a, s in link.session_status().items()}
     finally:
         robot.terminate()
         try:
@@ -585,7 +591,8 @@ def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: f
     robot_out.seek(0)
     lines = [ln for ln in robot_out.read().splitlines() if ln.startswith("{")]
     robot_out.close()
-    robot_status = json.loads(lines[-1])["arms"] if lines else {}
+    robot_final = json.loads(lines[-1]) if lines else {}
+    robot_status = robot_final.get("arms", {})
     every = np.concatenate([v for v in lat.values()]) if lat else np.zeros(0)
 
     def figures(v: np.ndarray) -> dict[str, Any]:
@@ -598,6 +605,8 @@ def bench_fri(config: Any, send_period_ms: int, duration_s: float, *, rate_hz: f
             **figures(every), "by_arm": {a: figures(v) for a, v in lat.items()},
             "robot": {a: {k: s.get(k) for k in ("on_time", "late", "missed", "violations")}
                       for a, s in robot_status.items()},
+            "robot_periods": {"sent": robot_final.get("ticks"), "skipped": robot_final.get("skipped")},
+            "sessions": sessions,
             "loop": {"p99_us": st.lateness_p99_us, "skipped": st.skipped, "overruns": st.overruns},
             "state": state, "fault": fault, "realtime": responder_rt}
 
@@ -747,11 +756,12 @@ def format_report(r: dict[str, Any]) -> str:
     lines += [f"- {n}" for n in notes]
     if r.get("fri_reply_us"):
         lines += ["", "| FRI send period | answers | reply p50 [us] | p99 [us] | max [us] | robot: on time / late / "
-                  "missed |", "|---:|---:|---:|---:|---:|---|"]
+                  "missed | sessions at the end |", "|---:|---:|---:|---:|---:|---|---|"]
         for key, v in r["fri_reply_us"].items():
             rob = "; ".join(f"{a} {s['on_time']}/{s['late']}/{s['missed']}" for a, s in v.get("robot", {}).items())
+            ends = "; ".join(f"{a} {s['session_state']} {s['quality']}" for a, s in v.get("sessions", {}).items())
             lines.append(f"| {key} ms | {v['answers']} | {v['p50_us']:.0f} | {v['p99_us']:.0f} | {v['max_us']:.0f} | "
-                         f"{rob} |")
+                         f"{rob} | {ends} |")
     bl = r["bus_load"]
     lines += [
         "",

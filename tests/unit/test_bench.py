@@ -119,6 +119,7 @@ def test_cli_json_schema(capsys) -> None:
         assert fri["answers"] > 0 and 0 < fri["p50_us"] <= fri["p99_us"] <= fri["max_us"]
         assert set(fri["by_arm"]) == {"left", "right"}
         assert all(r["violations"] == {} for r in fri["robot"].values())
+        assert set(fri["sessions"]) == {"left", "right"} and fri["robot_periods"]["sent"] > 0
 
 
 def test_format_report_lists_every_rate_and_the_machine() -> None:

@@ -3,6 +3,9 @@ session states and quality, injections; and the fri-robot command's --inject par
 
 from __future__ import annotations
 
+import socket
+import time
+
 import numpy as np
 import pytest
 
@@ -10,7 +13,7 @@ from iiwa_comanip.commands.fri_robot import parse_inject
 from iiwa_comanip.errors import ConfigError
 from iiwa_comanip.hw import fri
 from iiwa_comanip.hw.fri import ClientCommandMode, Quality, SafetyState, SessionState
-from iiwa_comanip.sim.fri_robot import EmulatedController, FriRobotParams
+from iiwa_comanip.sim.fri_robot import EmulatedController, Endpoint, FriRobot, FriRobotParams
 
 Q = np.array([0.1, 0.2, 0.3, -1.0, 0.1, 0.5, 0.0])
 TAU = np.arange(1.0, 8.0)
@@ -133,3 +136,57 @@ def test_parse_inject():
     for bad in ("safety-stop", "boom@1", "silence@-1", "silence@x", "silence@1:middle", "silence@nan"):
         with pytest.raises(ConfigError, match="--inject"):
             parse_inject(bad, arms)
+
+
+class _OneArm:
+    """What FriRobot needs of SimulatedArms and RobotModel, for one arm with fixed values."""
+
+    def tool_wrench(self, arm: str) -> np.ndarray:
+        return TOOL
+
+    def sample_with_disturbance(self, push) -> dict:
+        return {"left": (Q, TAU, D)}
+
+    def tcp_wrenches(self, push) -> dict:
+        return {"left": W}
+
+    def tcp_jacobian(self, arm: str, q) -> np.ndarray:
+        return J
+
+
+def test_an_answer_that_came_in_time_is_on_time_even_if_the_emulator_reads_it_after_the_deadline():
+    """The emulator may itself wait for the CPU (a loaded machine): an answer the kernel received before its
+    deadline is on time however late the emulator reads it; one that never came is missed."""
+    deadline_s = 0.5
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.bind(("127.0.0.1", 0))
+    client.settimeout(10.0)
+    robot = FriRobot(_OneArm(), _OneArm(), [Endpoint("left", "127.0.0.1", "127.0.0.1", client.getsockname()[1])],
+                     FriRobotParams(answer_deadline_ms=deadline_s * 1e3))
+    try:
+        c = robot.controllers["left"]
+        robot.tick()
+        data, addr = client.recvfrom(fri.MAX_DATAGRAM_BYTES)
+        client.sendto(fri.encode_command(0, fri.decode_monitoring(data).sequence_counter), addr)
+        time.sleep(deadline_s * 1.5)              # the emulator "was not scheduled" past the deadline
+        robot.tick()                              # reads the answer first, then judges the due
+        assert (c.on_time, c.late, c.missed) == (1, 0, 0)
+        client.recvfrom(fri.MAX_DATAGRAM_BYTES)   # this one is never answered
+        time.sleep(deadline_s * 1.5)
+        robot.tick()
+        assert (c.on_time, c.late, c.missed) == (1, 0, 1)
+    finally:
+        robot.close()
+        client.close()
+
+
+def test_the_deadline_runs_from_when_the_message_left():
+    c = controller()                                          # 5 ms send period: 5 ms for the answer
+    m = fri.decode_monitoring(c.monitoring(0))
+    c.sent_at(10 * MS)                                        # built at 0, sent 10 ms later
+    answer(c, m, 0, 12 * MS)
+    m = fri.decode_monitoring(c.monitoring(15 * MS))
+    c.sent_at(15 * MS)
+    answer(c, m, 1, 21 * MS)                                  # 6 ms after it left: late
+    c.quality(30 * MS)
+    assert (c.on_time, c.late, c.missed) == (1, 1, 0)

@@ -18,8 +18,11 @@ What each monitoring message carries (``hw/fri.md``), ``tau`` being the simulate
 
 Quality (:meth:`EmulatedController.quality`): an answer is due after every ``receive_multiplier``-th
 message and is on time if it arrives (kernel receive time) before ``receive_multiplier`` send periods
-have passed; over the dues of the last ``quality_window_s``: >= 95 % on time EXCELLENT, >= 80 % GOOD,
->= 50 % FAIR, else POOR (no resolved due yet: POOR).
+have passed since the message left (``answer_deadline_ms`` instead, if set); over the dues of the last
+``quality_window_s``: >= 95 % on time EXCELLENT, >= 80 % GOOD, >= 50 % FAIR, else POOR (no resolved due
+yet: POOR). Only the client is judged, not the emulator's own scheduling: the deadline runs from the
+``sendto`` (:meth:`EmulatedController.sent_at`), and a due is missed only once every answer that reached
+the socket before its deadline has been read (:attr:`EmulatedController.read_until_ns`).
 
 Session states: MONITORING_WAIT until the quality is GOOD -> MONITORING_READY -> after
 ``commanding_after_s`` the application starts its motion: COMMANDING_WAIT -> after
@@ -152,6 +155,10 @@ class EmulatedController:
         self.missed = 0
         self.violations: dict[str, int] = {}
         self.truth: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=20_000)   #: (seq, q, tau)
+        #: every command that reached the socket before this time (CLOCK_REALTIME [ns]) has been handed to
+        #: :meth:`on_command` (set by :class:`FriRobot` after each drain; None: all of them, as in the tests):
+        #: an answer still unread is never judged missed because the *emulator* was not scheduled in time
+        self.read_until_ns: int | None = None
         self._new_session(0)
 
     # ------------------------------------------------------------------ session
@@ -204,6 +211,8 @@ class EmulatedController:
         return q
 
     def _resolve(self, now_ns: int) -> None:
+        if self.read_until_ns is not None:
+            now_ns = min(now_ns, self.read_until_ns)
         dues = self._dues
         while dues and (dues[0].answered or dues[0].deadline_ns < now_ns):
             d = dues.popleft()
@@ -269,10 +278,22 @@ class EmulatedController:
             self._n_in_session += 1
             m = p.receive_multiplier
             if self._n_in_session % m == 0:
-                allowed_s = m * p.period_s if p.answer_deadline_ms is None else p.answer_deadline_ms / 1000.0
-                deadline = now_ns + int(allowed_s * 1e9)
-                self._dues.append(_Due((seq - m + 1) % (1 << 32), seq, deadline))
+                self._dues.append(_Due((seq - m + 1) % (1 << 32), seq, now_ns + self._allowed_ns()))
         return data
+
+    def sent_at(self, t_ns: int) -> None:
+        """The message :meth:`monitoring` just returned left at ``t_ns`` (CLOCK_REALTIME [ns]): the answer's
+        deadline counts from then, not from when the message was built (the emulator may wait in between)."""
+        seq = (self.sequence_counter - 1) % (1 << 32)
+        due = self._dues[-1] if self._dues else None
+        if due is not None and due.last == seq and not due.answered:
+            due.deadline_ns = max(due.deadline_ns, t_ns + self._allowed_ns())
+
+    def _allowed_ns(self) -> int:
+        """How long after a due message its answer may arrive [ns] (module docstring, ``answer_deadline_ms``)."""
+        p = self.params
+        allowed_s = p.receive_multiplier * p.period_s if p.answer_deadline_ms is None else p.answer_deadline_ms / 1e3
+        return int(allowed_s * 1e9)
 
     # ------------------------------------------------------------------ client -> robot
     def _violation(self, kind: str) -> None:
@@ -431,7 +452,10 @@ class FriRobot:
         self._cycle = {a: (q, tau, d, w_tcp[a]) for a, (q, tau, d) in samples.items()}
 
     def tick(self) -> None:
-        """One send period: the physics, then each controller's monitoring message."""
+        """One send period: read the answers already here, the physics, then each controller's monitoring
+        message (the answers first, so that quality never counts an answer as missed that came in time
+        while this process waited for the CPU)."""
+        self.receive(0.0)
         self._step_physics()
         for arm, c in self.controllers.items():
             data = c.monitoring(time.time_ns())
@@ -440,13 +464,17 @@ class FriRobot:
                     self.socks[arm].sendto(data, self.dest[arm])
                 except OSError:
                     c._violation("send_error")
+                else:
+                    c.sent_at(time.time_ns())
         self.ticks += 1
 
     def receive(self, timeout_s: float) -> None:
-        """Read the client's commands for up to ``timeout_s``."""
-        for key, _ in self._sel.select(max(0.0, timeout_s)):
-            arm = key.data
-            s, c = self.socks[arm], self.controllers[arm]
+        """Wait up to ``timeout_s`` for the client's commands, then read every one that has arrived on any
+        socket; each controller's :attr:`~EmulatedController.read_until_ns` says up to when."""
+        self._sel.select(max(0.0, timeout_s))
+        cutoff = time.time_ns()                      # what reached a socket before this is read below
+        for arm, s in self.socks.items():
+            c = self.controllers[arm]
             while True:
                 try:
                     data, anc, _flags, _addr = s.recvmsg(fri.MAX_DATAGRAM_BYTES + 1, socket.CMSG_SPACE(16))
@@ -460,6 +488,7 @@ class FriRobot:
                         sec, nsec = struct.unpack_from("@qq", raw)
                         rx = sec * 1_000_000_000 + nsec
                 c.on_command(data, rx if rx is not None else time.time_ns())
+            c.read_until_ns = cutoff
 
     def run(self, duration_s: float = math.inf, *, injections: Sequence[tuple[str, float, str]] = (),
             on_idle: Callable[[FriRobot], None] | None = None, on_start: Callable[[FriRobot], None] | None = None
