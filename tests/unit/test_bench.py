@@ -136,6 +136,14 @@ def test_cli_json_schema(run_cli) -> None:
     assert set(data["lane_step_us"]) == set(data["lane_step_p99_us"]) == set(data["lane_prepare_s"]) == {"10", "300"}
     assert data["lane_step_ratio"] == pytest.approx(data["lane_step_us"]["300"] / data["lane_step_us"]["10"], rel=0.01)
     assert data["targets"]["lane_step_ratio"]["limit"] == 1.5 and data["lane_cycles"] == 30
+    # FRI answer latency with two emulated arms at 5 and 1 ms send periods
+    assert set(data["fri_reply_us"]) == {"5", "1"}
+    for period, fri in data["fri_reply_us"].items():
+        assert fri["send_period_ms"] == int(period) and fri["loop_hz"] == 200.0
+        assert fri["answers"] > 0 and 0 < fri["p50_us"] <= fri["p99_us"] <= fri["max_us"]
+        assert set(fri["by_arm"]) == {"left", "right"}
+        assert all(r["violations"] == {} for r in fri["robot"].values())
+        assert set(fri["sessions"]) == {"left", "right"} and fri["robot_periods"]["sent"] > 0
 
 
 def test_format_report_lists_every_rate_and_the_machine() -> None:

@@ -20,6 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "([leds] backend, [audio] backend); mock: emulated drives on a virtual CAN bus, simulated "
                         "arms and platform, recording LEDs and audio (default: real; on a machine without the "
                         "robot's CAN interface the error says so and points to --hw mock)")
+    p.add_argument("--arms", choices=("udp", "fri"), default=None,
+                   help="where the arm samples come from: udp (the arm link, [arm_link] bind_host/port) or fri "
+                        "(KUKA FRI sessions with the Sunrise controllers, [arm_link.fri]; with --hw mock: to real "
+                        "robots or to 'iiwa-comanip fri-robot'); default: [arm_link] protocol with --hw real, "
+                        "the simulated arms with --hw mock")
     p.add_argument("--ui-bind", metavar="HOST:PORT", default=None,
                    help="serve the operator interface here instead of the config's ui.bind_host:ui.port "
                         "(the token comes from the config or $IIWA_COMANIP_UI_TOKEN)")
@@ -58,7 +63,9 @@ def run(args: argparse.Namespace) -> int:
     mode = args.hw or "real"
     if injections and mode != "mock":
         raise HardwareError("--inject works only with --hw mock")
-    hardware: HardwareFactory = MockHardware() if mode == "mock" else RealHardware()
+    realtime = False if args.no_realtime else None
+    hardware: HardwareFactory = (MockHardware(arms=args.arms) if mode == "mock"
+                                 else RealHardware(arms=args.arms, realtime=realtime))
     options = DaemonOptions(hardware=hardware, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
                             realtime=False if args.no_realtime else None, max_time_s=args.max_time,
                             run_dir=args.run_dir, on_cycle=Injector(tuple(injections)) if injections else None)

@@ -45,6 +45,7 @@ import numpy.ma  # noqa: E402,F401  (imported at start-up instead)
 
 from iiwa_comanip.errors import HardwareError, StartRefused, UiError
 from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
+from iiwa_comanip.hw.fri_link import FriLink
 from iiwa_comanip.layers.feedback import FeedbackEvent
 from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
 from iiwa_comanip.runtime.interfaces import Hardware, HardwareFactory
@@ -211,6 +212,9 @@ class Runtime:
         malformed = link.stats.malformed
         new_malformed = malformed - self._malformed_seen
         self._malformed_seen = malformed
+        fri = link.session_status() if isinstance(link, FriLink) else None
+        if fri is not None:
+            new_malformed = 0       # FRI: single malformed datagrams are counted; a streak is FRI_MALFORMED
         samples = {a: link.latest(a) for a in self.arms}
         ages = {a: (link.age_s(a, t_s) if samples[a] is not None else None) for a in self.arms}
 
@@ -226,7 +230,7 @@ class Runtime:
         out = ctl.step(CycleInputs(t_s=t_s, arm_samples=samples, arm_ages_s=ages, pose=pose,
                                    malformed_packets=new_malformed, drive_faults=drive_faults,
                                    can_errors=can_errors, overrun_streak=self.overrun_streak,
-                                   pose_faults=est.faults))
+                                   pose_faults=est.faults, fri=fri))
         if out.quick_stop and not self._quick_stopped:
             self._stop_drives()
         resetting = self._reset is not None
@@ -291,6 +295,9 @@ class Runtime:
         st["stamp"] = t_s
         st["healthy"] = self.healthy
         st["inputs"] = self.input_stats()
+        link = self.hw.arm_link
+        if isinstance(link, FriLink):
+            st["fri"] = {arm: s.as_dict() for arm, s in link.session_status().items()}
         return st
 
     def status_line(self) -> str:
@@ -446,8 +453,11 @@ class Daemon:
             hw.world.start()
         self._notify.status("waiting for arm samples")
         if not wait_for_arm_samples(hw.arm_link, controller.arms, opt.arm_wait_s):
-            raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on UDP "
-                                f"{cfg.arm_link.bind_host}:{hw.arm_link.port} within {opt.arm_wait_s:g} s")
+            link = hw.arm_link
+            where = (f"{link.describe()}; counters {link.stats.as_dict()}" if isinstance(link, FriLink)
+                     else f"UDP {cfg.arm_link.bind_host}:{link.port}")
+            raise HardwareError(f"no arm samples from {', '.join(controller.arms)} on {where} "
+                                f"within {opt.arm_wait_s:g} s")
         return controller, hw
 
     def _start_ui(self, cfg: Config, controller: Controller) -> None:

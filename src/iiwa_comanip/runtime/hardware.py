@@ -22,6 +22,7 @@ import can
 
 from iiwa_comanip.errors import CanOpenError
 from iiwa_comanip.hw.armlink import ArmLinkReceiver
+from iiwa_comanip.hw.fri_link import FriLink
 from iiwa_comanip.hw.audio import AudioBackend, RecordingAudioBackend, SpeakerAudioBackend
 from iiwa_comanip.hw.drives import DriveConfig, WheelDrives
 from iiwa_comanip.hw.leds import GpiodLedBackend, LedBackend, LedGpioConfig, RecordingLedBackend
@@ -31,6 +32,8 @@ from iiwa_comanip.runtime.interfaces import ArmLink, World
 from iiwa_comanip.timescale import scale_source
 
 if TYPE_CHECKING:
+    from iiwa_comanip.layers.force import ToolParams
+    from iiwa_comanip.model import RobotModel
     from iiwa_comanip.runtime.config import Config
     from iiwa_comanip.runtime.controller import Controller
 
@@ -88,7 +91,7 @@ class Devices:
 
     bus: can.BusABC
     drives: WheelDrives
-    arm_link: ArmLinkReceiver
+    arm_link: ArmLinkReceiver | FriLink      #: the UDP arm link, or both arms' FRI sessions (hw.fri_link)
     leds: LedBackend
     audio: AudioBackend
     mode: str
@@ -135,18 +138,25 @@ def input_keys(config: Config) -> tuple[bytes | None, bytes | None]:
 
 
 def open_devices(config: Config, mode: str, bus: can.BusABC, dcfg: DriveConfig, arm_host: str,
-                 arm_port: int) -> tuple[WheelDrives, ArmLinkReceiver, LedBackend, AudioBackend]:
-    """The master on ``bus``, the arm link receiver, and the LEDs and audio (the configured backends
-    in ``mode`` ``"real"``, recording ones otherwise). The arm link accepts ``arm_link.allowed_senders``
-    (loopback only outside ``"real"``) and requires the configured key. The caller owns ``bus`` if this
-    raises."""
-    al = config.arm_link
-    arm_key, _ = input_keys(config)
+                 arm_port: int, *, fri: bool = False, model: RobotModel | None = None,
+                 tools: Mapping[str, ToolParams] | None = None,
+                 realtime: bool = True) -> tuple[WheelDrives, ArmLinkReceiver | FriLink, LedBackend, AudioBackend]:
+    """The master on ``bus``, the arm link receiver (with ``fri``: the FRI sessions of ``[arm_link.fri]``,
+    :func:`open_fri_link`), and the LEDs and audio (the configured backends in ``mode`` ``"real"``,
+    recording ones otherwise). The UDP arm link accepts ``arm_link.allowed_senders`` (loopback only outside
+    ``"real"``) and requires the configured key; FRI answers only the configured robot hosts. The caller
+    owns ``bus`` if this raises."""
     drives = WheelDrives(bus, dcfg)
-    arm_link = ArmLinkReceiver(arm_host, arm_port, arms=tuple(config.robot.arms),
-                               max_age_s=config.safety.arm_sample_max_age_s,
-                               allowed_senders=al.allowed_senders if mode == "real" else LOOPBACK_SENDERS,
-                               key=arm_key, max_seq_jump=al.max_seq_jump, resync_count=al.resync_datagrams)
+    arm_link: ArmLinkReceiver | FriLink
+    if fri:
+        arm_link = open_fri_link(config, model, tools, realtime=realtime)
+    else:
+        al = config.arm_link
+        arm_key, _ = input_keys(config)
+        arm_link = ArmLinkReceiver(arm_host, arm_port, arms=tuple(config.robot.arms),
+                                   max_age_s=config.safety.arm_sample_max_age_s,
+                                   allowed_senders=al.allowed_senders if mode == "real" else LOOPBACK_SENDERS,
+                                   key=arm_key, max_seq_jump=al.max_seq_jump, resync_count=al.resync_datagrams)
     leds: LedBackend
     if mode == "real" and config.leds.backend == "gpiod":
         leds = GpiodLedBackend(LedGpioConfig.from_section(config.leds))
@@ -175,9 +185,32 @@ def open_pose_receiver(config: Config, host: str, port: int, *, mode: str = "rea
 
 def register_inputs(hw: Devices) -> None:
     """``hw.inputs`` from its arm link and pose receiver (the counters the daemon reports)."""
-    hw.inputs["arm_link"] = hw.arm_link.stats
+    if isinstance(hw.arm_link, FriLink):
+        hw.inputs.update(hw.arm_link.inputs())           # fri_left, fri_right
+    else:
+        hw.inputs["arm_link"] = hw.arm_link.stats
     if hw.pose_receiver is not None:
         hw.inputs["pose_stream"] = hw.pose_receiver.stats
+
+
+def open_fri_link(config: Config, model: RobotModel | None, tools: Mapping[str, ToolParams] | None, *,
+                  realtime: bool = True) -> FriLink:
+    """Both arms' FRI sessions from ``[arm_link.fri]`` (torque source and Sunrise load from there, g(q) from
+    ``model`` and the ``tools``), answered by a responder process at the loop's real-time priority."""
+    from iiwa_comanip.hw.fri_link import FriArmConfig, torque_sources
+
+    f = config.arm_link.fri
+    arms = tuple(config.robot.arms)
+    sources = torque_sources(model, tools or {}, arms, torque=f.torque, measured_sign=f.measured_torque_sign,
+                             sunrise_load=f.sunrise_load)
+    rt = config.loop.realtime
+    endpoints = [FriArmConfig("left", f.bind_host, f.left_port, f.left_robot_host),
+                 FriArmConfig("right", f.bind_host, f.right_port, f.right_robot_host)]
+    link = FriLink(endpoints, sources=sources, max_age_s=config.safety.arm_sample_max_age_s,
+                   malformed_streak=f.malformed_streak, rt_priority=rt.priority if realtime and rt.enabled else None)
+    log.info("KUKA FRI: %s (torque %s, Sunrise load %s, responder %s)", link.describe(), f.torque,
+             f.sunrise_load, link.realtime)
+    return link
 
 
 #: what an OS error while opening the CAN socket means on this machine (``{channel}``, ``{bitrate}``)
@@ -199,8 +232,14 @@ def can_open_error(config: Config, exc: BaseException) -> CanOpenError:
     return CanOpenError(config.can.interface, config.can.channel, f"{meaning} ({exc})", code)
 
 
-def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None = None) -> Devices:
-    """Open the robot's devices (``--hw real``); the drives are not started yet."""
+def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None = None, arms: str | None = None,
+                       model: RobotModel | None = None, tools: Mapping[str, ToolParams] | None = None,
+                       realtime: bool = True) -> Devices:
+    """Open the robot's devices (``--hw real``); the drives are not started yet.
+
+    ``arms``: ``"udp"`` (the arm link of ``[arm_link]``) or ``"fri"`` (KUKA FRI, ``[arm_link.fri]``, g(q)
+    from ``model`` and ``tools``); None: as ``[arm_link] protocol`` says. ``realtime``: the FRI responder
+    may ask for SCHED_FIFO at the loop's priority."""
     overrides = blocking_timeout_overrides()
     overrides.update(drive_overrides or {})
     dcfg = drive_config(config, **overrides)
@@ -209,8 +248,9 @@ def open_real_hardware(config: Config, *, drive_overrides: dict[str, Any] | None
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise can_open_error(config, exc) from exc
     try:
-        drives, arm_link, leds, audio = open_devices(config, "real", bus, dcfg, config.arm_link.bind_host,
-                                                     config.arm_link.port)
+        drives, arm_link, leds, audio = open_devices(
+            config, "real", bus, dcfg, config.arm_link.bind_host, config.arm_link.port,
+            fri=(arms or config.arm_link.protocol) == "fri", model=model, tools=tools, realtime=realtime)
     except BaseException:
         bus.shutdown()
         raise
@@ -229,12 +269,16 @@ class RealHardware:
     """The :class:`~iiwa_comanip.runtime.interfaces.HardwareFactory` of ``--hw real``."""
 
     mode: str = "real"
+    arms: str | None = None              #: "udp" | "fri": overrides [arm_link] protocol (run --arms)
+    realtime: bool | None = None         #: False: the FRI responder stays at normal priority (run --no-realtime)
 
     def configure(self, config: Config) -> Config:
         return config
 
     def open(self, config: Config, controller: Controller) -> Devices:
-        return open_real_hardware(config)
+        realtime = config.loop.realtime.enabled if self.realtime is None else self.realtime
+        return open_real_hardware(config, arms=self.arms, model=controller.model, tools=controller.tools,
+                                  realtime=realtime)
 
 
 def wait_for_arm_samples(arm_link: ArmLink, arms: tuple[str, ...], timeout_s: float,

@@ -93,7 +93,7 @@ class MockWorld:
     """
 
     def __init__(self, model: RobotModel, tools: Mapping[str, ToolParams], mock_drives: MockDrives,
-                 drive_cfg: DriveConfig, geometry: MecanumGeometry, arm_port: int, rate_hz: float,
+                 drive_cfg: DriveConfig, geometry: MecanumGeometry, arm_port: int | None, rate_hz: float,
                  params: MockWorldParams, operator: Operator | None = None, pose_port: int | None = None,
                  arm_key: bytes | None = None, pose_key: bytes | None = None) -> None:
         import numpy as np
@@ -107,7 +107,9 @@ class MockWorld:
         self.plant = PlatformPlant(PlatformParams.from_geometry(geometry), params.start_pose)
         self.arms = SimulatedArms(model, tools, PartParams(), torque_noise_nm=params.torque_noise_nm,
                                   torque_bias_nm=params.torque_bias_nm, rng=np.random.default_rng(params.seed))
-        self.sender = ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names), key=arm_key)
+        #: the simulated arms' UDP stream (None when the arms are real or emulated elsewhere: --arms fri|udp)
+        self.sender = (ArmLinkSender("127.0.0.1", arm_port, arms=tuple(model.arm_names), key=arm_key)
+                       if arm_port else None)
         self.operator = operator
         self.period_s = 1.0 / rate_hz
         #: a simulated localization system (20 Hz, the plant's measured pose) when the config asks for one;
@@ -133,7 +135,8 @@ class MockWorld:
             self.tick(0.0)
 
     def stop(self) -> None:
-        self.sender.close()
+        if self.sender is not None:
+            self.sender.close()
         if self.pose_sender is not None:
             self.pose_sender.close()
 
@@ -150,7 +153,7 @@ class MockWorld:
                 wrench = self.operator.wrench(self.t_s, self.plant.true_pose, self.plant.true_twist)
             samples = self.arms.sample(wrench)
             stamp = time.monotonic()
-            if self.arm_link_enabled:
+            if self.arm_link_enabled and self.sender is not None:
                 self._seq += 1
                 for arm, (q, tau) in samples.items():
                     self.sender.send(arm, self._seq, stamp, q, tau)
@@ -184,8 +187,15 @@ class MockDevices(Devices):
 
 def open_mock_hardware(config: Config, *, model: RobotModel, tools: Mapping[str, ToolParams],
                        geometry: MecanumGeometry, world: MockWorldParams | None = None,
-                       operator: Operator | None = None, drive_overrides: dict[str, Any] | None = None) -> MockDevices:
-    """Open the ``--hw mock`` devices: the drives are not started yet, the world is not started."""
+                       operator: Operator | None = None, drive_overrides: dict[str, Any] | None = None,
+                       arms_link: str | None = None, realtime: bool = False) -> MockDevices:
+    """Open the ``--hw mock`` devices: the drives are not started yet, the world is not started.
+
+    ``arms_link``: None: the world's simulated arms on a loopback arm link; ``"udp"``: the arm link of
+    ``[arm_link]`` (an external sender such as ``sim-arms``); ``"fri"``: KUKA FRI per ``[arm_link.fri]``
+    (``iiwa-comanip fri-robot`` or real robots). ``realtime``: the FRI responder may ask for SCHED_FIFO."""
+    if arms_link not in (None, "udp", "fri"):
+        raise HardwareError(f"--arms {arms_link!r}: allowed 'udp' or 'fri'")
     k = timeout_scale()
     overrides = {key: value * k for key, value in MOCK_TIMING.items()}
     overrides.update(blocking_timeout_overrides())
@@ -198,7 +208,10 @@ def open_mock_hardware(config: Config, *, model: RobotModel, tools: Mapping[str,
 
     mock = MockDrives(mock_bus, dcfg).start()
     try:
-        drives, arm_link, leds, audio = open_devices(config, "mock", bus, dcfg, "127.0.0.1", 0)
+        host, port = (("127.0.0.1", 0) if arms_link is None
+                      else (config.arm_link.bind_host, config.arm_link.port))
+        drives, arm_link, leds, audio = open_devices(config, "mock", bus, dcfg, host, port, fri=arms_link == "fri",
+                                                     model=model, tools=tools, realtime=realtime)
     except BaseException:
         mock.stop()
         bus.shutdown()
@@ -212,7 +225,8 @@ def open_mock_hardware(config: Config, *, model: RobotModel, tools: Mapping[str,
         raise
     register_inputs(hw)
     arm_key, pose_key = input_keys(config)                # the mock senders sign as the real ones must
-    hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port, config.loop.rate_hz,
+    hw.world = MockWorld(model, tools, mock, dcfg, geometry, arm_link.port if arms_link is None else None,
+                         config.loop.rate_hz,
                          world or MockWorldParams(), operator,
                          pose_port=hw.pose_receiver.port if hw.pose_receiver is not None else None,
                          arm_key=arm_key, pose_key=pose_key)
@@ -231,6 +245,7 @@ class MockHardware:
 
     operator: Operator | None = None
     mode: str = "mock"
+    arms: str | None = None              #: None: simulated arms; "udp" | "fri": external ones (run --arms)
 
     def configure(self, config: Config) -> Config:
         return relax_for_mock(config)
@@ -243,7 +258,7 @@ class MockHardware:
             pose0 = (p0[0], p0[1], p0[2])
         return open_mock_hardware(config, model=controller.model, tools=controller.tools,
                                   geometry=controller.params.geometry, world=MockWorldParams(start_pose=pose0),
-                                  operator=self.operator)
+                                  operator=self.operator, arms_link=self.arms)
 
 
 #: fault injections of ``--hw mock`` (``iiwa-comanip run --inject KIND@SECONDS``), for tests and demos
@@ -258,6 +273,8 @@ def inject(hw: Hardware, kind: str) -> None:
     if kind == "arm-link-cut":
         hw.world.arm_link_enabled = False
     elif kind == "arm-link-garbage":
+        if hw.world.sender is None:
+            raise HardwareError(f"--inject {kind}: only with the mock world's simulated arms (not --arms fri|udp)")
         hw.world.sender.send_raw(b"\x00" * 17)
     elif kind == "drive-fault":
         hw.mock_drives.inject_fault(node, 0x2310)
