@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 HELP = ("simulate one co-manipulation run (the daemon's controller, mock CAN drives, simulated arms, "
-        "platform and operator), faster than real time; writes summary.json, trace.csv, figure.png")
+        "platform and operator), faster than real time; writes summary.json, trace.csv, run.mcap, figure.png")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,6 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=float, default=0.0, metavar="SECONDS",
                    help="simulated time the platform stands before Start while the pose source takes its first "
                         "external poses [s] (default 0)")
+    p.add_argument("--mcap", choices=("off", "fault", "always"), default="always",
+                   help="full-rate MCAP record in the output directory: always (run.mcap, the whole run; default), "
+                        "fault (the seconds around each fault), off")
+    p.add_argument("--foxglove", metavar="HOST:PORT", default=None,
+                   help="serve the run live to Foxglove on this WebSocket address (e.g. 127.0.0.1:8765; off by "
+                        "default); combine with --realtime to watch at the loop's pace")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-figure", action="store_true", help="do not draw figure.png")
@@ -83,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
                          seed=args.seed, route=args.route, max_time_s=args.max_time, realtime=args.realtime,
                          profile=args.profile, pose_source=args.pose_source, slip=args.slip,
                          localization_sigma_m=args.localization[0], localization_sigma_yaw_deg=args.localization[1],
-                         localization_latency_s=args.localization[2], warmup_s=args.warmup)
+                         localization_latency_s=args.localization[2], warmup_s=args.warmup, mcap=args.mcap,
+                         foxglove=args.foxglove)
     options.validate()                     # bad d / operator / time before anything starts
     config = load_config(args.config)
     out: Path = args.out
@@ -109,5 +116,7 @@ def run(args: argparse.Namespace) -> int:
               f"{result.max_pose_yaw_error_deg:.2f} deg; odometry alone: max drift "
               f"{result.max_odometry_drift_m:.4f} m, "
               f"final {result.final_odometry_drift_m:.4f} m")
-    print(f"results in {out}/ (summary.json, trace.csv{'' if args.no_figure else ', figure.png'})")
+    files = ["summary.json", "trace.csv"] + sorted(p.name for p in out.glob("*.mcap")) + (
+        [] if args.no_figure else ["figure.png"])
+    print(f"results in {out}/ ({', '.join(files)})")
     return 0

@@ -326,6 +326,25 @@ class RecorderSection:
     directory: Path | None = opt(None, doc="where run directories are created; absent: `$STATE_DIRECTORY/runs` "
                                  "under systemd (StateDirectory=), else `runs` in the current directory")
     rate_hz: float = opt(15.0, doc="trace rate (paper: 15 Hz)", unit="Hz", lo=0.0, hi=200.0, lo_open=True)
+    mcap: str = opt("fault", doc="full-rate MCAP record: `off`; `fault` keeps the last `mcap_ring_s` in memory and "
+                    "writes them and the next `mcap_after_fault_s` to `fault-<n>-<CODE>.mcap` when a fault latches; "
+                    "`always` writes the whole run to `run.mcap` (`simulate` and `demo` use `always`)",
+                    choices=("off", "fault", "always"))
+    mcap_ring_s: float = opt(10.0, doc="`fault` mode: seconds of cycles kept before a fault", unit="s", lo=0.5,
+                             hi=120.0)
+    mcap_after_fault_s: float = opt(5.0, doc="`fault` mode: seconds recorded after a fault", unit="s", lo=0.0,
+                                    hi=600.0)
+    mcap_tf_rate_hz: float = opt(20.0, doc="rate of the robot's frames (`/tf`) and force arrows in the MCAP",
+                                 unit="Hz", lo=1.0, hi=200.0)
+    mcap_queue_s: float = opt(2.0, doc="cycles the MCAP queue holds before it drops (counted in the summary)",
+                              unit="s", lo=0.1, hi=30.0)
+    flush_interval_s: float = opt(0.25, doc="the record's files are flushed at least this often: what a SIGKILL "
+                                  "can lose (summary.json is rewritten every `summary_interval_s`)", unit="s",
+                                  lo=0.05, hi=1.0)
+    summary_interval_s: float = opt(0.5, doc="a provisional summary.json (`final: false`) is written this often",
+                                    unit="s", lo=0.1, hi=1.0)
+    fallback_directory: Path | None = opt(None, doc="where summary.json goes when the run directory cannot be "
+                                          "written; absent: `iiwa-comanip-runs` in the system's temporary directory")
 
 
 @dataclass(frozen=True, kw_only=True)

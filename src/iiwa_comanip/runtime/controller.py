@@ -144,6 +144,10 @@ class CycleOutputs:
     deviation_m: float = 0.0
     arrow: feedback.Direction | None = None
     next_index: int = 0
+    #: per arm: the estimated TCP wrench ``[F [N]; T [Nm]]`` in the TCP frame (model output, for the record)
+    tcp_wrenches: dict[str, np.ndarray] = field(default_factory=dict)
+    F_e: np.ndarray | Sequence[float] = ZERO3         #: fused operator force in the base frame [N] (eq. 5)
+    T_e: np.ndarray | Sequence[float] = ZERO3         #: fused operator torque in the base frame [Nm] (eq. 6)
 
 
 @dataclass(slots=True)
@@ -352,6 +356,8 @@ class Controller:
             all_finite = all_finite and finite
 
         V = V_f = V_p = ZERO3
+        F_e: np.ndarray | Sequence[float] = ZERO3
+        T_e: np.ndarray | Sequence[float] = ZERO3
         forces: dict[str, tuple[float, float, float]] = {}
         if all_finite:
             # TCP positions only matter for the profile option torque_about_midpoint (force layer docs)
@@ -362,6 +368,7 @@ class Controller:
                 forces[arm] = (float(f[0]), float(f[1]), float(f[2]))
                 arm_checks[arm].force_n = forces[arm]
             V = fout.twist
+            F_e, T_e = fout.F_e, fout.T_e                 # (3,) arrays, fresh each cycle
         pose_finite = all(math.isfinite(c) for c in inp.pose)
 
         progress = deviation = 0.0
@@ -420,7 +427,8 @@ class Controller:
         events, self._events = self._events, []
         out = CycleOutputs(wheel_rad_s=wheel_t, twist_cmd=cmd, quick_stop=emergency, leds=leds, events=events,
                            state=self.state, V=tuple(V), V_f=tuple(V_f), V_p=tuple(V_p), forces_n=forces,
-                           progress=progress, deviation_m=deviation, arrow=arrow, next_index=next_index)
+                           progress=progress, deviation_m=deviation, arrow=arrow, next_index=next_index,
+                           tcp_wrenches=wrenches, F_e=F_e, T_e=T_e)
         self.last_output = out
         return out
 

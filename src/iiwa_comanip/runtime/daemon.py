@@ -44,11 +44,13 @@ from iiwa_comanip.hw.drives import FaultCode as DriveFaultCode
 from iiwa_comanip.layers.feedback import FeedbackEvent
 from iiwa_comanip.runtime.controller import Controller, ControllerState, CycleInputs, CycleOutputs
 from iiwa_comanip.runtime.interfaces import Hardware, HardwareFactory
+from iiwa_comanip.runtime.metrics import FaultCounts, LatenessHistogram
 from iiwa_comanip.runtime.supervisor import FaultCode
 
 if TYPE_CHECKING:
     from iiwa_comanip.runtime.config import Config
     from iiwa_comanip.runtime.loop import RateLoop, Tick
+    from iiwa_comanip.runtime.mcap_recorder import McapRecorder
     from iiwa_comanip.runtime.notify import Notifier, WatchdogPinger
     from iiwa_comanip.runtime.pose import Pose, PoseSource
     from iiwa_comanip.runtime.recorder import Recorder, Summary, TraceRow
@@ -60,6 +62,8 @@ log = logging.getLogger(__name__)
 CUE_KIND = {FeedbackEvent.START: "start", FeedbackEvent.DESTINATION_REACHED: "arrived",
             FeedbackEvent.CANCELLED: "cancelled", FeedbackEvent.FAULT: "fault"}
 _CAN_CODES = {DriveFaultCode.CAN_SEND, DriveFaultCode.BUS_ERROR}
+#: exit code of a run that stopped normally but whose record (trace, summary or MCAP) could not be written
+EXIT_RECORD_FAILED = 3
 _INPUT_FAULTS = {FaultCode.ARM_STALE, FaultCode.ARM_MALFORMED, FaultCode.DRIVE_FAULT, FaultCode.CAN_ERROR,
                  FaultCode.LOOP_OVERRUN, FaultCode.INTERNAL}
 
@@ -85,7 +89,7 @@ class Runtime:
 
     def __init__(self, config: Config, controller: Controller, hw: Hardware, pose_source: PoseSource, *,
                  recorder: Recorder | None = None, ui: UiBridge | None = None, watchdog: WatchdogPinger | None = None,
-                 notifier: Notifier | None = None) -> None:
+                 notifier: Notifier | None = None, mcap: McapRecorder | None = None) -> None:
         self.config = config
         self.controller = controller
         self.hw = hw
@@ -109,6 +113,13 @@ class Runtime:
         self.cycles = 0
         self.exceptions = 0
         self.last: CycleOutputs | None = None
+        #: the full-rate record (capture each cycle) and what /metrics exports (see runtime.metrics)
+        self.mcap = mcap
+        self.pose_receiver = hw.pose_receiver if hw.pose_receiver is not None else getattr(pose_source, "receiver",
+                                                                                           None)
+        self.lateness = LatenessHistogram()
+        self.fault_counts = FaultCounts()
+        self._drive_fb: Any = None
 
     # ------------------------------------------------------------------ commands
     def apply_command(self, kind: str, args: dict[str, Any], cmd_id: int = 0) -> None:
@@ -194,6 +205,12 @@ class Runtime:
                                    malformed_packets=new_malformed, drive_faults=drive_faults,
                                    can_errors=can_errors, overrun_streak=self.overrun_streak,
                                    pose_faults=est.faults))
+        self.fault_counts.update(ctl.fault)
+        self._drive_fb = fb
+        if self.mcap is not None:
+            rx = self.pose_receiver
+            self.mcap.capture(t_s, samples, fb, est, rx.latest() if rx is not None and rx.new else None, out,
+                              ctl.fault, ctl.mission)
         if out.quick_stop and not self._quick_stopped:
             self._stop_drives()
         hw.drives.send(out.wheel_rad_s)
@@ -228,6 +245,7 @@ class Runtime:
         tick, then :meth:`cycle` at the time read after that tick (the arm link compares receive times
         with the senders' stamps: a receive time before the send would poison its staleness check)."""
         self.overrun_streak = loop.overrun_streak
+        self.lateness.observe(tick.lateness_s)
         if tick.index % max(1, int(round(self.loop_info.rate_hz))) == 0:
             s = loop.stats()
             li = self.loop_info
@@ -252,8 +270,22 @@ class Runtime:
         st["events"] = list(self.events)
         st["last_command_result"] = self._last_result
         st["stamp"] = t_s
-        st["healthy"] = self.healthy
+        record = self.record_status()
+        st["healthy"] = self.healthy and record["ok"]
+        st["recorder"] = record
+        fb = self._drive_fb
+        st["drives"] = ({"states": [s.name for s in fb.states], "enabled": bool(fb.enabled)} if fb is not None
+                        else None)
+        st["metrics"] = {"lateness": self.lateness.as_dict(), "faults_by_code": dict(self.fault_counts.by_code)}
         return st
+
+    def record_status(self) -> dict[str, Any]:
+        """``{"ok", "error", "run_dir", "dropped"}`` of the run's record (trace, summary, MCAP)."""
+        rec, mcap = self.recorder, self.mcap
+        error = (rec.error if rec is not None else None) or (mcap.stats.error if mcap is not None else None)
+        return {"ok": error is None, "error": error,
+                "run_dir": str(rec.run_dir) if rec is not None else (str(mcap.run_dir) if mcap is not None else None),
+                "dropped": (rec.dropped if rec is not None else 0) + (mcap.stats.dropped if mcap is not None else 0)}
 
     def status_line(self) -> str:
         ctl = self.controller
@@ -320,6 +352,8 @@ class DaemonOptions:
     auto_start: dict[str, Any] | None = None   #: a Start command issued once READY (demo)
     stop_when: Callable[[Runtime, float], bool] | None = None  #: controlled stop once this is true (demo)
     ui_optional: bool = False              #: a UI that cannot start is a warning, not an error (demo)
+    mcap: str | None = None                #: None: ``recorder.mcap``; else off | fault | always
+    foxglove: str | None = None            #: HOST:PORT of the live Foxglove WebSocket view (None: off)
 
 
 class Daemon:
@@ -339,6 +373,8 @@ class Daemon:
         self.hw: Hardware | None = None
         self.ui: UiBridge | None = None
         self.recorder: Recorder | None = None
+        self.mcap: McapRecorder | None = None
+        self.exit_code = 0
         self.notifier: Notifier | None = None     #: created by :meth:`run`
 
     def run(self) -> int:
@@ -363,12 +399,12 @@ class Daemon:
             self._setup_realtime(cfg)
             loop = self._enable_drives(cfg, runtime)
             self._loop(runtime, loop, stop)
-            return 0
         finally:
             _restore_signal_handlers(old_handlers)
             self._teardown()
             if listener is not None:
                 listener.stop()
+        return self.exit_code
 
     @property
     def _notify(self) -> Notifier:
@@ -417,10 +453,30 @@ class Daemon:
         """The trace recorder (its writer thread), if enabled."""
         from iiwa_comanip.runtime.recorder import Recorder, default_runs_dir, make_run_dir
 
-        if cfg.recorder.enabled:
-            run_dir = self.options.run_dir or make_run_dir(cfg.recorder.directory or default_runs_dir(), "run")
-            self.recorder = Recorder(run_dir, rate_hz=cfg.recorder.rate_hz, arms=controller.arms)
-            log.info("recording to %s", run_dir)
+        rc = cfg.recorder
+        mode = self.options.mcap or rc.mcap
+        live = None
+        if self.options.foxglove is not None:
+            from iiwa_comanip.runtime.mcap_recorder import parse_live_bind
+
+            try:
+                live = parse_live_bind(self.options.foxglove)
+            except ValueError as exc:
+                raise HardwareError(f"--foxglove: {exc}") from None
+        if rc.enabled or mode != "off" or live is not None:
+            run_dir = self.options.run_dir or make_run_dir(rc.directory or default_runs_dir(), "run")
+            if rc.enabled:
+                self.recorder = Recorder(run_dir, rate_hz=rc.rate_hz, arms=controller.arms,
+                                         flush_interval_s=rc.flush_interval_s,
+                                         summary_interval_s=rc.summary_interval_s, fallback_dir=rc.fallback_directory)
+            if mode != "off" or live is not None:
+                from iiwa_comanip.runtime.mcap_recorder import open_mcap_recorder
+
+                try:
+                    self.mcap = open_mcap_recorder(cfg, run_dir, controller.arms, mode=mode, live=live)
+                except RuntimeError as exc:          # foxglove: the server cannot bind
+                    raise HardwareError(f"live Foxglove view on {self.options.foxglove}: {exc}") from None
+            log.info("recording to %s (MCAP: %s)", run_dir, mode)
 
     def _start_runtime(self, cfg: Config, controller: Controller, hw: Hardware) -> Runtime:
         """The pose source (warmed up on the localization stream) and the cycle's :class:`Runtime`."""
@@ -436,7 +492,7 @@ class Daemon:
             self._notify.status("waiting for the localization stream")
             self._warm_up_pose(pose_source, hw, cfg.loop.rate_hz)
         runtime = Runtime(cfg, controller, hw, pose_source, recorder=self.recorder, ui=self.ui, watchdog=pinger,
-                          notifier=self._notify)
+                          notifier=self._notify, mcap=self.mcap)
         self.runtime = runtime
         return runtime
 
@@ -468,18 +524,36 @@ class Daemon:
     def _teardown(self) -> None:
         """``STOPPING=1``, the recorder's summary, the UI stopped, the devices closed (drives disabled first)."""
         self._notify.stopping(f"stopping: {self.exit_reason}")
-        if self.recorder is not None:
-            extra: dict[str, Any] = {}
-            if self.runtime is not None:
-                ctl = self.runtime.controller
-                extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
-                         "faults": [ctl.fault.as_dict()] if ctl.fault else []}
-            self.summary = self.recorder.close(**extra)
+        self._close_record()
         if self.ui is not None:
             self.ui.stop()
         if self.hw is not None:
             self.hw.close()
         log.info("stopped: %s", self.exit_reason or "error")
+
+    def _close_record(self) -> None:
+        """The MCAP record closed, then the summary (with the MCAP's figures); a record that could not be
+        written is logged as an error and makes :meth:`run` return :data:`EXIT_RECORD_FAILED`."""
+        extra: dict[str, Any] = {}
+        if self.runtime is not None:
+            ctl = self.runtime.controller
+            extra = {"completed": ctl.state is ControllerState.ARRIVED, "state": ctl.state.value,
+                     "faults": [ctl.fault.as_dict()] if ctl.fault else [],
+                     "fault_counts": dict(self.runtime.fault_counts.by_code)}
+        errors: list[str] = []
+        if self.mcap is not None:
+            stats = self.mcap.close()
+            extra["mcap"] = stats.as_dict()
+            if stats.error is not None:
+                errors.append(stats.error)
+                if self.recorder is not None:
+                    self.recorder.note_error(stats.error)
+        if self.recorder is not None:
+            self.summary = self.recorder.close(**extra)
+            errors = list(self.summary.errors) or errors
+        if errors:
+            self.exit_code = EXIT_RECORD_FAILED
+            log.error("the run's record is incomplete: %s", "; ".join(errors))
 
     @staticmethod
     def _warm_up_pose(pose_source: PoseSource, hw: Hardware, rate_hz: float, timeout_s: float = 3.0) -> None:

@@ -18,6 +18,12 @@ Hot path: :meth:`Recorder.offer` is O(1) and never blocks nor raises: a kept row
 deque (``deque.append`` is atomic in CPython, no lock is taken); when the deque is full the row is dropped
 and counted. The writer thread drains the deque every ``flush_interval_s``, formats and writes the rows;
 a disk error is logged once, counted, and the remaining rows are discarded so the deque never fills.
+
+Nothing is lost silently: the first error's reason is :attr:`Recorder.error` (the daemon reports it in
+its status as ``healthy: false`` and exits non-zero at the end); the writer rewrites a provisional
+``summary.json`` (``final: false``) every ``summary_interval_s``, so a killed process leaves one at most
+that old; if ``summary.json`` cannot be written into ``run_dir``, it goes to
+``fallback_dir/<run_dir name>/summary.json`` (logged, and named in the summary's ``summary_file``).
 """
 
 from __future__ import annotations
@@ -27,7 +33,9 @@ import json
 import logging
 import math
 import os
+import tempfile
 import threading
+import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, UTC
@@ -108,6 +116,12 @@ class Summary:
     write_errors: int
     rate_hz: float
     extra: dict[str, Any] = field(default_factory=dict)
+    #: False in the provisional summaries written during the run
+    final: bool = True
+    #: the reasons of the record's failures (first of each kind), empty when everything was written
+    errors: list[str] = field(default_factory=list)
+    #: where this summary was written (``run_dir/summary.json``, or the fallback)
+    summary_file: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -120,6 +134,11 @@ def default_runs_dir() -> Path:
     """``$STATE_DIRECTORY/runs`` under systemd (``StateDirectory=``), else ``./runs``."""
     state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
     return Path(state) / "runs" if state else Path.cwd() / "runs"
+
+
+def default_fallback_dir() -> Path:
+    """``iiwa-comanip-runs`` in the system's temporary directory (``$TMPDIR``, else ``/tmp``)."""
+    return Path(tempfile.gettempdir()) / "iiwa-comanip-runs"
 
 
 def make_run_dir(base_dir: str | Path, label: str = "run", now: datetime | None = None) -> Path:
@@ -145,11 +164,15 @@ class Recorder:
     """Trace and summary of one run in ``run_dir`` (created by the writer thread).
 
     ``rate_hz`` trace rate [Hz] on the caller's clock; ``arms`` names the force columns; ``queue_size``
-    bounds the rows waiting for the writer; ``flush_interval_s`` [s] is how often the writer wakes.
+    bounds the rows waiting for the writer; ``flush_interval_s`` [s] is how often the writer wakes;
+    ``summary_interval_s`` [s] how often it rewrites the provisional summary (``None``: never);
+    ``fallback_dir``: where the summary goes if ``run_dir`` cannot take it (``None``:
+    :func:`default_fallback_dir`).
     """
 
     def __init__(self, run_dir: str | Path, rate_hz: float = 15.0, arms: Sequence[str] = ("left", "right"),
-                 queue_size: int = 1024, flush_interval_s: float = 0.2) -> None:
+                 queue_size: int = 1024, flush_interval_s: float = 0.2, summary_interval_s: float | None = 0.5,
+                 fallback_dir: str | Path | None = None) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.run_dir = Path(run_dir)
@@ -161,6 +184,11 @@ class Recorder:
         self._queue: deque[TraceRow] = deque()
         self._queue_size = int(queue_size)
         self._flush_interval_s = float(flush_interval_s)
+        self._summary_interval_s = summary_interval_s
+        self.fallback_dir = Path(fallback_dir) if fallback_dir is not None else default_fallback_dir()
+        self.errors: list[str] = []
+        self._error_kinds: set[str] = set()
+        self.summary_file: Path | None = None
         self._started_utc = datetime.now(UTC).isoformat(timespec="seconds")
         # decimation and statistics (loop thread only)
         self._t_first: float | None = None
@@ -224,9 +252,22 @@ class Recorder:
             self._next_n = 0
         self._t_last = t_s
 
+    @property
+    def error(self) -> str | None:
+        """The first failure's reason (None while everything is written)."""
+        return self.errors[0] if self.errors else None
+
+    def note_error(self, reason: str) -> None:
+        """Record a failure of another part of the run's record (the MCAP writer) in this summary."""
+        if reason not in self.errors:
+            self.errors.append(reason)
+
     # -- writer thread ----------------------------------------------------------------------------------
-    def _error(self, what: str, exc: OSError) -> None:
+    def _error(self, what: str, exc: OSError, kind: str = "trace") -> None:
         self.write_errors += 1
+        if kind not in self._error_kinds:
+            self._error_kinds.add(kind)
+            self.errors.append(f"{what} failed: {exc}")
         if not self._logged_error:
             self._logged_error = True
             log.error("recorder: %s failed: %s (the run continues without a trace; further errors counted)",
@@ -245,12 +286,16 @@ class Recorder:
         except OSError as exc:
             self._error(f"opening {self.trace_path}", exc)
             fh = writer = None
+        next_summary = time.monotonic()
         try:
             while True:
                 stopping = self._stop.wait(self._flush_interval_s)
                 writer = self._drain(fh, writer)
                 if stopping:
                     break
+                if self._summary_interval_s is not None and time.monotonic() >= next_summary:
+                    next_summary = time.monotonic() + self._summary_interval_s
+                    self._write_summary(self.summary(final=False), provisional=True)
         finally:
             if fh is not None:
                 try:
@@ -277,7 +322,7 @@ class Recorder:
         return writer
 
     # -- end of run -------------------------------------------------------------------------------------
-    def summary(self, **extra: Any) -> Summary:
+    def summary(self, final: bool = True, **extra: Any) -> Summary:
         """The summary so far (does not write anything)."""
         n = self.samples
         duration = (self._t_last - self._t_first) if self._t_first is not None else 0.0
@@ -286,7 +331,31 @@ class Recorder:
             deviation_max_m=self._dev_max if n else None, deviation_mean_m=self._dev_mean if n else None,
             deviation_std_m=math.sqrt(self._dev_m2 / n) if n else None,
             progress_final_pct=self._progress_last, dropped=self.dropped, write_errors=self.write_errors,
-            rate_hz=self.rate_hz, extra=dict(extra))
+            rate_hz=self.rate_hz, extra=dict(extra), final=final, errors=list(self.errors),
+            summary_file=str(self.summary_file) if self.summary_file is not None else None)
+
+    def _write_summary(self, summary: Summary, provisional: bool = False) -> Summary:
+        """``summary.json`` in ``run_dir``, else in the fallback directory (each failure logged and kept)."""
+        targets = [self.summary_path, self.fallback_dir / self.run_dir.name / "summary.json"]
+        if provisional and self.summary_file is not None:
+            targets = [self.summary_file]
+        for target in targets:
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                d = summary.to_dict()
+                d["summary_file"] = str(target)
+                tmp = target.with_suffix(".json.tmp")
+                tmp.write_text(json.dumps(d, indent=2, default=str) + "\n", encoding="utf-8")
+                tmp.replace(target)
+                if target != self.summary_path and self.summary_file != target:
+                    log.error("recorder: %s could not be written; the summary is in %s instead",
+                              self.summary_path, target)
+                self.summary_file = target
+                return summary
+            except OSError as exc:
+                self._error(f"writing {target}", exc, kind=f"summary {target}")
+        self.summary_file = None
+        return summary
 
     def close(self, timeout_s: float = 5.0, **extra: Any) -> Summary:
         """Stop the writer (it writes the remaining rows), write ``summary.json`` and return the summary.
@@ -300,16 +369,9 @@ class Recorder:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 log.error("recorder: writer thread did not stop within %.1f s", timeout_s)
-        summary = self.summary(**extra)
-        try:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.summary_path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(summary.to_dict(), indent=2, default=str) + "\n", encoding="utf-8")
-            tmp.replace(self.summary_path)
-        except OSError as exc:
-            self._error(f"writing {self.summary_path}", exc)
-            summary = self.summary(**extra)
-        return summary
+        self.summary_file = None            # the final summary tries run_dir first again
+        self._write_summary(self.summary(**extra))
+        return self.summary(**extra)
 
     def __enter__(self) -> Recorder:
         return self

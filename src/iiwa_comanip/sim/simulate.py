@@ -102,6 +102,7 @@ if TYPE_CHECKING:
     from iiwa_comanip.runtime.config import Config
     from iiwa_comanip.runtime.controller import Controller, CycleOutputs
     from iiwa_comanip.runtime.daemon import Runtime
+    from iiwa_comanip.runtime.mcap_recorder import McapRecorder
     from iiwa_comanip.runtime.pose import ExternalMeasurement, PoseSource
     from iiwa_comanip.runtime.recorder import Recorder
     from iiwa_comanip.runtime.supervisor import Fault
@@ -333,6 +334,10 @@ class SimOptions:
     pose_source: str = "plant"
     slip: float = 0.0
     warmup_s: float = 0.0
+    #: the full-rate MCAP record in ``out_dir`` (``runtime.mcap_recorder``): off | fault | always
+    mcap: str = "always"
+    #: HOST:PORT of a live Foxglove WebSocket view of the run (None: off)
+    foxglove: str | None = None
 
     @property
     def localization_sigma_yaw_rad(self) -> float:
@@ -354,6 +359,8 @@ class SimOptions:
             raise ConfigError("--pose-source", "pose_source", self.pose_source, f"one of {', '.join(POSE_SOURCES)}")
         if not (isinstance(self.slip, (int, float)) and 0.0 <= self.slip < 1.0):
             raise ConfigError("--slip", "slip", self.slip, "a fraction in [0, 1)")
+        if self.mcap not in ("off", "fault", "always"):
+            raise ConfigError("--mcap", "mcap", self.mcap, "off, fault or always")
         if not (math.isfinite(self.localization_rate_hz) and self.localization_rate_hz > 0):
             raise ConfigError("--localization", "localization_rate_hz", self.localization_rate_hz,
                               "a finite number > 0 [Hz]")
@@ -555,6 +562,8 @@ class Simulation:
         rig = self._open(clock, controller.model, arms)
         sender = ArmLinkSender("127.0.0.1", rig.link.port, arms=arms)
         recorder = None
+        mcap = None
+        mcap_stats: dict[str, Any] | None = None
         result: SimResult | None = None
         try:
             node_ids = tuple(rig.dcfg.node_ids)
@@ -569,6 +578,7 @@ class Simulation:
             runtime = Runtime(cfg, controller, rig.hw, world.pose_source)
             if out_dir is not None:
                 recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
+            mcap = self._mcap(cfg, out_dir, arms, world, runtime)
             self._prime(rig, clock, barriers, world, t0, controller.params.dt_s)
             scores = _Scores(self.path, world, arms, cfg.recorder.rate_hz, recorder, progress)
             k, start_k = self._lockstep(controller, runtime, rig, clock, barriers, world, sender, scores, t0)
@@ -579,12 +589,35 @@ class Simulation:
                 sender.close()
             finally:
                 rig.hw.close()
+                mcap_stats = mcap.close().as_dict() if mcap is not None else None
                 if recorder is not None and result is None:
-                    recorder.close(completed=False, end_state="error")
+                    recorder.close(completed=False, end_state="error", mcap=mcap_stats)
         result.wall_time_s = time.monotonic() - wall0
         if recorder is not None:
-            recorder.close(**result.summary_fields())
+            if mcap_stats is not None and mcap_stats["error"]:
+                recorder.note_error(mcap_stats["error"])
+            recorder.close(**result.summary_fields(), mcap=mcap_stats)
         return result
+
+    def _mcap(self, cfg: Config, out_dir: str | FsPath | None, arms: tuple[str, ...], world: _World,
+              runtime: Runtime) -> McapRecorder | None:
+        """The MCAP record (``options.mcap``, in ``out_dir``) and the live view (``options.foxglove``), fed by
+        ``runtime`` each cycle; the writer waits for nobody but ``capture`` waits for it (lock-step)."""
+        opt = self.options
+        if (out_dir is None or opt.mcap == "off") and opt.foxglove is None:
+            return None
+        from iiwa_comanip.runtime.mcap_recorder import open_mcap_recorder, parse_live_bind
+
+        live = parse_live_bind(opt.foxglove) if opt.foxglove is not None else None
+        mode = opt.mcap if out_dir is not None else "off"
+        mcap = open_mcap_recorder(cfg, out_dir if out_dir is not None else ".", arms, mode=mode, live=live,
+                                  backpressure=not opt.realtime,
+                                  metadata={"simulated": "true", "path": self.path_name, "route": opt.route,
+                                            "seed": str(opt.seed), "operator": opt.operator})
+        runtime.mcap = mcap
+        if world.scored is not None:
+            runtime.pose_receiver = getattr(world.scored.source, "receiver", None)
+        return mcap
 
     def _make_world(self, controller: Controller) -> _World:
         """Plant, pose source, simulated arms and operator, all seeded from ``options.seed``."""
