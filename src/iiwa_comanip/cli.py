@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
 from collections.abc import Sequence
 
 from iiwa_comanip import __version__
 from iiwa_comanip.errors import ComanipError
+from iiwa_comanip.logsetup import configure_logging
 
 #: subcommand name -> module under iiwa_comanip.commands (loaded when the parser is built;
 #: modules keep heavy imports inside ``run``).
@@ -24,7 +24,16 @@ COMMANDS: dict[str, str] = {
     "teach-path": "teach_path",
     "bench": "bench",
     "twist": "twist",
+    "inspect": "inspect",
 }
+
+
+def _verbosity_options(p: argparse.ArgumentParser, default: object) -> None:
+    p.add_argument("-v", "--verbose", action="count", default=default,
+                   help="more log output (-v debug, -vv also CANopen's NMT chatter)")
+    p.add_argument("-q", "--quiet", action="count", default=default,
+                   help="less output: -q warnings and errors only (simulate: no progress bar; experiment: no "
+                        "per-run lines), -qq errors only")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Path-driven dual-arm mobile co-manipulation controller for two KUKA LBR iiwa "
                     "on a Mecanum platform.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    _verbosity_options(parser, 0)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in COMMANDS.items():
         try:
@@ -43,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # not built yet
             raise
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        _verbosity_options(p, argparse.SUPPRESS)      # -v / -q also after the command name
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
@@ -51,10 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.verbose < 2:
-        logging.getLogger("canopen").setLevel(logging.WARNING)   # NMT chatter on every start/stop
+    configure_logging(args.verbose, args.quiet)   # syslog priorities when stderr is the journal
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

@@ -39,7 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated operator (default 0)")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
     p.add_argument("--run-dir", type=Path, default=None,
-                   help="trace and summary here (default: a new directory under the recorder directory)")
+                   help="trace, summary and run.mcap here (default: a new directory under the recorder directory)")
+    p.add_argument("--mcap", choices=("off", "fault", "always"), default="always",
+                   help="full-rate MCAP record: always (run.mcap, default), fault, off")
+    p.add_argument("--foxglove", metavar="HOST:PORT", default=None,
+                   help="also serve the run live to Foxglove over WebSocket (e.g. 127.0.0.1:8765; off by default)")
 
 
 def _port_free(host: str, port: int) -> bool:
@@ -174,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
             ui_bind = f"{config.ui.bind_host}:0"
         return DaemonOptions(hardware=MockHardware(operator), ui=False if args.no_ui else None, ui_optional=True,
                              ui_bind=ui_bind, realtime=False, max_time_s=args.max_time, run_dir=run_dir,
-                             on_cycle=status, stop_when=status.done,
+                             on_cycle=status, stop_when=status.done, mcap=args.mcap, foxglove=args.foxglove,
                              auto_start={"path": name, "route": "forward", "lane_half_width_m": d})
 
     print(f"demo: path {name} forward, d = {d:g} m, simulated operator {subject.name} (seed {args.seed}), "
@@ -202,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
     fault_text = "; ".join(f"{f.get('code')}: {f.get('message')}" for f in faults) or "none"
     print(f"summary: {outcome}; deviation of the true platform position: max {status.max_dev:.3f} m, "
           f"mean {mean:.3f} m (d = {d:g} m); faults: {fault_text}")
-    print(f"run directory: {run_dir}  ({wall:.0f} s)")
+    files = sorted(p.name for p in Path(run_dir).iterdir()) if Path(run_dir).is_dir() else []
+    print(f"run directory: {run_dir} ({', '.join(files)}; `iiwa-comanip inspect {run_dir}`)  ({wall:.0f} s)")
     if rc != 0:
         return rc
     return 0 if status.t_arrived is not None else 3

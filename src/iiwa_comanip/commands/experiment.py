@@ -19,7 +19,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--widths", default="0.25,0.5", metavar="D,D", help="lane half-widths [m] (default 0.25,0.5)")
     p.add_argument("--max-time", type=float, default=180.0, metavar="SECONDS", help="per run (default 180)")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
-    p.add_argument("--quiet", action="store_true", help="no per-run lines")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the trace and summary here (default: a new directory under recorder.directory, "
                         "else $STATE_DIRECTORY/runs under systemd, else ./runs)")
     p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
-                   help="stop by itself after this long (controlled stop, exit 0)")
+                   help="stop by itself after this long (controlled stop, exit 0; 3 if the run's record could "
+                        "not be written)")
+    p.add_argument("--mcap", choices=("off", "fault", "always"), default=None,
+                   help="full-rate MCAP record in the run directory (default: recorder.mcap, 'fault' on the robot: "
+                        "the seconds before and after each fault; 'always': the whole run as run.mcap)")
+    p.add_argument("--foxglove", metavar="HOST:PORT", default=None,
+                   help="serve the live channels to Foxglove over WebSocket on HOST:PORT (':8765' or '8765' = "
+                        "loopback; off by default); the server runs on its own threads and never waits the loop")
     p.add_argument("--inject", action="append", default=[], metavar="KIND@SECONDS",
                    help="--hw mock only: inject a fault SECONDS after READY, for tests and demos; KIND is one of "
                         "arm-link-cut, arm-link-garbage, drive-fault (EMCY on the second drive), drive-silent, "
@@ -55,5 +62,6 @@ def run(args: argparse.Namespace) -> int:
     hardware: HardwareFactory = MockHardware() if args.hw == "mock" else RealHardware()
     options = DaemonOptions(hardware=hardware, ui_bind=args.ui_bind, ui=False if args.no_ui else None,
                             realtime=False if args.no_realtime else None, max_time_s=args.max_time,
-                            run_dir=args.run_dir, on_cycle=Injector(tuple(injections)) if injections else None)
+                            run_dir=args.run_dir, on_cycle=Injector(tuple(injections)) if injections else None,
+                            mcap=args.mcap, foxglove=args.foxglove)
     return Daemon(config, options).run()

@@ -46,7 +46,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve the run live to Foxglove on this WebSocket address (e.g. 127.0.0.1:8765; off by "
                         "default); combine with --realtime to watch at the loop's pace")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-figure", action="store_true", help="do not draw figure.png")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
 

@@ -468,9 +468,9 @@ class McapRecorder:
                 self._close_file()
             if self._writer is None:
                 self._ring.append(rec)
-        tf_due = t_rel >= self._next_tf_s
-        if tf_due:
-            self._next_tf_s = t_rel + self.tf_period_s
+        tf_due = t_rel >= self._next_tf_s - 1e-9
+        if tf_due:                      # on the grid k / tf_rate_hz from the first cycle (no drift)
+            self._next_tf_s = (math.floor(t_rel / self.tf_period_s + 1e-9) + 1) * self.tf_period_s
         if self._file_ch is not None:
             self._encode(rec, t_rel, self._file_ch, tf_due)
             self.stats.cycles_written += 1
