@@ -314,7 +314,7 @@ def csv_to_mcap(run_dir: str | Path, out_name: str = "run.mcap") -> Path:
             pose_ch.log(PoseInFrame(timestamp=stamp, frame_id="map", pose=Pose(
                 position=Vector3(x=x, y=y, z=0.0),
                 orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))), log_time=ns)
-            tw = {}
+            tw: dict[str, Any] = {}
             for key, prefix in (("V", "v"), ("V_f", "vf"), ("V_p", "vp")):
                 tw[key] = {"vx": fl(r, f"{prefix}_vx_m_s"), "vy": fl(r, f"{prefix}_vy_m_s"),
                            "wz": fl(r, f"{prefix}_wz_rad_s")}

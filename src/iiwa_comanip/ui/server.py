@@ -7,6 +7,7 @@ Endpoints (every error is JSON ``{"error": "..."}``):
 ``/api/paths``          GET     ``{"paths": [...]}`` the names a Start may use
 ``/api/profiles``       GET     ``{"profiles": [...]}``
 ``/api/ui-config``      GET     projector rotation/flip, status rate, max lane half width
+``/metrics``            GET     Prometheus text: loop lateness, overruns, faults, inputs, drives (``ui.metrics``)
 ``/api/stream``         WS      the status as JSON text at up to ``status_rate_hz`` (default 20 Hz)
 ``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?}``
 ``/api/cancel``         POST    empty body or ``{}``
@@ -300,6 +301,7 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     app.state.core = core
     _add_error_handlers(app)
     _add_read_routes(app, core)
+    _add_metrics_route(app, core)
     _add_stream_route(app, core)
     _add_command_routes(app, core)
     _add_pages(app)
@@ -365,6 +367,16 @@ def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
                 "status_rate_hz": cfg.status_rate_hz,
                 "max_lane_half_width_m": cfg.max_lane_half_width_m,
                 "routes": list(ROUTES)}
+
+
+def _add_metrics_route(app: FastAPI, core: ServerCore) -> None:
+    """``GET /metrics``: the latest status as Prometheus text (:mod:`iiwa_comanip.ui.metrics`); open, read-only."""
+    from iiwa_comanip.ui.metrics import CONTENT_TYPE_LATEST, render_metrics
+
+    @app.get("/metrics")
+    async def metrics() -> Response:
+        core.refresh()
+        return Response(render_metrics(core.cache.text, core.cache.received_s), media_type=CONTENT_TYPE_LATEST)
 
 
 def _add_stream_route(app: FastAPI, core: ServerCore) -> None:
