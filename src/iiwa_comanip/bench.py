@@ -11,7 +11,11 @@ Three measurements, made in one run on one machine (``iiwa-comanip bench``):
    same inputs (:func:`raw_model_calls`, a mirror of :meth:`ArmModel.compute` without its Python
    around them). The ratio ``step / raw`` is what the Python around the libraries costs.
    Both are timed with ``time.perf_counter_ns`` per iteration, after a warm-up, with the cyclic GC
-   disabled, interleaved in blocks so a change of machine load hits both alike. Inputs are a
+   disabled, interleaved in blocks so a change of machine load hits both alike. A third block runs the
+   same step **with recording on**: after the step, the cycle is captured as the daemon's ``Runtime``
+   does (:meth:`~iiwa_comanip.runtime.mcap_recorder.McapRecorder.capture` into a real recorder writing
+   ``run.mcap`` at full rate in a temporary directory, its writer thread running meanwhile); the next
+   block starts once the writer has written that block, so only the recording blocks carry its work. Inputs are a
    ring of pre-built cycles (noisy simulated arm samples decoded from real arm-link datagrams,
    a 40 N push along the first path segment, poses advancing along it), so the controller is
    co-manipulating and every layer does its work.
@@ -72,6 +76,7 @@ TARGETS: dict[str, float] = {
     "skipped_200hz": 0,
     "p99_500hz_us": 300.0,
     "bus_load_fraction": 0.30,
+    "record_overhead_pct": 10.0,
 }
 
 DEFAULT_RATES_HZ: tuple[float, ...] = (200.0, 500.0, 1000.0)
@@ -100,11 +105,22 @@ class StepResult:
     pinocchio_median_us: float
     pinocchio_p99_us: float
     state: str
+    #: the same step with the full-rate MCAP recording on (see the module docstring), NaN if not measured
+    record_median_us: float = math.nan
+    record_p99_us: float = math.nan
+    record_dropped: int = 0
+    record_mcap_bytes: int = 0
+    record_cycles: int = 0
 
     @property
     def ratio(self) -> float:
         """``step_median_us / pinocchio_median_us``."""
         return self.step_median_us / self.pinocchio_median_us if self.pinocchio_median_us > 0 else math.inf
+
+    @property
+    def record_overhead_pct(self) -> float:
+        """``100 (record_median_us - step_median_us) / step_median_us`` [%]."""
+        return 100.0 * (self.record_median_us - self.step_median_us) / self.step_median_us
 
 
 def raw_model_calls(model: RobotModel) -> Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], list[tuple[Any, ...]]]:
@@ -153,13 +169,15 @@ def _discard(msg: Any, timeout: float | None = None) -> None:
 
 
 def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: int = 2000, blocks: int = 10,
-               ring: int = 64, seed: int = 0) -> StepResult:
+               ring: int = 64, seed: int = 0, record: bool = True) -> StepResult:
     """Time the full step (controller + RPDO encoding) and the raw model calls; see the module docstring.
 
     ``iterations`` of each, in ``blocks`` interleaved blocks, after ``warmup`` steps. Builds the
     controller from ``config`` and brings four mock drives up on a private virtual bus (about a
-    second). Raises :class:`BenchError` if the controller is not co-manipulating when timed.
+    second). ``record``: also time the step with the full-rate recording on. Raises :class:`BenchError`
+    if the controller is not co-manipulating when timed.
     """
+    import tempfile
     import can
 
     from iiwa_comanip.hw.armlink import decode_sample, encode_sample
@@ -167,6 +185,8 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
     from iiwa_comanip.hw.mock_drives import MockDrives
     from iiwa_comanip.runtime.controller import ControllerState, CycleInputs, build_controller
     from iiwa_comanip.runtime.hardware import drive_config
+    from iiwa_comanip.runtime.mcap_recorder import open_mcap_recorder
+    from iiwa_comanip.runtime.pose import PoseEstimate
     from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 
     if iterations < 1 or warmup < 0 or blocks < 1 or ring < 1:
@@ -212,6 +232,15 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
     mock = MockDrives(mock_bus, dcfg).start()
     drives = WheelDrives(master_bus, dcfg)
     raw_calls = raw_model_calls(model)
+    per_block = -(-iterations // blocks)
+    tmp = tempfile.TemporaryDirectory(prefix="iiwa-comanip-bench-")
+    recorder = None
+    if record:
+        # the queue holds a whole block, so no cycle of it is dropped (a drop would be the cheaper path)
+        rate = config.loop.rate_hz
+        recorder = open_mcap_recorder(dataclasses.replace(config, recorder=dataclasses.replace(
+            config.recorder, mcap_queue_s=(per_block + 16) / rate)), tmp.name, names, mode="always")
+    estimates = [PoseEstimate(*inp.pose) for inp in inputs]
     try:
         drives.start()
         master_bus.send = _discard          # instance attribute: WheelDrives.send looks it up each cycle
@@ -222,7 +251,8 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
             raw_calls(raw_inputs[k % ring])
         step_ns = np.empty(iterations, dtype=np.int64)
         raw_ns = np.empty(iterations, dtype=np.int64)
-        per_block = -(-iterations // blocks)
+        rec_ns = np.empty(iterations if recorder is not None else 0, dtype=np.int64)
+        fb = drives.read()
         gc.collect()
         gc_was_enabled = gc.isenabled()
         gc.disable()
@@ -240,6 +270,16 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
                     t0 = clock()
                     raw_calls(inp_raw)
                     raw_ns[k] = clock() - t0
+                if recorder is not None:
+                    capture = recorder.capture
+                    for k in range(i, end):
+                        inp = inputs[k % ring]
+                        t0 = clock()
+                        out = step(inp)
+                        send(out.wheel_rad_s)
+                        capture(k * dt, inp.arm_samples, fb, estimates[k % ring], None, out, ctl.fault, ctl.mission)
+                        rec_ns[k] = clock() - t0
+                    recorder.wait_idle(60.0)     # its writing stays out of the next blocks
                 i = end
         finally:
             if gc_was_enabled:
@@ -252,12 +292,17 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
         mock.stop()
         master_bus.shutdown()
         mock_bus.shutdown()
+        rec_stats = recorder.close() if recorder is not None else None
+        mcap_bytes = sum(p.stat().st_size for p in Path(tmp.name).glob("*.mcap"))
+        tmp.cleanup()
     if state is not ControllerState.COMANIPULATING:
         reason = ctl.fault.message if ctl.fault else ctl.last_reason
         raise BenchError("step", f"controller left COMANIPULATING during the benchmark ({state.value}: {reason})")
     return StepResult(iterations=iterations, step_median_us=_pct_us(step_ns, 50), step_p99_us=_pct_us(step_ns, 99),
                       pinocchio_median_us=_pct_us(raw_ns, 50), pinocchio_p99_us=_pct_us(raw_ns, 99),
-                      state=state.value)
+                      state=state.value, record_median_us=_pct_us(rec_ns, 50), record_p99_us=_pct_us(rec_ns, 99),
+                      record_dropped=rec_stats.dropped if rec_stats is not None else 0, record_mcap_bytes=mcap_bytes,
+                      record_cycles=rec_stats.cycles_written if rec_stats is not None else 0)
 
 
 def _to_model(v: np.ndarray, perm: np.ndarray) -> np.ndarray:
@@ -542,6 +587,12 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
         "pinocchio_p99_us": round(step.pinocchio_p99_us, 2),
         "step_to_pinocchio_ratio": round(step.ratio, 2),
         "step_iterations": step.iterations,
+        "step_record_median_us": round(step.record_median_us, 2),
+        "step_record_p99_us": round(step.record_p99_us, 2),
+        "record_overhead_pct": round(step.record_overhead_pct, 2),
+        "record": {"cycles_written": step.record_cycles, "dropped": step.record_dropped,
+                   "mcap_bytes": step.record_mcap_bytes,
+                   "mcap_bytes_per_cycle": round(step.record_mcap_bytes / max(1, step.record_cycles), 1)},
         "loop": loops,
         "bus_load_fraction": round(load.fraction, 4),
         "bus_load": {"rate_hz": float(config.loop.rate_hz), "bitrate": load.bitrate, "summary": load.summary()},
@@ -557,6 +608,8 @@ def _targets(r: dict[str, Any]) -> dict[str, dict[str, Any]]:
         "step_to_pinocchio_ratio": {"limit": TARGETS["step_to_pinocchio_ratio"], "value": r["step_to_pinocchio_ratio"]},
         "bus_load_fraction": {"limit": TARGETS["bus_load_fraction"], "value": r["bus_load_fraction"]},
     }
+    if math.isfinite(r.get("record_overhead_pct", math.nan)):
+        t["record_overhead_pct"] = {"limit": TARGETS["record_overhead_pct"], "value": r["record_overhead_pct"]}
     if "200" in r["loop"]:
         t["skipped_200hz"] = {"limit": TARGETS["skipped_200hz"], "value": r["loop"]["200"]["skipped"]}
     if "500" in r["loop"]:
@@ -589,6 +642,16 @@ def format_report(r: dict[str, Any]) -> str:
         f"| full step (controller + RPDO encoding) | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f} |",
         f"| raw Pinocchio + SVD calls of the step | {r['pinocchio_median_us']:.1f} | {r['pinocchio_p99_us']:.1f} |",
         f"| ratio step / raw | {r['step_to_pinocchio_ratio']:.2f} | |",
+    ]
+    if "step_record_median_us" in r and math.isfinite(r["step_record_median_us"]):
+        rec = r.get("record", {})
+        lines += [f"| full step + MCAP capture (recording on) | {r['step_record_median_us']:.1f} | "
+                  f"{r['step_record_p99_us']:.1f} |",
+                  f"| recording on vs off (median) | {r['record_overhead_pct']:+.1f} % | |",
+                  "",
+                  f"Recording: {rec.get('cycles_written', 0)} cycles written at full rate, {rec.get('dropped', 0)} "
+                  f"dropped, {rec.get('mcap_bytes_per_cycle', 0):.0f} bytes of MCAP per cycle."]
+    lines += [
         "",
         "| loop rate | duration | ticks | lateness p50 [us] | p99 [us] | max [us] | overruns | skipped | "
         "work p99 [us] |",

@@ -182,3 +182,23 @@ class TeachInError(ComanipError):
         self.reason = reason
         self.points = points
         super().__init__(f"{reason} ({points} points recorded; nothing written)")
+
+
+class MissingExtraError(ComanipError):
+    """A command needs packages of an optional extra that is not installed (the robot install has none)."""
+
+    def __init__(self, command: str, extra: str, packages: tuple[str, ...]) -> None:
+        self.command = command
+        self.extra = extra
+        self.packages = packages
+        super().__init__(f"{command} needs {', '.join(packages)} (the '{extra}' extra, not part of the robot "
+                         f"install): pip install 'iiwa-comanip[{extra}]' (tools/setup installs it)")
+
+
+def require_extra(command: str, extra: str, *modules: str) -> None:
+    """Raise :class:`MissingExtraError` unless every module in ``modules`` can be imported."""
+    import importlib.util
+
+    missing = tuple(m for m in modules if importlib.util.find_spec(m) is None)
+    if missing:
+        raise MissingExtraError(command, extra, missing)

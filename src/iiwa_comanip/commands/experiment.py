@@ -22,6 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from iiwa_comanip.errors import require_extra
+
+    require_extra("experiment", "sim", "matplotlib")
     from iiwa_comanip.errors import ConfigError
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.sim.experiment import run_experiment

@@ -81,6 +81,9 @@ def progress_bar(total_label: str, quiet: bool) -> tuple[object, object]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from iiwa_comanip.errors import require_extra
+
+    require_extra("simulate", "sim", "matplotlib", "tqdm")
     from iiwa_comanip.runtime.config import load_config
     from iiwa_comanip.sim.simulate import SimOptions, simulate
 
