@@ -225,9 +225,11 @@ class McapStats:
     write_errors: int = 0
     error: str | None = None
     live: str | None = None
+    #: log time of the run's first cycle [ns since the epoch] (every message's log time counts from it)
+    start_ns: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        return {"mode": self.mode, "files": list(self.files), "cycles_captured": self.cycles_captured,
+        return {"mode": self.mode, "start_ns": self.start_ns, "files": list(self.files), "cycles_captured": self.cycles_captured,
                 "cycles_written": self.cycles_written, "dropped": self.dropped, "messages": dict(self.messages),
                 "write_errors": self.write_errors, "error": self.error, "live": self.live}
 
@@ -306,16 +308,16 @@ class McapRecorder:
         self.frames = frames
         self.tcp_frames = dict(tcp_frames or {})
         self.queue_size = max(16, int(queue_s * rate_hz))
-        self.ring_size = max(1, int(ring_s * rate_hz))
+        self.ring_s = float(ring_s)
         self.after_fault_s = float(after_fault_s)
         self.tf_period_s = 1.0 / tf_rate_hz if tf_rate_hz > 0 else math.inf
         self.flush_interval_s = float(flush_interval_s)
         self.backpressure = backpressure
         self.metadata = dict(metadata or {})
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
-        self.stats = McapStats(mode=mode)
+        self.stats = McapStats(mode=mode, start_ns=self.epoch_ns)
         self._queue: deque[tuple[Any, ...]] = deque()
-        self._ring: deque[tuple[Any, ...]] = deque(maxlen=self.ring_size)
+        self._ring: deque[tuple[Any, ...]] = deque()     # the cycles of the last ring_s (caller's time)
         self._t0: float | None = None
         self._closed = False
         self._stop = threading.Event()
@@ -467,7 +469,10 @@ class McapRecorder:
             if self._writer is not None and t_rel > self._file_until_s:
                 self._close_file()
             if self._writer is None:
-                self._ring.append(rec)
+                ring = self._ring
+                ring.append(rec)
+                while ring and ring[0][0] < t_s - self.ring_s - 1e-9:
+                    ring.popleft()
         tf_due = t_rel >= self._next_tf_s - 1e-9
         if tf_due:                      # on the grid k / tf_rate_hz from the first cycle (no drift)
             self._next_tf_s = (math.floor(t_rel / self.tf_period_s + 1e-9) + 1) * self.tf_period_s

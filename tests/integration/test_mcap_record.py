@@ -1,0 +1,252 @@
+"""Issue 16: the full-rate MCAP record of a run, its fault ring buffer, the live view, SIGTERM/SIGKILL.
+
+* a simulated run's ``run.mcap`` opens with the ``mcap`` reader and holds every channel at its rate
+  (loop-rate channels once per cycle at 200 Hz of simulated time, /tf at ``mcap_tf_rate_hz``, the raw
+  poses of the localization at its 20 Hz);
+* ``fault`` mode: the file written when an injected drive fault latches starts ``mcap_ring_s`` before it;
+* the live Foxglove server: a client connecting, subscribing and disconnecting during a lock-step run
+  changes nothing (byte-identical trace, same cycles, no barrier timeout) and receives the channels;
+* the daemon in a subprocess: SIGTERM leaves every file complete; SIGKILL loses at most the last second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from iiwa_comanip.inspect_run import describe, load_run, read_mcap
+from iiwa_comanip.runtime.config import load_config
+from iiwa_comanip.sim.simulate import SimOptions, simulate
+
+pytestmark = pytest.mark.slow
+
+#: machine-speed timeouts scale with this one factor (loaded CI machines)
+SCALE = float(os.environ.get("IIWA_TEST_TIMEOUT_SCALE", "1"))
+LOOP_TOPICS = ("/arms/left/joints", "/arms/right/joints", "/forces", "/twist", "/drives", "/control",
+               "/pose/estimate")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_simulated_run_mcap_holds_every_channel_at_its_rate(tmp_path: Path) -> None:
+    cfg = load_config(None)
+    out = tmp_path / "run"
+    res = simulate(cfg, SimOptions(path="straight_demo", lane_half_width_m=0.25, seed=2, max_time_s=4.0,
+                                   pose_source="fused", localization_sigma_m=0.01, localization_latency_s=0.05),
+                   out)
+    assert res.barrier_timeouts == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mcap"]["dropped"] == 0 and summary["mcap"]["error"] is None
+    cycles = summary["mcap"]["cycles_written"]
+    assert cycles == res.cycles                       # every lock-step cycle was recorded
+    with (out / "run.mcap").open("rb") as f:            # the mcap library's own reader, with the summary
+        reader = make_reader(f)
+        s = reader.get_summary()
+        assert s is not None and s.statistics is not None
+        counts = {s.channels[cid].topic: n for cid, n in s.statistics.channel_message_counts.items()}
+        schemas = {s.channels[cid].topic: s.schemas[s.channels[cid].schema_id].name for cid in s.channels}
+        assert [a.name for a in s.attachment_indexes] == ["robot.urdf"]
+        assert [m.name for m in s.metadata_indexes] == ["run"]
+    for topic in LOOP_TOPICS:
+        assert counts[topic] == cycles, topic
+    assert schemas["/pose/estimate"] == "foxglove.PoseInFrame"
+    assert schemas["/tf"] == "foxglove.FrameTransforms"
+    assert schemas["/scene/path"] == "foxglove.SceneUpdate"
+    assert schemas["/log"] == "foxglove.Log"
+    m = read_mcap(out / "run.mcap")
+    assert m.complete
+    dt = 1.0 / cfg.loop.rate_hz
+    assert m.rate_hz("/forces") == pytest.approx(cfg.loop.rate_hz, rel=1e-3)     # simulated time: exact
+    assert m.rate_hz("/tf") == pytest.approx(cfg.recorder.mcap_tf_rate_hz, rel=0.02)
+    assert m.rate_hz("/pose/measured") == pytest.approx(20.0, rel=0.05)          # the localization's rate
+    gaps = {b.log_time_ns - a.log_time_ns for a, b in zip(m.topic("/twist"), m.topic("/twist")[1:])}
+    assert max(gaps) - min(gaps) <= 2 and abs(min(gaps) * 1e-9 - dt) < 1e-6
+    # content: the frames from Pinocchio name every arm link, the force channel carries both arms
+    tf = m.topic("/tf")[-1].data
+    children = {t.child_frame_id for t in tf.transforms}
+    assert {"base_link", "left_tcp", "right_tcp", "left_link_7"} <= children
+    forces = m.topic("/forces")[-1].data
+    assert set(forces["arms"]) == {"left", "right"} and len(forces["F_e_n"]) == 3
+    logs = [x.data.message for x in m.topic("/log")]
+    assert logs[0] == "state IDLE" and "state IDLE -> COMANIPULATING" in logs
+    assert m.topic("/robot_description")[0].data["data"].lstrip().startswith("<?xml")
+    text = describe(load_run(out))
+    assert "run.mcap" in text and "/pose/measured" in text and "faults: none" in text
+
+
+def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) -> None:
+    from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.sim.mock_hardware import Injector, MockHardware
+
+    cfg = load_config(None)
+    cfg = dataclasses.replace(cfg, recorder=dataclasses.replace(cfg.recorder, mcap="fault", mcap_ring_s=2.0,
+                                                                mcap_after_fault_s=1.0))
+    run_dir = tmp_path / "run"
+    daemon = Daemon(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=6.0,
+                                       run_dir=run_dir, on_cycle=Injector((("drive-fault", 3.5),))))
+    assert daemon.run() == 0
+    files = sorted(p.name for p in run_dir.glob("*.mcap"))
+    assert files == ["fault-1-DRIVE_FAULT.mcap"]
+    m = read_mcap(run_dir / files[0])
+    assert m.complete
+    faults = [x for x in m.topic("/log") if x.data.message.startswith("fault DRIVE_FAULT")]
+    assert len(faults) == 1
+    t_fault = faults[0].log_time_ns
+    first = m.topic("/control")[0].log_time_ns
+    last = m.topic("/control")[-1].log_time_ns
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["mcap"]["files"] == files and summary["fault_counts"] == {"DRIVE_FAULT": 1}
+    # the ring held the last 2 s of cycles, or the whole run if the fault came sooner (a loaded machine can
+    # stall the mock drives into a TPDO-timeout fault before the injected one)
+    expected = min(2.0, (t_fault - summary["mcap"]["start_ns"]) * 1e-9)
+    assert (t_fault - first) * 1e-9 == pytest.approx(expected, abs=0.03)
+    assert 0.95 <= (last - t_fault) * 1e-9 <= 1.05
+    before = [x for x in m.topic("/control") if x.log_time_ns < t_fault]
+    assert before and all(x.data["state"] != "FAULT" for x in before)
+    text = describe(load_run(run_dir))
+    assert "fault DRIVE_FAULT" in text and "-1.50" in text and "+0.00" in text   # the seconds before it
+
+
+class _LiveClient(threading.Thread):
+    """A Foxglove WebSocket client: connects, subscribes to every channel, reads, disconnects, again."""
+
+    def __init__(self, port: int, sessions: int = 2) -> None:
+        super().__init__(daemon=True)
+        self.port = port
+        self.sessions = sessions
+        self.messages = 0
+        self.topics: set[str] = set()
+        self.connected = 0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        from websockets.exceptions import WebSocketException
+        from websockets.sync.client import connect
+
+        deadline = time.monotonic() + 60 * SCALE
+        while self.connected < self.sessions and time.monotonic() < deadline and not self.stop.is_set():
+            try:
+                with connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"],
+                             open_timeout=2) as ws:
+                    self.connected += 1
+                    n0 = self.messages
+                    subs: list[dict[str, int]] = []
+                    end = time.monotonic() + 10 * SCALE
+                    while time.monotonic() < end and self.messages - n0 < 300 and not self.stop.is_set():
+                        try:
+                            frame = ws.recv(timeout=0.5)
+                        except TimeoutError:
+                            continue
+                        if isinstance(frame, str):
+                            msg = json.loads(frame)
+                            if msg.get("op") == "advertise":
+                                new = [{"id": 1000 + c["id"], "channelId": c["id"]} for c in msg["channels"]]
+                                self.topics |= {c["topic"] for c in msg["channels"]}
+                                subs += new
+                                ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        elif frame[:1] == b"\x01":
+                            self.messages += 1
+            except (OSError, WebSocketException):
+                time.sleep(0.05)
+
+
+def test_live_view_client_changes_nothing_in_a_lockstep_run(tmp_path: Path) -> None:
+    cfg = load_config(None)
+    base = SimOptions(path="straight_demo", lane_half_width_m=0.25, seed=5, max_time_s=4.0, mcap="off")
+    plain = simulate(cfg, base, tmp_path / "plain")
+    port = _free_port()
+    client = _LiveClient(port)
+    client.start()
+    live = simulate(cfg, dataclasses.replace(base, foxglove=f"127.0.0.1:{port}"), tmp_path / "live")
+    client.stop.set()
+    client.join(10)
+    assert client.connected >= 1 and client.messages > 0
+    assert {"/forces", "/tf", "/pose/estimate", "/control"} <= client.topics
+    assert (live.cycles, live.barrier_timeouts, live.end_state) == (plain.cycles, 0, plain.end_state)
+    assert (tmp_path / "live" / "trace.csv").read_bytes() == (tmp_path / "plain" / "trace.csv").read_bytes()
+    assert live.max_deviation_m == plain.max_deviation_m
+
+
+# ------------------------------------------------------------------------------------ daemon subprocess
+def _daemon(tmp_path: Path, *extra: str) -> subprocess.Popen[str]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "JOURNAL_STREAM"):
+        env.pop(k, None)
+    return subprocess.Popen([sys.executable, "-m", "iiwa_comanip", "run", "--hw", "mock", "--no-ui", "--no-realtime",
+                             "--mcap", "always", "--run-dir", str(tmp_path / "run"), *extra],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+
+
+def _wait_recording(run_dir: Path, proc: subprocess.Popen[str], seconds: float) -> None:
+    """Until the run has been recording for ``seconds`` (the provisional summary says how long)."""
+    deadline = time.monotonic() + (30 + seconds) * SCALE
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        try:
+            s = json.loads((run_dir / "summary.json").read_text())
+            if s.get("duration_s", 0) >= seconds:
+                return
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.1)
+    pytest.fail("the daemon did not record")
+
+
+def test_sigterm_leaves_every_file_complete(tmp_path: Path) -> None:
+    proc = _daemon(tmp_path)
+    run_dir = tmp_path / "run"
+    try:
+        _wait_recording(run_dir, proc, 2.0)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30 * SCALE)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final"] is True and summary["errors"] == [] and summary["mcap"]["dropped"] == 0
+    m = read_mcap(run_dir / "run.mcap")
+    assert m.complete                                     # footer and summary section written
+    assert len(m.topic("/control")) == summary["mcap"]["cycles_written"]
+    rows = (run_dir / "trace.csv").read_text().splitlines()
+    assert len(rows) - 1 == summary["samples"]
+    assert not list(run_dir.glob("*.tmp"))
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
+    proc = _daemon(tmp_path)
+    run_dir = tmp_path / "run"
+    try:
+        _wait_recording(run_dir, proc, 3.0)
+        killed_ns = time.time_ns()
+        proc.kill()
+        proc.communicate(timeout=10 * SCALE)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    m = read_mcap(run_dir / "run.mcap")
+    assert not m.complete                               # no footer: the writer was killed
+    start_ns, end_ns = m.start_ns, m.end_ns
+    assert start_ns is not None and end_ns is not None
+    assert (killed_ns - end_ns) * 1e-9 <= 1.0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final"] is False                    # the provisional one
+    assert (killed_ns - start_ns) * 1e-9 - summary["duration_s"] <= 1.0
+    last_row = (run_dir / "trace.csv").read_text().splitlines()[-1]
+    assert (killed_ns - start_ns) * 1e-9 - float(last_row.split(",")[0]) <= 1.0
+    assert "provisional summary" in describe(load_run(run_dir))
