@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import struct
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -104,7 +105,7 @@ def read_mcap(path: str | Path, topics: set[str] | None = None) -> McapRead:
                     out.attachments.append(rec.name)
                 elif isinstance(rec, Footer):
                     out.complete = True
-    except (McapError, EOFError, ValueError, OSError) as exc:   # a cut file ends in the middle of a record
+    except (McapError, EOFError, ValueError, OSError, struct.error) as exc:   # a cut file ends mid-record
         out.error = f"{type(exc).__name__}: {exc}"
     if not out.complete and out.error is None:
         out.error = "no footer"

@@ -46,6 +46,11 @@ def _num(v: Any) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
+def _dict(v: Any) -> dict[str, Any]:
+    """``v`` if it is a dict, else ``{}`` (a status from another version may lack or reshape a key)."""
+    return v if isinstance(v, dict) else {}
+
+
 class StatusCollector:
     """A ``prometheus_client`` collector over ``get_status() -> (status dict | None, received_monotonic_s)``."""
 
@@ -85,20 +90,21 @@ class StatusCollector:
             yield c
 
     def _loop(self, st: dict[str, Any]) -> Iterator[Metric]:
-        loop = st.get("loop") or {}
+        loop = _dict(st.get("loop"))
         for key, name, doc in (("overruns", "iiwa_comanip_loop_overruns", "ticks that ran late"),
                                ("skipped", "iiwa_comanip_loop_skipped_ticks", "ticks skipped (the loop was late "
                                                                                  "by more than a period)")):
-            v = _num(loop.get(key)) if isinstance(loop, dict) else None
+            v = _num(loop.get(key))
             if v is not None:
                 c = CounterMetricFamily(name, doc)
                 c.add_metric([], v)
                 yield c
-        hist = (st.get("metrics") or {}).get("lateness")
-        if isinstance(hist, dict):
-            bounds, counts = hist.get("le_us") or [], hist.get("counts") or []
-            if len(counts) == len(bounds) + 1:
-                buckets = [(repr(float(b) * 1e-6), float(c)) for b, c in zip(bounds, counts)]
+        hist = _dict(_dict(st.get("metrics")).get("lateness"))
+        bounds, counts = hist.get("le_us"), hist.get("counts")
+        if isinstance(bounds, list) and isinstance(counts, list):
+            ok = all(_num(v) is not None for v in bounds + counts) and _num(hist.get("sum_us")) is not None
+            if ok and len(counts) == len(bounds) + 1:
+                buckets = [(repr(float(b) / 1e6), float(c)) for b, c in zip(bounds, counts)]
                 buckets.append(("+Inf", float(counts[-1])))
                 h = HistogramMetricFamily("iiwa_comanip_loop_lateness_seconds",
                                           "lateness of each tick after its scheduled time", unit="")
@@ -106,7 +112,7 @@ class StatusCollector:
                 yield h
 
     def _faults(self, st: dict[str, Any]) -> Iterator[Metric]:
-        by_code = (st.get("metrics") or {}).get("faults_by_code") or {}
+        by_code = _dict(_dict(st.get("metrics")).get("faults_by_code"))
         c = CounterMetricFamily("iiwa_comanip_faults", "faults latched since the daemon started, by code",
                                 labels=["code"])
         for code, n in sorted(by_code.items()):
@@ -115,7 +121,8 @@ class StatusCollector:
         yield c
         active = GaugeMetricFamily("iiwa_comanip_fault_active", "1 while a fault with this code is latched",
                                    labels=["code"])
-        for f in st.get("faults") or []:
+        faults = st.get("faults")
+        for f in faults if isinstance(faults, list) else []:
             if isinstance(f, dict) and f.get("code"):
                 active.add_metric([str(f["code"])], 1.0)
         yield active
@@ -137,7 +144,8 @@ class StatusCollector:
         drives = st.get("drives")
         if not isinstance(drives, dict):
             return
-        states = drives.get("states") or []
+        states = drives.get("states")
+        states = states if isinstance(states, list) else []
         ss = StateSetMetricFamily("iiwa_comanip_drive_state", "CiA 402 state of each wheel drive", labels=["wheel"])
         for wheel, state in zip(WHEELS, states):
             names = DRIVE_STATES if state in DRIVE_STATES else (*DRIVE_STATES, str(state))
