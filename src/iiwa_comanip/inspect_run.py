@@ -272,7 +272,7 @@ def csv_to_mcap(run_dir: str | Path, out_name: str = "run.mcap") -> Path:
     from foxglove.channels import LogChannel, PoseInFrameChannel
     from foxglove.messages import Log, LogLevel, Pose, PoseInFrame, Quaternion, Timestamp, Vector3
 
-    from iiwa_comanip.runtime.mcap_recorder import _SCHEMAS
+    from iiwa_comanip.runtime.mcap_recorder import _SCHEMAS, forces_schema
 
     d = Path(run_dir)
     run = load_run(d)
@@ -293,7 +293,7 @@ def csv_to_mcap(run_dir: str | Path, out_name: str = "run.mcap") -> Path:
     try:
         pose_ch = PoseInFrameChannel("/pose/estimate", context=ctx)
         twist_ch = Channel("/twist", schema=_SCHEMAS["Twists"], context=ctx)
-        forces_ch = Channel("/forces", schema=_SCHEMAS["Forces"], context=ctx)
+        forces_ch = Channel("/forces", schema=forces_schema(arms), context=ctx)
         control_ch = Channel("/control", schema=_SCHEMAS["Control"], context=ctx)
         log_ch = LogChannel("/log", context=ctx)
         meta = {"converted_from": "trace.csv", "rate": "15 Hz (the trace's rate, not the loop's)"}

@@ -75,34 +75,44 @@ MCAP_MODES = ("off", "fault", "always")
 TOPICS = ("/arms/{arm}/joints", "/forces", "/twist", "/drives", "/control", "/pose/estimate", "/pose/measured",
           "/log", "/tf", "/scene/forces", "/scene/path", "/robot_description")
 
-_V3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+# JSON schemas: one type per field and explicit properties (Foxglove's JSON-schema reader takes no type
+# lists such as ["number", "null"] and no bare additionalProperties); a missing value is sent as null.
+_NUM = {"type": "number"}
+_V3 = {"type": "array", "items": _NUM}
 _TWIST = {"type": "object", "properties": {"vx": {"type": "number", "description": "[m/s]"},
                                            "vy": {"type": "number", "description": "[m/s]"},
                                            "wz": {"type": "number", "description": "[rad/s]"}}}
+_ARM_FORCE = {"type": "object", "properties": {"tcp_force_n": _V3, "tcp_torque_nm": _V3, "F_e_n": _V3}}
 _SCHEMAS: dict[str, dict[str, Any]] = {
     "ArmJoints": {"title": "iiwa_comanip.ArmJoints", "type": "object", "properties": {
-        "q": {"type": "array", "items": {"type": "number"}, "description": "joint positions [rad]"},
-        "tau": {"type": "array", "items": {"type": "number"}, "description": "measured joint torques [Nm]"},
-        "age_s": {"type": ["number", "null"], "description": "sample age when used [s]"}}},
-    "Forces": {"title": "iiwa_comanip.Forces", "type": "object", "properties": {
-        "arms": {"type": "object", "additionalProperties": {"type": "object", "properties": {
-            "tcp_force_n": _V3, "tcp_torque_nm": _V3, "F_e_n": _V3}}},
-        "F_e_n": _V3, "T_e_nm": _V3, "force_norm_n": {"type": "number"}}},
+        "q": {"type": "array", "items": _NUM, "description": "joint positions [rad]"},
+        "tau": {"type": "array", "items": _NUM, "description": "measured joint torques [Nm]"}}},
     "Twists": {"title": "iiwa_comanip.Twists", "type": "object", "properties": {
-        "V": _TWIST, "V_f": _TWIST, "V_p": _TWIST, "cmd": _TWIST, "speed_m_s": {"type": "number"}}},
+        "V": _TWIST, "V_f": _TWIST, "V_p": _TWIST, "cmd": _TWIST, "speed_m_s": _NUM}},
     "Drives": {"title": "iiwa_comanip.Drives", "type": "object", "properties": {
-        "command_rad_s": {"type": "array", "items": {"type": "number"}},
-        "feedback_rad_s": {"type": "array", "items": {"type": "number"}},
+        "command_rad_s": {"type": "array", "items": _NUM}, "feedback_rad_s": {"type": "array", "items": _NUM},
         "states": {"type": "array", "items": {"type": "string"}}, "enabled": {"type": "boolean"}}},
     "Control": {"title": "iiwa_comanip.Control", "type": "object", "properties": {
-        "state": {"type": "string"}, "progress_pct": {"type": "number"}, "deviation_m": {"type": "number"},
-        "next_index": {"type": "integer"}, "lane_half_width_m": {"type": ["number", "null"]},
-        "arrow": {"type": ["object", "null"]}, "leds": {"type": "object"},
-        "pose": {"type": "object"}, "pose_external_age_s": {"type": ["number", "null"]},
-        "pose_correction_m": {"type": "number"}, "pose_faults": {"type": "array", "items": {"type": "string"}},
-        "fault": {"type": ["object", "null"]}}},
+        "state": {"type": "string"}, "progress_pct": _NUM, "deviation_m": _NUM, "next_index": {"type": "integer"},
+        "lane_half_width_m": _NUM,
+        "arrow": {"type": "object", "properties": {"angle_rad": _NUM, "distance_m": _NUM}},
+        "leds": {"type": "object", "properties": {k: {"type": "boolean"} for k in ("front", "rear", "left", "right")}},
+        "pose": {"type": "object", "properties": {"x": _NUM, "y": _NUM, "yaw": _NUM}},
+        "pose_external_age_s": _NUM, "pose_correction_m": _NUM,
+        "pose_faults": {"type": "array", "items": {"type": "string"}},
+        "fault": {"type": "object", "properties": {"code": {"type": "string"}, "message": {"type": "string"},
+                                                   "t_s": _NUM}}}},
     "String": {"title": "std_msgs/String", "type": "object", "properties": {"data": {"type": "string"}}},
 }
+
+
+def forces_schema(arms: Sequence[str]) -> dict[str, Any]:
+    """``iiwa_comanip.Forces`` for these arm names (each arm a property of ``arms``)."""
+    return {"title": "iiwa_comanip.Forces", "type": "object", "properties": {
+        "arms": {"type": "object", "properties": {a: _ARM_FORCE for a in arms}},
+        "F_e_n": _V3, "T_e_nm": _V3, "force_norm_n": _NUM}}
+
+
 _WHEELS = ("FL", "FR", "RR", "RL")
 
 
@@ -229,8 +239,9 @@ class McapStats:
     start_ns: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        return {"mode": self.mode, "start_ns": self.start_ns, "files": list(self.files), "cycles_captured": self.cycles_captured,
-                "cycles_written": self.cycles_written, "dropped": self.dropped, "messages": dict(self.messages),
+        return {"mode": self.mode, "start_ns": self.start_ns, "files": list(self.files),
+                "cycles_captured": self.cycles_captured, "cycles_written": self.cycles_written,
+                "dropped": self.dropped, "messages": dict(self.messages),
                 "write_errors": self.write_errors, "error": self.error, "live": self.live}
 
 
@@ -247,7 +258,7 @@ class _Channels:
         self.context = context          # the channels close when their context is garbage-collected
         self.arm_joints = {a: Channel(f"/arms/{a}/joints", schema=_SCHEMAS["ArmJoints"], context=context)
                            for a in arms}
-        self.forces = Channel("/forces", schema=_SCHEMAS["Forces"], context=context)
+        self.forces = Channel("/forces", schema=forces_schema(arms), context=context)
         self.twist = Channel("/twist", schema=_SCHEMAS["Twists"], context=context)
         self.drives = Channel("/drives", schema=_SCHEMAS["Drives"], context=context)
         self.control = Channel("/control", schema=_SCHEMAS["Control"], context=context)
