@@ -339,6 +339,8 @@ class LoopResult:
     bus_load_limit_lifted: bool = False
     #: the controller's latched fault at the end (code, message, seconds after the loop started), or None
     fault: dict[str, Any] | None = None
+    #: with ``record``: the full-rate MCAP recording's figures (cycles_written, dropped, mcap_bytes), else {}
+    record: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -349,7 +351,7 @@ def _with_rate(config: Config, rate_hz: float) -> Config:
 
 
 def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: bool | None = None,
-               operator_seed: int = 1, baseline_s: float = 0.0) -> LoopResult:
+               operator_seed: int = 1, baseline_s: float = 0.0, record: bool = False) -> LoopResult:
     """Run the daemon's cycle with ``--hw mock`` at ``rate_hz`` for ``duration_s`` and report the loop stats.
 
     The wiring is that of :meth:`Daemon.run` / ``Daemon._loop`` without UI, recorder and systemd
@@ -362,8 +364,11 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
     as configured. ``baseline_s`` > 0: afterwards (devices closed, real-time setup still applied) run
     the same :class:`RateLoop` that long with no work, to show the machine's own wake-up jitter. Applies
     SCHED_FIFO / mlockall / a frozen GC to the calling thread and process: run it in a child
-    process (:func:`run_loop_child`).
+    process (:func:`run_loop_child`). ``record``: with the full-rate MCAP recording on, as the daemon
+    wires it (``run.mcap`` in a temporary directory, deleted afterwards).
     """
+    import tempfile
+
     from iiwa_comanip.errors import HardwareError
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.daemon import Runtime
@@ -401,13 +406,20 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
     rt_report: dict[str, Any] = {"enabled": False}
     froze_gc = False
     baseline: dict[str, Any] = {}
+    tmp = tempfile.TemporaryDirectory(prefix="iiwa-comanip-bench-loop-")
+    recorder = None
+    record_info: dict[str, Any] = {}
+    if record:
+        from iiwa_comanip.runtime.mcap_recorder import open_mcap_recorder
+
+        recorder = open_mcap_recorder(cfg, tmp.name, controller.arms, mode="always")
     try:
         try:
             if hw.world is not None:
                 hw.world.start()
             if not wait_for_arm_samples(hw.arm_link, controller.arms, 5.0):
                 raise HardwareError("bench loop: no arm samples from the mock world within 5 s")
-            runtime = Runtime(cfg, controller, hw, OdometryPose(controller.params.geometry, pose0))
+            runtime = Runtime(cfg, controller, hw, OdometryPose(controller.params.geometry, pose0), mcap=recorder)
             rt = cfg.loop.realtime
             if rt.enabled if realtime is None else realtime:
                 report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None, lock_memory=rt.lock_memory,
@@ -436,6 +448,11 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
                 fault["t_s"] = round(controller.fault.t_s - (t0 if t0 is not None else 0.0), 3)
         finally:
             hw.close()
+            if recorder is not None:
+                rs = recorder.close()
+                record_info = {"cycles_written": rs.cycles_written, "dropped": rs.dropped, "error": rs.error,
+                               "mcap_bytes": sum(p.stat().st_size for p in Path(tmp.name).glob("*.mcap"))}
+            tmp.cleanup()
         if baseline_s > 0.0:        # after the run: no RPDOs would reach the drives meanwhile
             baseline = _idle_loop(cfg, baseline_s)
     finally:
@@ -446,7 +463,7 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
                       overruns=st.overruns, skipped=st.skipped, max_overrun_streak=st.max_overrun_streak,
                       work_p50_us=st.work_p50_us, work_p99_us=st.work_p99_us, work_max_us=st.work_max_us,
                       realtime=rt_report, state=state, exceptions=exceptions, baseline=baseline,
-                      bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault)
+                      bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault, record=record_info)
 
 
 def _idle_loop(cfg: Config, duration_s: float) -> dict[str, Any]:
@@ -464,7 +481,7 @@ def _idle_loop(cfg: Config, duration_s: float) -> dict[str, Any]:
 
 def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.PathLike[str] | None = None,
                    realtime: bool | None = None, baseline_s: float = 0.0,
-                   timeout_s: float | None = None) -> LoopResult:
+                   timeout_s: float | None = None, record: bool = False) -> LoopResult:
     """:func:`bench_loop` in a fresh ``python -m iiwa_comanip.bench`` process (its own RT setup and GC).
 
     Raises :class:`BenchError` if the child fails, times out or prints no result.
@@ -477,6 +494,8 @@ def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.P
         cmd += ["--realtime" if realtime else "--no-realtime"]
     if baseline_s > 0.0:
         cmd += ["--baseline", repr(float(baseline_s))]
+    if record:
+        cmd += ["--record"]
     part = f"loop {rate_hz:g} Hz"
     timeout = timeout_s if timeout_s is not None else duration_s + baseline_s + 60.0
     try:
@@ -548,7 +567,7 @@ def _rate_key(rate_hz: float) -> str:
 def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Sequence[float] = DEFAULT_RATES_HZ,
               loop_s: float = DEFAULT_LOOP_S, step_iterations: int = DEFAULT_STEP_ITERATIONS,
               realtime: bool | None = None, baseline_s: float = 0.0,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+              progress: Callable[[str], None] | None = None, record_loop: bool = False) -> dict[str, Any]:
     """Step, loop (one child per rate) and bus load; one JSON-ready dict.
 
     Keys: ``step_median_us``, ``step_p99_us``, ``pinocchio_median_us``, ``pinocchio_p99_us``,
@@ -568,11 +587,16 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
     say(f"step: {step_iterations} iterations of the controller step and of the raw model calls")
     step = bench_step(config, iterations=step_iterations)
     loops: dict[str, dict[str, Any]] = {}
+    recorded: dict[str, dict[str, Any]] = {}
     for rate in rates_hz:
         say(f"loop: {rate:g} Hz for {loop_s:g} s with mock hardware")
         res = run_loop_child(rate, loop_s, config_path=config_path, realtime=realtime, baseline_s=baseline_s)
         d = res.as_dict()
         loops[_rate_key(rate)] = d
+        if record_loop:
+            say(f"loop: {rate:g} Hz for {loop_s:g} s with mock hardware and the MCAP recording on")
+            rec = run_loop_child(rate, loop_s, config_path=config_path, realtime=realtime, record=True)
+            recorded[_rate_key(rate)] = rec.as_dict()
     load = bus_load_of(config)
     try:
         machine["load_avg_end"] = [round(v, 2) for v in os.getloadavg()]
@@ -594,6 +618,7 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
                    "mcap_bytes": step.record_mcap_bytes,
                    "mcap_bytes_per_cycle": round(step.record_mcap_bytes / max(1, step.record_cycles), 1)},
         "loop": loops,
+        "loop_recorded": recorded,
         "bus_load_fraction": round(load.fraction, 4),
         "bus_load": {"rate_hz": float(config.loop.rate_hz), "bitrate": load.bitrate, "summary": load.summary()},
         "machine": machine,
@@ -668,6 +693,13 @@ def format_report(r: dict[str, Any]) -> str:
         if v.get("bus_load_limit_lifted"):
             notes.append(f"{key} Hz: the drive cycle needs {100 * v['bus_load_fraction']:.0f} % of the CAN bus, "
                          "above the configured limit; lifted for the virtual bus")
+    for key, v in (r.get("loop_recorded") or {}).items():
+        rec = v.get("record") or {}
+        lines.append(f"| {key} Hz, MCAP recording on | {v['duration_s']:g} s | {v['ticks']} | {v['p50_us']:.1f} | "
+                     f"{v['p99_us']:.0f} | {v['max_us']:.0f} | {v['overruns']} | {v['skipped']} | "
+                     f"{v['work_p99_us']:.0f} |")
+        notes.append(f"{key} Hz recorded: {rec.get('cycles_written', 0)} cycles written, {rec.get('dropped', 0)} "
+                     f"dropped, {rec.get('mcap_bytes', 0) / 1e6:.1f} MB of MCAP")
     for key, v in r["loop"].items():
         b = v.get("baseline") or {}
         if b:
@@ -703,6 +735,7 @@ def _child_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--duration", type=float, required=True)
     p.add_argument("--config", default=None)
     p.add_argument("--baseline", type=float, default=0.0)
+    p.add_argument("--record", action="store_true")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", dest="realtime", action="store_true", default=None)
     g.add_argument("--no-realtime", dest="realtime", action="store_false")
@@ -710,7 +743,7 @@ def _child_main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         res = bench_loop(load_config(args.config), args.rate, args.duration, realtime=args.realtime,
-                         baseline_s=args.baseline)
+                         baseline_s=args.baseline, record=args.record)
     except ComanipError as exc:
         print(f"bench loop {args.rate:g} Hz: {exc}", file=sys.stderr)
         return 1

@@ -17,7 +17,7 @@ from iiwa_comanip.runtime.config import load_config
 
 LOOP_KEYS = {"p50_us", "p99_us", "max_us", "overruns", "skipped", "ticks", "duration_s", "max_overrun_streak",
              "work_p50_us", "work_p99_us", "work_max_us", "realtime", "state", "exceptions", "baseline",
-             "bus_load_fraction", "bus_load_limit_lifted", "rate_hz", "fault"}
+             "bus_load_fraction", "bus_load_limit_lifted", "rate_hz", "fault", "record"}
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +56,15 @@ def test_step_bench_reports_both_sides(config) -> None:
         assert math.isfinite(v) and v > 0.0
     assert r.step_p99_us >= r.step_median_us and r.pinocchio_p99_us >= r.pinocchio_median_us
     assert r.ratio == pytest.approx(r.step_median_us / r.pinocchio_median_us)
+    # recording on: every recorded cycle written to the MCAP file, none dropped (the queue holds a block)
+    assert math.isfinite(r.record_median_us) and r.record_p99_us >= r.record_median_us
+    assert r.record_cycles == 60 and r.record_dropped == 0 and r.record_mcap_bytes > 0
+    assert r.record_overhead_pct == pytest.approx(100 * (r.record_median_us / r.step_median_us - 1))
+
+
+def test_step_bench_without_recording(config) -> None:
+    r = bench.bench_step(config, iterations=20, warmup=5, blocks=2, ring=4, record=False)
+    assert math.isnan(r.record_median_us) and r.record_cycles == 0
 
 
 def test_step_bench_rejects_bad_counts(config) -> None:
@@ -111,6 +120,9 @@ def test_cli_json_schema(capsys) -> None:
                 "cpu_pressure_avg10", "realtime"):
         assert key in data["machine"]
     assert data["targets"]["skipped_200hz"]["limit"] == 0
+    assert data["targets"]["record_overhead_pct"]["limit"] == 10.0
+    assert data["record"]["dropped"] == 0 and data["record"]["cycles_written"] == 40
+    assert data["loop_recorded"] == {}
     assert isinstance(data["targets"]["bus_load_fraction"]["pass"], bool)
 
 

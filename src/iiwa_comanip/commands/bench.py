@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline-seconds", type=float, default=0.0, metavar="S",
                    help="before each loop run, run the same loop S seconds with no work (the machine's own "
                         "wake-up jitter); default 0 (off)")
+    p.add_argument("--record-loop", action="store_true",
+                   help="also run each loop rate with the full-rate MCAP recording on (lateness on vs off)")
     p.add_argument("--no-realtime", action="store_true",
                    help="skip the real-time setup in the loop runs (default: as [loop.realtime] says)")
 
@@ -61,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
 
     result = bench.run_bench(args.config, rates_hz=args.rates or bench.DEFAULT_RATES_HZ, loop_s=loop_s,
                              step_iterations=iterations, realtime=False if args.no_realtime else None,
-                             baseline_s=max(0.0, args.baseline_seconds), progress=progress)
+                             baseline_s=max(0.0, args.baseline_seconds), progress=progress,
+                             record_loop=args.record_loop)
     if args.json:
         print(json.dumps(result))
     else:

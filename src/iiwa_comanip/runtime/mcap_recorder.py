@@ -332,8 +332,7 @@ class McapRecorder:
         self._t0: float | None = None
         self._closed = False
         self._stop = threading.Event()
-        self._idle = threading.Event()
-        self._idle.set()
+        self._busy = False                  # the writer is handling a cycle it took off the queue
         self._writer: Any = None           # foxglove MCAPWriter of the open file
         self._file_ch: _Channels | None = None
         self._file_until_s = math.inf       # fault mode: stop writing the file after this time
@@ -371,14 +370,19 @@ class McapRecorder:
                 return
             while len(q) >= self.queue_size and self._thread.is_alive():
                 time.sleep(0.0005)
-        self._idle.clear()
         q.append((t_s, samples, feedback, estimate, measurement, out, fault, mission))
         self.stats.cycles_captured += 1
 
     # -- writer thread -----------------------------------------------------------------------------------
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
-        """Wait until the writer has handled every queued cycle (tests, the bench)."""
-        return self._idle.wait(timeout_s)
+        """Wait until the writer has handled every queued cycle (tests, the bench; polls: the loop side
+        takes no lock)."""
+        end = time.monotonic() + timeout_s
+        while self._queue or self._busy:
+            if time.monotonic() > end or not self._thread.is_alive():
+                return False
+            time.sleep(0.002)
+        return True
 
     @property
     def ok(self) -> bool:
@@ -432,13 +436,13 @@ class McapRecorder:
         while True:
             n = len(q)
             if n == 0:
-                self._idle.set()
                 if self._stop.is_set():
                     break
                 self._maybe_flush()
                 self._stop.wait(0.005)
                 continue
             for _ in range(1 if n < 8 else n // 4):
+                self._busy = True
                 try:
                     self._handle(q.popleft())
                 except (OSError, RuntimeError) as exc:
@@ -446,6 +450,8 @@ class McapRecorder:
                 except Exception:  # noqa: BLE001 - a bad cycle must not end the record
                     self.stats.write_errors += 1
                     log.exception("recorder: could not record a cycle")
+                finally:
+                    self._busy = False
             self._maybe_flush()
             time.sleep(0.0002)          # a real sleep: the loop thread takes the interpreter lock if it waits
         self._close_file()
