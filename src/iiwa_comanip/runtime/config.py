@@ -336,7 +336,8 @@ class RecorderSection:
                                     hi=600.0)
     mcap_tf_rate_hz: float = opt(20.0, doc="rate of the robot's frames (`/tf`) and force arrows in the MCAP",
                                  unit="Hz", lo=1.0, hi=200.0)
-    mcap_queue_s: float = opt(2.0, doc="cycles the MCAP queue holds before it drops (counted in the summary)",
+    mcap_queue_s: float = opt(0.75, doc="cycles the MCAP queue holds before it drops them (counted in the "
+                              "summary); with `flush_interval_s`, how far the file may lag: what a SIGKILL can lose",
                               unit="s", lo=0.1, hi=30.0)
     flush_interval_s: float = opt(0.25, doc="the record's files are flushed at least this often: what a SIGKILL "
                                   "can lose (summary.json is rewritten every `summary_interval_s`)", unit="s",

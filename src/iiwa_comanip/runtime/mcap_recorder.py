@@ -5,12 +5,13 @@ read and computed (the arm samples, the drives' feedback, the pose estimate and 
 measurement, the controller's :class:`~iiwa_comanip.runtime.controller.CycleOutputs`, its fault and
 mission). Those objects are fresh every cycle and never changed afterwards, so keeping references is
 a snapshot: ``capture`` is one ``deque.append`` of a tuple (O(1), no lock, no copy, never raises).
-A full queue drops the cycle and counts it (``dropped``, in the summary).
+A full queue drops the cycle and counts it (``dropped``, in the summary): ``queue_s`` (0.75 s) plus the
+flush interval (0.25 s) bound how far the file can lag behind the loop, hence what a SIGKILL can lose.
 
 A writer thread (SCHED_OTHER) turns each cycle into messages on the channels below with
 `foxglove-sdk <https://docs.foxglove.dev/docs/sdk>`_, whose sinks are an MCAP file and, with
 ``live=HOST:PORT``, Foxglove's WebSocket server (its threads are Rust threads: a client that
-connects, reads slowly or disconnects never touches the loop). The writer handles a few cycles at a
+connects, reads slowly or disconnects never touches the loop). The writer handles one cycle at a
 time and sleeps in between, so it holds the interpreter lock for about one cycle's encoding at a time.
 
 Modes (``[recorder] mcap``): ``"always"`` writes the whole run to ``run.mcap``; ``"fault"`` keeps the
@@ -303,7 +304,7 @@ class McapRecorder:
 
     def __init__(self, run_dir: str | Path, mode: str, arms: Sequence[str], rate_hz: float, *,
                  frames: RobotFrames | None = None, tcp_frames: Mapping[str, str] | None = None,
-                 live: tuple[str, int] | None = None, queue_s: float = 2.0, ring_s: float = 10.0,
+                 live: tuple[str, int] | None = None, queue_s: float = 0.75, ring_s: float = 10.0,
                  after_fault_s: float = 5.0, tf_rate_hz: float = 20.0, flush_interval_s: float = 0.25,
                  backpressure: bool = False, metadata: Mapping[str, str] | None = None,
                  epoch_ns: int | None = None) -> None:
@@ -441,7 +442,10 @@ class McapRecorder:
                 self._maybe_flush()
                 self._stop.wait(0.005)
                 continue
-            for _ in range(1 if n < 8 else n // 4):
+            # one cycle per hold of the interpreter lock, then a real sleep: a loop thread waiting for the
+            # lock gets it within one cycle's encoding (~0.1 ms); a backlog (a starved writer on a loaded
+            # machine) is drained a few cycles per hold
+            for _ in range(1 if n < 20 else min(8, n // 20)):
                 self._busy = True
                 try:
                     self._handle(q.popleft())
@@ -453,7 +457,7 @@ class McapRecorder:
                 finally:
                     self._busy = False
             self._maybe_flush()
-            time.sleep(0.0002)          # a real sleep: the loop thread takes the interpreter lock if it waits
+            time.sleep(0.0002)
         self._close_file()
 
     def _maybe_flush(self) -> None:
