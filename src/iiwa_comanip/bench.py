@@ -11,11 +11,15 @@ Three measurements, made in one run on one machine (``iiwa-comanip bench``):
    same inputs (:func:`raw_model_calls`, a mirror of :meth:`ArmModel.compute` without its Python
    around them). The ratio ``step / raw`` is what the Python around the libraries costs.
    Both are timed with ``time.perf_counter_ns`` per iteration, after a warm-up, with the cyclic GC
-   disabled, interleaved in blocks so a change of machine load hits both alike. A third block runs the
-   same step **with recording on**: after the step, the cycle is captured as the daemon's ``Runtime``
-   does (:meth:`~iiwa_comanip.runtime.mcap_recorder.McapRecorder.capture` into a real recorder writing
-   ``run.mcap`` at full rate in a temporary directory, its writer thread running meanwhile); the next
-   block starts once the writer has written that block, so only the recording blocks carry its work. Inputs are a
+   disabled, interleaved in blocks so a change of machine load hits both alike. Then **recording off
+   vs on**, in the same run: the same step paced at the loop rate (a sleep to each tick, as the loop
+   runs it, so the writer thread encodes in the gaps as it does in the daemon), in alternating blocks of
+   100 steps with the recording off and on; on: after the step, the cycle is captured as the daemon's
+   ``Runtime`` does (:meth:`~iiwa_comanip.runtime.mcap_recorder.McapRecorder.capture` into a real
+   recorder writing ``run.mcap`` at full rate in a temporary directory). Back to back, the writer would
+   have to run inside the timed steps (a 5 ms period holds ~50 of them), which is not how a loop runs;
+   what the writer does to the running loop is measured by ``bench --record-loop``: the loop with mock
+   hardware at each rate with the recording on, its lateness beside the same loop without. Inputs are a
    ring of pre-built cycles (noisy simulated arm samples decoded from real arm-link datagrams,
    a 40 N push along the first path segment, poses advancing along it), so the controller is
    co-manipulating and every layer does its work.
@@ -83,6 +87,9 @@ DEFAULT_RATES_HZ: tuple[float, ...] = (200.0, 500.0, 1000.0)
 DEFAULT_LOOP_S = 20.0
 QUICK_LOOP_S = 3.0
 DEFAULT_STEP_ITERATIONS = 20_000
+#: steps per recording-off / recording-on block of the paced comparison (bench_step, record=True)
+_RECORD_BLOCK = 100
+DEFAULT_RECORD_STEPS = 1000
 
 
 # --------------------------------------------------------------------------- statistics
@@ -105,7 +112,10 @@ class StepResult:
     pinocchio_median_us: float
     pinocchio_p99_us: float
     state: str
-    #: the same step with the full-rate MCAP recording on (see the module docstring), NaN if not measured
+    #: the step at the loop's rate with the full-rate MCAP recording off and on (module docstring), NaN if
+    #: not measured
+    paced_median_us: float = math.nan
+    paced_p99_us: float = math.nan
     record_median_us: float = math.nan
     record_p99_us: float = math.nan
     record_dropped: int = 0
@@ -119,8 +129,8 @@ class StepResult:
 
     @property
     def record_overhead_pct(self) -> float:
-        """``100 (record_median_us - step_median_us) / step_median_us`` [%]."""
-        return 100.0 * (self.record_median_us - self.step_median_us) / self.step_median_us
+        """``100 (record_median_us - paced_median_us) / paced_median_us`` [%]: recording on vs off, at loop rate."""
+        return 100.0 * (self.record_median_us - self.paced_median_us) / self.paced_median_us
 
 
 def raw_model_calls(model: RobotModel) -> Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], list[tuple[Any, ...]]]:
@@ -169,13 +179,14 @@ def _discard(msg: Any, timeout: float | None = None) -> None:
 
 
 def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: int = 2000, blocks: int = 10,
-               ring: int = 64, seed: int = 0, record: bool = True) -> StepResult:
+               ring: int = 64, seed: int = 0, record: bool = True,
+               record_steps: int = DEFAULT_RECORD_STEPS) -> StepResult:
     """Time the full step (controller + RPDO encoding) and the raw model calls; see the module docstring.
 
     ``iterations`` of each, in ``blocks`` interleaved blocks, after ``warmup`` steps. Builds the
     controller from ``config`` and brings four mock drives up on a private virtual bus (about a
-    second). ``record``: also time the step with the full-rate recording on. Raises :class:`BenchError`
-    if the controller is not co-manipulating when timed.
+    second). ``record``: then ``record_steps`` steps each with the recording off and on, at the loop rate
+    (module docstring). Raises :class:`BenchError` if the controller is not co-manipulating when timed.
     """
     import tempfile
     import can
@@ -236,10 +247,7 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
     tmp = tempfile.TemporaryDirectory(prefix="iiwa-comanip-bench-")
     recorder = None
     if record:
-        # the queue holds a whole block, so no cycle of it is dropped (a drop would be the cheaper path)
-        rate = config.loop.rate_hz
-        recorder = open_mcap_recorder(dataclasses.replace(config, recorder=dataclasses.replace(
-            config.recorder, mcap_queue_s=(per_block + 16) / rate)), tmp.name, names, mode="always")
+        recorder = open_mcap_recorder(config, tmp.name, names, mode="always")
     estimates = [PoseEstimate(*inp.pose) for inp in inputs]
     try:
         drives.start()
@@ -251,7 +259,8 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
             raw_calls(raw_inputs[k % ring])
         step_ns = np.empty(iterations, dtype=np.int64)
         raw_ns = np.empty(iterations, dtype=np.int64)
-        rec_ns = np.empty(iterations if recorder is not None else 0, dtype=np.int64)
+        paced_ns = np.empty(record_steps if recorder is not None else 0, dtype=np.int64)
+        rec_ns = np.empty(record_steps if recorder is not None else 0, dtype=np.int64)
         fb = drives.read()
         gc.collect()
         gc_was_enabled = gc.isenabled()
@@ -270,17 +279,9 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
                     t0 = clock()
                     raw_calls(inp_raw)
                     raw_ns[k] = clock() - t0
-                if recorder is not None:
-                    capture = recorder.capture
-                    for k in range(i, end):
-                        inp = inputs[k % ring]
-                        t0 = clock()
-                        out = step(inp)
-                        send(out.wheel_rad_s)
-                        capture(k * dt, inp.arm_samples, fb, estimates[k % ring], None, out, ctl.fault, ctl.mission)
-                        rec_ns[k] = clock() - t0
-                    recorder.wait_idle(60.0)     # its writing stays out of the next blocks
                 i = end
+            if recorder is not None:
+                _paced_steps(inputs, estimates, fb, step, send, recorder, paced_ns, rec_ns, dt, ctl)
         finally:
             if gc_was_enabled:
                 gc.enable()
@@ -300,9 +301,50 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
         raise BenchError("step", f"controller left COMANIPULATING during the benchmark ({state.value}: {reason})")
     return StepResult(iterations=iterations, step_median_us=_pct_us(step_ns, 50), step_p99_us=_pct_us(step_ns, 99),
                       pinocchio_median_us=_pct_us(raw_ns, 50), pinocchio_p99_us=_pct_us(raw_ns, 99),
-                      state=state.value, record_median_us=_pct_us(rec_ns, 50), record_p99_us=_pct_us(rec_ns, 99),
+                      state=state.value, paced_median_us=_pct_us(paced_ns, 50), paced_p99_us=_pct_us(paced_ns, 99),
+                      record_median_us=_pct_us(rec_ns, 50), record_p99_us=_pct_us(rec_ns, 99),
                       record_dropped=rec_stats.dropped if rec_stats is not None else 0, record_mcap_bytes=mcap_bytes,
                       record_cycles=rec_stats.cycles_written if rec_stats is not None else 0)
+
+
+def _paced_steps(inputs: Sequence[Any], estimates: Sequence[Any], fb: Any, step: Callable[[Any], Any],
+                 send: Callable[[Any], None], recorder: Any, paced_ns: np.ndarray, rec_ns: np.ndarray, dt: float,
+                 ctl: Any) -> None:
+    """The step at the loop's rate (a sleep to each tick), recording off and on in alternating blocks of
+    :data:`_RECORD_BLOCK`; on: the cycle captured as ``Runtime`` does, the writer thread writing meanwhile."""
+    clock = time.perf_counter_ns
+    ring = len(inputs)
+    capture = recorder.capture
+    n = len(rec_ns)
+    t_next = time.monotonic()
+    done_off = done_on = 0
+    k = 0
+    while done_off < n or done_on < n:
+        on = (k // _RECORD_BLOCK) % 2 == 1
+        if (on and done_on >= n) or (not on and done_off >= n):
+            k += _RECORD_BLOCK - k % _RECORD_BLOCK
+            continue
+        t_next += dt
+        pause = t_next - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+        else:
+            t_next = time.monotonic()
+        inp = inputs[k % ring]
+        if on:
+            t0 = clock()
+            out = step(inp)
+            send(out.wheel_rad_s)
+            capture(k * dt, inp.arm_samples, fb, estimates[k % ring], None, out, ctl.fault, ctl.mission)
+            rec_ns[done_on] = clock() - t0
+            done_on += 1
+        else:
+            t0 = clock()
+            send(step(inp).wheel_rad_s)
+            paced_ns[done_off] = clock() - t0
+            done_off += 1
+        k += 1
+    recorder.wait_idle(60.0)
 
 
 def _to_model(v: np.ndarray, perm: np.ndarray) -> np.ndarray:
@@ -567,7 +609,8 @@ def _rate_key(rate_hz: float) -> str:
 def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Sequence[float] = DEFAULT_RATES_HZ,
               loop_s: float = DEFAULT_LOOP_S, step_iterations: int = DEFAULT_STEP_ITERATIONS,
               realtime: bool | None = None, baseline_s: float = 0.0,
-              progress: Callable[[str], None] | None = None, record_loop: bool = False) -> dict[str, Any]:
+              progress: Callable[[str], None] | None = None, record_loop: bool = False,
+              record_steps: int = DEFAULT_RECORD_STEPS) -> dict[str, Any]:
     """Step, loop (one child per rate) and bus load; one JSON-ready dict.
 
     Keys: ``step_median_us``, ``step_p99_us``, ``pinocchio_median_us``, ``pinocchio_p99_us``,
@@ -585,7 +628,7 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
     machine = machine_info()
     config = load_config(config_path)
     say(f"step: {step_iterations} iterations of the controller step and of the raw model calls")
-    step = bench_step(config, iterations=step_iterations)
+    step = bench_step(config, iterations=step_iterations, record=record_steps > 0, record_steps=max(1, record_steps))
     loops: dict[str, dict[str, Any]] = {}
     recorded: dict[str, dict[str, Any]] = {}
     for rate in rates_hz:
@@ -611,6 +654,8 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
         "pinocchio_p99_us": round(step.pinocchio_p99_us, 2),
         "step_to_pinocchio_ratio": round(step.ratio, 2),
         "step_iterations": step.iterations,
+        "step_paced_median_us": round(step.paced_median_us, 2),
+        "step_paced_p99_us": round(step.paced_p99_us, 2),
         "step_record_median_us": round(step.record_median_us, 2),
         "step_record_p99_us": round(step.record_p99_us, 2),
         "record_overhead_pct": round(step.record_overhead_pct, 2),
@@ -670,7 +715,9 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     if "step_record_median_us" in r and math.isfinite(r["step_record_median_us"]):
         rec = r.get("record", {})
-        lines += [f"| full step + MCAP capture (recording on) | {r['step_record_median_us']:.1f} | "
+        lines += [f"| full step at loop rate, recording off | {r['step_paced_median_us']:.1f} | "
+                  f"{r['step_paced_p99_us']:.1f} |",
+                  f"| full step at loop rate, MCAP recording on | {r['step_record_median_us']:.1f} | "
                   f"{r['step_record_p99_us']:.1f} |",
                   f"| recording on vs off (median) | {r['record_overhead_pct']:+.1f} % | |",
                   "",

@@ -49,17 +49,18 @@ def test_raw_calls_mirror_arm_model_compute(model: RobotModel) -> None:
 
 
 def test_step_bench_reports_both_sides(config) -> None:
-    r = bench.bench_step(config, iterations=60, warmup=20, blocks=3, ring=8)
+    r = bench.bench_step(config, iterations=60, warmup=20, blocks=3, ring=8, record_steps=30)
     assert r.iterations == 60
     assert r.state == "COMANIPULATING"
     for v in (r.step_median_us, r.step_p99_us, r.pinocchio_median_us, r.pinocchio_p99_us):
         assert math.isfinite(v) and v > 0.0
     assert r.step_p99_us >= r.step_median_us and r.pinocchio_p99_us >= r.pinocchio_median_us
     assert r.ratio == pytest.approx(r.step_median_us / r.pinocchio_median_us)
-    # recording on: every recorded cycle written to the MCAP file, none dropped (the queue holds a block)
-    assert math.isfinite(r.record_median_us) and r.record_p99_us >= r.record_median_us
-    assert r.record_cycles == 60 and r.record_dropped == 0 and r.record_mcap_bytes > 0
-    assert r.record_overhead_pct == pytest.approx(100 * (r.record_median_us / r.step_median_us - 1))
+    # at loop rate, recording off and on: every recorded cycle written to the MCAP file
+    assert math.isfinite(r.paced_median_us) and math.isfinite(r.record_median_us)
+    assert r.record_p99_us >= r.record_median_us and r.paced_p99_us >= r.paced_median_us
+    assert r.record_cycles == 30 and r.record_mcap_bytes > 0
+    assert r.record_overhead_pct == pytest.approx(100 * (r.record_median_us / r.paced_median_us - 1))
 
 
 def test_step_bench_without_recording(config) -> None:
@@ -105,7 +106,7 @@ def test_loop_child_failure_is_a_bench_error(tmp_path) -> None:
 
 def test_cli_json_schema(capsys) -> None:
     rc = main(["bench", "--json", "--rates", "200", "--loop-seconds", "0.1", "--step-iterations", "40",
-               "--no-realtime"])
+               "--record-steps", "40", "--no-realtime"])
     assert rc == 0
     out = capsys.readouterr().out
     data = json.loads(out)                                   # stdout is exactly one JSON object

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline-seconds", type=float, default=0.0, metavar="S",
                    help="before each loop run, run the same loop S seconds with no work (the machine's own "
                         "wake-up jitter); default 0 (off)")
+    p.add_argument("--record-steps", type=int, default=None, metavar="N",
+                   help="steps at the loop rate with the MCAP recording off and then on, in alternating blocks "
+                        "(default 1000 each, about 10 s at 200 Hz; 0: skip)")
     p.add_argument("--record-loop", action="store_true",
                    help="also run each loop rate with the full-rate MCAP recording on (lateness on vs off)")
     p.add_argument("--no-realtime", action="store_true",
@@ -64,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     result = bench.run_bench(args.config, rates_hz=args.rates or bench.DEFAULT_RATES_HZ, loop_s=loop_s,
                              step_iterations=iterations, realtime=False if args.no_realtime else None,
                              baseline_s=max(0.0, args.baseline_seconds), progress=progress,
-                             record_loop=args.record_loop)
+                             record_loop=args.record_loop,
+                             record_steps=bench.DEFAULT_RECORD_STEPS if args.record_steps is None else args.record_steps)
     if args.json:
         print(json.dumps(result))
     else:

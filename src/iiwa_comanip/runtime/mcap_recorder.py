@@ -334,6 +334,7 @@ class McapRecorder:
         self._closed = False
         self._stop = threading.Event()
         self._busy = False                  # the writer is handling a cycle it took off the queue
+        self.paused = False                 #: the writer leaves the queue alone while True (the bench)
         self._writer: Any = None           # foxglove MCAPWriter of the open file
         self._file_ch: _Channels | None = None
         self._file_until_s = math.inf       # fault mode: stop writing the file after this time
@@ -377,7 +378,8 @@ class McapRecorder:
     # -- writer thread -----------------------------------------------------------------------------------
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
         """Wait until the writer has handled every queued cycle (tests, the bench; polls: the loop side
-        takes no lock)."""
+        takes no lock). Resumes a paused writer."""
+        self.paused = False
         end = time.monotonic() + timeout_s
         while self._queue or self._busy:
             if time.monotonic() > end or not self._thread.is_alive():
@@ -435,9 +437,9 @@ class McapRecorder:
         demote_current_thread()
         q = self._queue
         while True:
-            n = len(q)
+            n = len(q) if not (self.paused and not self._stop.is_set()) else 0
             if n == 0:
-                if self._stop.is_set():
+                if self._stop.is_set() and not q:
                     break
                 self._maybe_flush()
                 self._stop.wait(0.005)
