@@ -64,11 +64,12 @@ def run(args: argparse.Namespace) -> int:
     def progress(text: str) -> None:
         print(f"bench: {text}", file=sys.stderr, flush=True)
 
+    record_steps = bench.DEFAULT_RECORD_STEPS if args.record_steps is None else args.record_steps
     result = bench.run_bench(args.config, rates_hz=args.rates or bench.DEFAULT_RATES_HZ, loop_s=loop_s,
                              step_iterations=iterations, realtime=False if args.no_realtime else None,
                              baseline_s=max(0.0, args.baseline_seconds), progress=progress,
                              record_loop=args.record_loop,
-                             record_steps=bench.DEFAULT_RECORD_STEPS if args.record_steps is None else args.record_steps)
+                             record_steps=record_steps)
     if args.json:
         print(json.dumps(result))
     else:
