@@ -11,7 +11,15 @@ Three measurements, made in one run on one machine (``iiwa-comanip bench``):
    same inputs (:func:`raw_model_calls`, a mirror of :meth:`ArmModel.compute` without its Python
    around them). The ratio ``step / raw`` is what the Python around the libraries costs.
    Both are timed with ``time.perf_counter_ns`` per iteration, after a warm-up, with the cyclic GC
-   disabled, interleaved in blocks so a change of machine load hits both alike. Inputs are a
+   disabled, interleaved in blocks so a change of machine load hits both alike. Then **recording off
+   vs on**, in the same run: the same step paced at the loop rate (a sleep to each tick, as the loop
+   runs it, so the writer thread encodes in the gaps as it does in the daemon), in alternating blocks of
+   100 steps with the recording off and on; on: after the step, the cycle is captured as the daemon's
+   ``Runtime`` does (:meth:`~iiwa_comanip.runtime.mcap_recorder.McapRecorder.capture` into a real
+   recorder writing ``run.mcap`` at full rate in a temporary directory). Back to back, the writer would
+   have to run inside the timed steps (a 5 ms period holds ~50 of them), which is not how a loop runs;
+   what the writer does to the running loop is measured by ``bench --record-loop``: the loop with mock
+   hardware at each rate with the recording on, its lateness beside the same loop without. Inputs are a
    ring of pre-built cycles (noisy simulated arm samples decoded from real arm-link datagrams,
    a 40 N push along the first path segment, poses advancing along it), so the controller is
    co-manipulating and every layer does its work.
@@ -86,6 +94,7 @@ TARGETS: dict[str, float] = {
     "p99_500hz_us": 300.0,
     "bus_load_fraction": 0.30,
     "lane_step_ratio": 1.5,
+    "record_overhead_pct": 10.0,
 }
 
 #: path sizes of the lane benchmark [poses]
@@ -98,6 +107,9 @@ DEFAULT_LOOP_S = 20.0
 QUICK_LOOP_S = 3.0
 DEFAULT_STEP_ITERATIONS = 20_000
 DEFAULT_FRI_PERIODS_MS: tuple[int, ...] = (5, 1)
+#: steps per recording-off / recording-on block of the paced comparison (bench_step, record=True)
+_RECORD_BLOCK = 100
+DEFAULT_RECORD_STEPS = 1000
 
 
 # --------------------------------------------------------------------------- statistics
@@ -120,11 +132,25 @@ class StepResult:
     pinocchio_median_us: float
     pinocchio_p99_us: float
     state: str
+    #: the step at the loop's rate with the full-rate MCAP recording off and on (module docstring), NaN if
+    #: not measured
+    paced_median_us: float = math.nan
+    paced_p99_us: float = math.nan
+    record_median_us: float = math.nan
+    record_p99_us: float = math.nan
+    record_dropped: int = 0
+    record_mcap_bytes: int = 0
+    record_cycles: int = 0
 
     @property
     def ratio(self) -> float:
         """``step_median_us / pinocchio_median_us``."""
         return self.step_median_us / self.pinocchio_median_us if self.pinocchio_median_us > 0 else math.inf
+
+    @property
+    def record_overhead_pct(self) -> float:
+        """``100 (record_median_us - paced_median_us) / paced_median_us`` [%]: recording on vs off, at loop rate."""
+        return 100.0 * (self.record_median_us - self.paced_median_us) / self.paced_median_us
 
 
 def raw_model_calls(model: RobotModel) -> Callable[[Sequence[tuple[np.ndarray, np.ndarray]]], list[tuple[Any, ...]]]:
@@ -173,13 +199,16 @@ def _discard(msg: Any, timeout: float | None = None) -> None:
 
 
 def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup: int = 2000, blocks: int = 10,
-               ring: int = 64, seed: int = 0) -> StepResult:
+               ring: int = 64, seed: int = 0, record: bool = True,
+               record_steps: int = DEFAULT_RECORD_STEPS) -> StepResult:
     """Time the full step (controller + RPDO encoding) and the raw model calls; see the module docstring.
 
     ``iterations`` of each, in ``blocks`` interleaved blocks, after ``warmup`` steps. Builds the
     controller from ``config`` and brings four mock drives up on a private virtual bus (about a
-    second). Raises :class:`BenchError` if the controller is not co-manipulating when timed.
+    second). ``record``: then ``record_steps`` steps each with the recording off and on, at the loop rate
+    (module docstring). Raises :class:`BenchError` if the controller is not co-manipulating when timed.
     """
+    import tempfile
     import can
 
     from iiwa_comanip.hw.armlink import decode_sample, encode_sample
@@ -187,6 +216,8 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
     from iiwa_comanip.hw.mock_drives import MockDrives
     from iiwa_comanip.runtime.controller import ControllerState, CycleInputs, build_controller
     from iiwa_comanip.runtime.hardware import drive_config
+    from iiwa_comanip.runtime.mcap_recorder import open_mcap_recorder
+    from iiwa_comanip.runtime.pose import PoseEstimate
     from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 
     if iterations < 1 or warmup < 0 or blocks < 1 or ring < 1:
@@ -232,6 +263,12 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
     mock = MockDrives(mock_bus, dcfg).start()
     drives = WheelDrives(master_bus, dcfg)
     raw_calls = raw_model_calls(model)
+    per_block = -(-iterations // blocks)
+    tmp = tempfile.TemporaryDirectory(prefix="iiwa-comanip-bench-")
+    recorder = None
+    if record:
+        recorder = open_mcap_recorder(config, tmp.name, names, mode="always")
+    estimates = [PoseEstimate(*inp.pose) for inp in inputs]
     try:
         drives.start()
         master_bus.send = _discard  # type: ignore[method-assign]  # instance attribute: WheelDrives.send looks it up each cycle
@@ -242,7 +279,9 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
             raw_calls(raw_inputs[k % ring])
         step_ns = np.empty(iterations, dtype=np.int64)
         raw_ns = np.empty(iterations, dtype=np.int64)
-        per_block = -(-iterations // blocks)
+        paced_ns = np.empty(record_steps if recorder is not None else 0, dtype=np.int64)
+        rec_ns = np.empty(record_steps if recorder is not None else 0, dtype=np.int64)
+        fb = drives.read()
         gc.collect()
         gc_was_enabled = gc.isenabled()
         gc.disable()
@@ -261,6 +300,8 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
                     raw_calls(inp_raw)
                     raw_ns[k] = clock() - t0
                 i = end
+            if recorder is not None:
+                _paced_steps(inputs, estimates, fb, step, send, recorder, paced_ns, rec_ns, dt, ctl)
         finally:
             if gc_was_enabled:
                 gc.enable()
@@ -272,12 +313,58 @@ def bench_step(config: Config, iterations: int = DEFAULT_STEP_ITERATIONS, warmup
         mock.stop()
         master_bus.shutdown()
         mock_bus.shutdown()
+        rec_stats = recorder.close() if recorder is not None else None
+        mcap_bytes = sum(p.stat().st_size for p in Path(tmp.name).glob("*.mcap"))
+        tmp.cleanup()
     if state is not ControllerState.COMANIPULATING:
         reason = ctl.fault.message if ctl.fault else ctl.last_reason
         raise BenchError("step", f"controller left COMANIPULATING during the benchmark ({state.value}: {reason})")
     return StepResult(iterations=iterations, step_median_us=_pct_us(step_ns, 50), step_p99_us=_pct_us(step_ns, 99),
                       pinocchio_median_us=_pct_us(raw_ns, 50), pinocchio_p99_us=_pct_us(raw_ns, 99),
-                      state=state.value)
+                      state=state.value, paced_median_us=_pct_us(paced_ns, 50), paced_p99_us=_pct_us(paced_ns, 99),
+                      record_median_us=_pct_us(rec_ns, 50), record_p99_us=_pct_us(rec_ns, 99),
+                      record_dropped=rec_stats.dropped if rec_stats is not None else 0, record_mcap_bytes=mcap_bytes,
+                      record_cycles=rec_stats.cycles_written if rec_stats is not None else 0)
+
+
+def _paced_steps(inputs: Sequence[Any], estimates: Sequence[Any], fb: Any, step: Callable[[Any], Any],
+                 send: Callable[[Any], None], recorder: Any, paced_ns: np.ndarray, rec_ns: np.ndarray, dt: float,
+                 ctl: Any) -> None:
+    """The step at the loop's rate (a sleep to each tick), recording off and on in alternating blocks of
+    :data:`_RECORD_BLOCK`; on: the cycle captured as ``Runtime`` does, the writer thread writing meanwhile."""
+    clock = time.perf_counter_ns
+    ring = len(inputs)
+    capture = recorder.capture
+    n = len(rec_ns)
+    t_next = time.monotonic()
+    done_off = done_on = 0
+    k = 0
+    while done_off < n or done_on < n:
+        on = (k // _RECORD_BLOCK) % 2 == 1
+        if (on and done_on >= n) or (not on and done_off >= n):
+            k += _RECORD_BLOCK - k % _RECORD_BLOCK
+            continue
+        t_next += dt
+        pause = t_next - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+        else:
+            t_next = time.monotonic()
+        inp = inputs[k % ring]
+        if on:
+            t0 = clock()
+            out = step(inp)
+            send(out.wheel_rad_s)
+            capture(k * dt, inp.arm_samples, fb, estimates[k % ring], None, out, ctl.fault, ctl.mission)
+            rec_ns[done_on] = clock() - t0
+            done_on += 1
+        else:
+            t0 = clock()
+            send(step(inp).wheel_rad_s)
+            paced_ns[done_off] = clock() - t0
+            done_off += 1
+        k += 1
+    recorder.wait_idle(60.0)
 
 
 def _to_model(v: np.ndarray, perm: np.ndarray) -> np.ndarray:
@@ -428,6 +515,8 @@ class LoopResult:
     bus_load_limit_lifted: bool = False
     #: the controller's latched fault at the end (code, message, seconds after the loop started), or None
     fault: dict[str, Any] | None = None
+    #: with ``record``: the full-rate MCAP recording's figures (cycles_written, dropped, mcap_bytes), else {}
+    record: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -438,7 +527,7 @@ def _with_rate(config: Config, rate_hz: float) -> Config:
 
 
 def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: bool | None = None,
-               operator_seed: int = 1, baseline_s: float = 0.0) -> LoopResult:
+               operator_seed: int = 1, baseline_s: float = 0.0, record: bool = False) -> LoopResult:
     """Run the daemon's cycle with ``--hw mock`` at ``rate_hz`` for ``duration_s`` and report the loop stats.
 
     The wiring is that of :meth:`Daemon.run` / ``Daemon._loop`` without UI, recorder and systemd
@@ -451,8 +540,11 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
     as configured. ``baseline_s`` > 0: afterwards (devices closed, real-time setup still applied) run
     the same :class:`RateLoop` that long with no work, to show the machine's own wake-up jitter. Applies
     SCHED_FIFO / mlockall / a frozen GC to the calling thread and process: run it in a child
-    process (:func:`run_loop_child`).
+    process (:func:`run_loop_child`). ``record``: with the full-rate MCAP recording on, as the daemon
+    wires it (``run.mcap`` in a temporary directory, deleted afterwards).
     """
+    import tempfile
+
     from iiwa_comanip.errors import HardwareError
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.runtime.daemon import Runtime
@@ -491,13 +583,20 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
     rt_report: dict[str, Any] = {"enabled": False}
     froze_gc = False
     baseline: dict[str, Any] = {}
+    tmp = tempfile.TemporaryDirectory(prefix="iiwa-comanip-bench-loop-")
+    recorder = None
+    record_info: dict[str, Any] = {}
+    if record:
+        from iiwa_comanip.runtime.mcap_recorder import open_mcap_recorder
+
+        recorder = open_mcap_recorder(cfg, tmp.name, controller.arms, mode="always")
     try:
         try:
             if hw.world is not None:
                 hw.world.start()
             if not wait_for_arm_samples(hw.arm_link, controller.arms, 5.0):
                 raise HardwareError("bench loop: no arm samples from the mock world within 5 s")
-            runtime = Runtime(cfg, controller, hw, OdometryPose(controller.params.geometry, pose0))
+            runtime = Runtime(cfg, controller, hw, OdometryPose(controller.params.geometry, pose0), mcap=recorder)
             rt = cfg.loop.realtime
             if rt.enabled if realtime is None else realtime:
                 report = setup_realtime(priority=rt.priority, cpus=tuple(rt.cpus) or None, lock_memory=rt.lock_memory,
@@ -526,6 +625,11 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
                 fault["t_s"] = round(controller.fault.t_s - (t0 if t0 is not None else 0.0), 3)
         finally:
             hw.close()
+            if recorder is not None:
+                rs = recorder.close()
+                record_info = {"cycles_written": rs.cycles_written, "dropped": rs.dropped, "error": rs.error,
+                               "mcap_bytes": sum(p.stat().st_size for p in Path(tmp.name).glob("*.mcap"))}
+            tmp.cleanup()
         if baseline_s > 0.0:        # after the run: no RPDOs would reach the drives meanwhile
             baseline = _idle_loop(cfg, baseline_s)
     finally:
@@ -536,7 +640,7 @@ def bench_loop(config: Config, rate_hz: float, duration_s: float, *, realtime: b
                       overruns=st.overruns, skipped=st.skipped, max_overrun_streak=st.max_overrun_streak,
                       work_p50_us=st.work_p50_us, work_p99_us=st.work_p99_us, work_max_us=st.work_max_us,
                       realtime=rt_report, state=state, exceptions=exceptions, baseline=baseline,
-                      bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault)
+                      bus_load_fraction=load.fraction, bus_load_limit_lifted=lifted, fault=fault, record=record_info)
 
 
 def _idle_loop(cfg: Config, duration_s: float) -> dict[str, Any]:
@@ -554,7 +658,7 @@ def _idle_loop(cfg: Config, duration_s: float) -> dict[str, Any]:
 
 def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.PathLike[str] | None = None,
                    realtime: bool | None = None, baseline_s: float = 0.0,
-                   timeout_s: float | None = None) -> LoopResult:
+                   timeout_s: float | None = None, record: bool = False) -> LoopResult:
     """:func:`bench_loop` in a fresh ``python -m iiwa_comanip.bench`` process (its own RT setup and GC).
 
     Raises :class:`BenchError` if the child fails, times out or prints no result.
@@ -567,6 +671,8 @@ def run_loop_child(rate_hz: float, duration_s: float, *, config_path: str | os.P
         cmd += ["--realtime" if realtime else "--no-realtime"]
     if baseline_s > 0.0:
         cmd += ["--baseline", repr(float(baseline_s))]
+    if record:
+        cmd += ["--record"]
     part = f"loop {rate_hz:g} Hz"
     timeout = timeout_s if timeout_s is not None else duration_s + baseline_s + 60.0
     try:
@@ -768,8 +874,10 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
               realtime: bool | None = None, baseline_s: float = 0.0,
               progress: Callable[[str], None] | None = None, lane_poses: Sequence[int] = LANE_POSES,
               lane_cycles: int = DEFAULT_LANE_CYCLES,
-              fri_periods_ms: Sequence[int] = DEFAULT_FRI_PERIODS_MS) -> dict[str, Any]:
-    """Step, loop (one child per rate), bus load, lane step and FRI answer latency; one JSON-ready dict.
+              fri_periods_ms: Sequence[int] = DEFAULT_FRI_PERIODS_MS, record_loop: bool = False,
+              record_steps: int = DEFAULT_RECORD_STEPS) -> dict[str, Any]:
+    """Step (recording off and on), loop (one child per rate), bus load, lane step and FRI answer latency;
+    one JSON-ready dict.
 
     Keys: ``step_median_us``, ``step_p99_us``, ``pinocchio_median_us``, ``pinocchio_p99_us``,
     ``step_to_pinocchio_ratio``, ``step_iterations``, ``loop`` (rate in Hz as a string ->
@@ -789,15 +897,20 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
     machine = machine_info()
     config = load_config(config_path)
     say(f"step: {step_iterations} iterations of the controller step and of the raw model calls")
-    step = bench_step(config, iterations=step_iterations)
+    step = bench_step(config, iterations=step_iterations, record=record_steps > 0, record_steps=max(1, record_steps))
     say(f"lane: {lane_cycles} cycles on paths of {', '.join(str(n) for n in lane_poses)} poses")
     lane = bench_lane(config, lane_poses, cycles=lane_cycles)
     loops: dict[str, dict[str, Any]] = {}
+    recorded: dict[str, dict[str, Any]] = {}
     for rate in rates_hz:
         say(f"loop: {rate:g} Hz for {loop_s:g} s with mock hardware")
         res = run_loop_child(rate, loop_s, config_path=config_path, realtime=realtime, baseline_s=baseline_s)
         d = res.as_dict()
         loops[_rate_key(rate)] = d
+        if record_loop:
+            say(f"loop: {rate:g} Hz for {loop_s:g} s with mock hardware and the MCAP recording on")
+            rec = run_loop_child(rate, loop_s, config_path=config_path, realtime=realtime, record=True)
+            recorded[_rate_key(rate)] = rec.as_dict()
     fri: dict[str, dict[str, Any]] = {}
     for period in fri_periods_ms:
         say(f"FRI: answer latency at a {period} ms send period, two emulated arms, loop at 200 Hz, {loop_s:g} s")
@@ -816,8 +929,17 @@ def run_bench(config_path: str | os.PathLike[str] | None = None, *, rates_hz: Se
         "pinocchio_p99_us": round(step.pinocchio_p99_us, 2),
         "step_to_pinocchio_ratio": round(step.ratio, 2),
         "step_iterations": step.iterations,
+        "step_paced_median_us": round(step.paced_median_us, 2),
+        "step_paced_p99_us": round(step.paced_p99_us, 2),
+        "step_record_median_us": round(step.record_median_us, 2),
+        "step_record_p99_us": round(step.record_p99_us, 2),
+        "record_overhead_pct": round(step.record_overhead_pct, 2),
+        "record": {"cycles_written": step.record_cycles, "dropped": step.record_dropped,
+                   "mcap_bytes": step.record_mcap_bytes,
+                   "mcap_bytes_per_cycle": round(step.record_mcap_bytes / max(1, step.record_cycles), 1)},
         "loop": loops,
         "fri_reply_us": fri,
+        "loop_recorded": recorded,
         "bus_load_fraction": round(load.fraction, 4),
         "bus_load": {"rate_hz": float(config.loop.rate_hz), "bitrate": load.bitrate, "summary": load.summary()},
         "machine": machine,
@@ -837,6 +959,8 @@ def _targets(r: dict[str, Any]) -> dict[str, dict[str, Any]]:
         "step_to_pinocchio_ratio": {"limit": TARGETS["step_to_pinocchio_ratio"], "value": r["step_to_pinocchio_ratio"]},
         "bus_load_fraction": {"limit": TARGETS["bus_load_fraction"], "value": r["bus_load_fraction"]},
     }
+    if math.isfinite(r.get("record_overhead_pct", math.nan)):
+        t["record_overhead_pct"] = {"limit": TARGETS["record_overhead_pct"], "value": r["record_overhead_pct"]}
     if "200" in r["loop"]:
         t["skipped_200hz"] = {"limit": TARGETS["skipped_200hz"], "value": r["loop"]["200"]["skipped"]}
     if "500" in r["loop"]:
@@ -877,6 +1001,16 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append(f"| lane step (step + guard + arrow), {size} poses | {med:.1f} | {r['lane_step_p99_us'][n]:.1f} |")
     if "lane_step_ratio" in r:
         lines.append(f"| ratio lane step most / fewest poses | {r['lane_step_ratio']:.2f} | |")
+    if "step_record_median_us" in r and math.isfinite(r["step_record_median_us"]):
+        rec = r.get("record", {})
+        lines += [f"| full step at loop rate, recording off | {r['step_paced_median_us']:.1f} | "
+                  f"{r['step_paced_p99_us']:.1f} |",
+                  f"| full step at loop rate, MCAP recording on | {r['step_record_median_us']:.1f} | "
+                  f"{r['step_record_p99_us']:.1f} |",
+                  f"| recording on vs off (median) | {r['record_overhead_pct']:+.1f} % | |",
+                  "",
+                  f"Recording: {rec.get('cycles_written', 0)} cycles written at full rate, {rec.get('dropped', 0)} "
+                  f"dropped, {rec.get('mcap_bytes_per_cycle', 0):.0f} bytes of MCAP per cycle."]
     lines += [
         "",
         "| loop rate | duration | ticks | lateness p50 [us] | p99 [us] | max [us] | overruns | skipped | "
@@ -894,6 +1028,13 @@ def format_report(r: dict[str, Any]) -> str:
         if v.get("bus_load_limit_lifted"):
             notes.append(f"{key} Hz: the drive cycle needs {100 * v['bus_load_fraction']:.0f} % of the CAN bus, "
                          "above the configured limit; lifted for the virtual bus")
+    for key, v in (r.get("loop_recorded") or {}).items():
+        rec = v.get("record") or {}
+        lines.append(f"| {key} Hz, MCAP recording on | {v['duration_s']:g} s | {v['ticks']} | {v['p50_us']:.1f} | "
+                     f"{v['p99_us']:.0f} | {v['max_us']:.0f} | {v['overruns']} | {v['skipped']} | "
+                     f"{v['work_p99_us']:.0f} |")
+        notes.append(f"{key} Hz recorded: {rec.get('cycles_written', 0)} cycles written, {rec.get('dropped', 0)} "
+                     f"dropped, {rec.get('mcap_bytes', 0) / 1e6:.1f} MB of MCAP")
     for key, v in r["loop"].items():
         b = v.get("baseline") or {}
         if b:
@@ -938,6 +1079,7 @@ def _child_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--config", default=None)
     p.add_argument("--baseline", type=float, default=0.0)
     p.add_argument("--fri-period", type=int, default=None, help="run bench_fri at this send period [ms] instead")
+    p.add_argument("--record", action="store_true")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", dest="realtime", action="store_true", default=None)
     g.add_argument("--no-realtime", dest="realtime", action="store_false")
@@ -949,7 +1091,7 @@ def _child_main(argv: Sequence[str] | None = None) -> int:
                                        realtime=args.realtime)), flush=True)
             return 0
         res = bench_loop(load_config(args.config), args.rate, args.duration, realtime=args.realtime,
-                         baseline_s=args.baseline)
+                         baseline_s=args.baseline, record=args.record)
     except ComanipError as exc:
         print(f"bench loop {args.rate:g} Hz: {exc}", file=sys.stderr)
         return 1

@@ -229,6 +229,8 @@ def not_utf8_detail(exc: UnicodeDecodeError) -> str:
     line = data.count(b"\n", 0, exc.start) + 1
     column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
     return f"byte 0x{data[exc.start]:02x} at line {line}, column {column}: {exc.reason}"
+
+
 class FriError(HardwareError):
     """A KUKA FRI session cannot be opened or used (socket, responder process)."""
 
@@ -252,3 +254,23 @@ class FriEncodeError(FriError, ValueError):
         self.value = value
         self.allowed = allowed
         super().__init__(f"FRI command: {name} = {value!r}: {allowed}")
+
+
+class MissingExtraError(ComanipError):
+    """A command needs packages of an optional extra that is not installed (the robot install has none)."""
+
+    def __init__(self, command: str, extra: str, packages: tuple[str, ...]) -> None:
+        self.command = command
+        self.extra = extra
+        self.packages = packages
+        super().__init__(f"{command} needs {', '.join(packages)} (the '{extra}' extra, not part of the robot "
+                         f"install): pip install 'iiwa-comanip[{extra}]' (tools/setup installs it)")
+
+
+def require_extra(command: str, extra: str, *modules: str) -> None:
+    """Raise :class:`MissingExtraError` unless every module in ``modules`` can be imported."""
+    import importlib.util
+
+    missing = tuple(m for m in modules if importlib.util.find_spec(m) is None)
+    if missing:
+        raise MissingExtraError(command, extra, missing)

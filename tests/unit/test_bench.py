@@ -16,7 +16,7 @@ from iiwa_comanip.runtime.config import load_config
 
 LOOP_KEYS = {"p50_us", "p99_us", "max_us", "overruns", "skipped", "ticks", "duration_s", "max_overrun_streak",
              "work_p50_us", "work_p99_us", "work_max_us", "realtime", "state", "exceptions", "baseline",
-             "bus_load_fraction", "bus_load_limit_lifted", "rate_hz", "fault"}
+             "bus_load_fraction", "bus_load_limit_lifted", "rate_hz", "fault", "record"}
 
 
 @pytest.fixture(scope="module")
@@ -48,13 +48,23 @@ def test_raw_calls_mirror_arm_model_compute(model: RobotModel) -> None:
 
 
 def test_step_bench_reports_both_sides(config) -> None:
-    r = bench.bench_step(config, iterations=60, warmup=20, blocks=3, ring=8)
+    r = bench.bench_step(config, iterations=60, warmup=20, blocks=3, ring=8, record_steps=30)
     assert r.iterations == 60
     assert r.state == "COMANIPULATING"
     for v in (r.step_median_us, r.step_p99_us, r.pinocchio_median_us, r.pinocchio_p99_us):
         assert math.isfinite(v) and v > 0.0
     assert r.step_p99_us >= r.step_median_us and r.pinocchio_p99_us >= r.pinocchio_median_us
     assert r.ratio == pytest.approx(r.step_median_us / r.pinocchio_median_us)
+    # at loop rate, recording off and on: every recorded cycle written to the MCAP file
+    assert math.isfinite(r.paced_median_us) and math.isfinite(r.record_median_us)
+    assert r.record_p99_us >= r.record_median_us and r.paced_p99_us >= r.paced_median_us
+    assert r.record_cycles == 30 and r.record_mcap_bytes > 0
+    assert r.record_overhead_pct == pytest.approx(100 * (r.record_median_us / r.paced_median_us - 1))
+
+
+def test_step_bench_without_recording(config) -> None:
+    r = bench.bench_step(config, iterations=20, warmup=5, blocks=2, ring=4, record=False)
+    assert math.isnan(r.record_median_us) and r.record_cycles == 0
 
 
 def test_lane_bench_smoke(config) -> None:
@@ -117,7 +127,7 @@ def test_loop_child_failure_is_a_bench_error(tmp_path) -> None:
 
 def test_cli_json_schema(run_cli) -> None:
     run = run_cli("bench", "--json", "--rates", "200", "--loop-seconds", "0.1", "--step-iterations", "40",
-                  "--no-realtime", "--lane-poses", "10,300", "--lane-cycles", "30")
+                  "--record-steps", "40", "--no-realtime", "--lane-poses", "10,300", "--lane-cycles", "30")
     assert run.rc == 0, run
     out = run.out
     data = json.loads(out)                                   # stdout is exactly one JSON object
@@ -132,6 +142,9 @@ def test_cli_json_schema(run_cli) -> None:
                 "cpu_pressure_avg10", "realtime"):
         assert key in data["machine"]
     assert data["targets"]["skipped_200hz"]["limit"] == 0
+    assert data["targets"]["record_overhead_pct"]["limit"] == 10.0
+    assert data["record"]["dropped"] == 0 and data["record"]["cycles_written"] == 40
+    assert data["loop_recorded"] == {}
     assert isinstance(data["targets"]["bus_load_fraction"]["pass"], bool)
     assert set(data["lane_step_us"]) == set(data["lane_step_p99_us"]) == set(data["lane_prepare_s"]) == {"10", "300"}
     assert data["lane_step_ratio"] == pytest.approx(data["lane_step_us"]["300"] / data["lane_step_us"]["10"], rel=0.01)

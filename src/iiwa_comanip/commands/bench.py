@@ -58,6 +58,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "wake-up jitter); default 0 (off)")
     p.add_argument("--no-fri", action="store_true",
                    help="skip the FRI answer latency runs (default: 5 ms and 1 ms send periods, two emulated arms)")
+    p.add_argument("--record-steps", type=int, default=None, metavar="N",
+                   help="steps at the loop rate with the MCAP recording off and then on, in alternating blocks "
+                        "(default 1000 each, about 10 s at 200 Hz; 0: skip)")
+    p.add_argument("--record-loop", action="store_true",
+                   help="also run each loop rate with the full-rate MCAP recording on (lateness on vs off)")
     p.add_argument("--no-realtime", action="store_true",
                    help="skip the real-time setup in the loop runs (default: as [loop.realtime] says)")
 
@@ -84,11 +89,13 @@ def run(args: argparse.Namespace) -> int:
     def progress(text: str) -> None:
         print(f"bench: {text}", file=sys.stderr, flush=True)
 
+    record_steps = bench.DEFAULT_RECORD_STEPS if args.record_steps is None else args.record_steps
     result = bench.run_bench(args.config, rates_hz=args.rates or bench.DEFAULT_RATES_HZ, loop_s=loop_s,
                              step_iterations=iterations, realtime=False if args.no_realtime else None,
                              baseline_s=max(0.0, args.baseline_seconds), progress=progress,
                              lane_poses=args.lane_poses or bench.LANE_POSES, lane_cycles=lane_cycles,
-                             fri_periods_ms=() if args.no_fri else bench.DEFAULT_FRI_PERIODS_MS)
+                             fri_periods_ms=() if args.no_fri else bench.DEFAULT_FRI_PERIODS_MS,
+                             record_loop=args.record_loop, record_steps=record_steps)
     if args.json:
         print(json.dumps(result))
     else:

@@ -9,6 +9,7 @@ Endpoints (every error is JSON ``{"error": "..."}``):
 ``/api/profiles``       GET     ``{"profiles": [...]}``
 ``/api/ui-config``      GET     projector rotation/flip, status rate, link timeout, max lane half width, and the
                                 daemon's defaults (:meth:`~iiwa_comanip.ui.bridge.UiCatalog.defaults`)
+``/metrics``            GET     Prometheus text: loop lateness, overruns, faults, inputs, drives (``ui.metrics``)
 ``/api/stream``         WS      the status as JSON text at up to ``status_rate_hz`` (default 20 Hz)
 ``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?}``
 ``/api/cancel``         POST    empty body or ``{}``
@@ -406,6 +407,7 @@ def create_app(core: ServerCore, poll_period_s: float | None = None) -> Any:
     app.state.core = core
     _add_error_handlers(app)
     _add_read_routes(app, core)
+    _add_metrics_route(app, core)
     _add_stream_route(app, core)
     _add_command_routes(app, core)
     _add_pages(app)
@@ -495,6 +497,16 @@ def _add_read_routes(app: FastAPI, core: ServerCore) -> None:
 def _polyline_length_m(poses: Sequence[Sequence[float]]) -> float:
     """Arc length of the poses' positions [m]."""
     return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(poses)))
+
+
+def _add_metrics_route(app: FastAPI, core: ServerCore) -> None:
+    """``GET /metrics``: the latest status as Prometheus text (:mod:`iiwa_comanip.ui.metrics`); open, read-only."""
+    from iiwa_comanip.ui.metrics import CONTENT_TYPE_LATEST, render_metrics
+
+    @app.get("/metrics")
+    async def metrics() -> Response:
+        core.refresh()
+        return Response(render_metrics(core.cache.text, core.cache.received_s), media_type=CONTENT_TYPE_LATEST)
 
 
 def _add_stream_route(app: FastAPI, core: ServerCore) -> None:
