@@ -72,7 +72,8 @@ pose the controller saw to the true position (``max_pose_error_t_s`` when, since
 Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
 the 15 Hz samples from Start to ARRIVED (``mean``, population ``std``); ``max_deviation_m`` is the
 maximum over EVERY cycle of the run (including the stop after ARRIVED), so the lane check
-``max_deviation_m <= d + 0.01`` is not blind between samples.
+``max_deviation_m <= d + 0.01`` is not blind between samples. ``final_distance_m``: distance of the
+TRUE position at the end of the run (``settle_s`` after ARRIVED) to the last pose of the route.
 """
 
 from __future__ import annotations
@@ -403,6 +404,7 @@ class SimResult:
     max_pose_yaw_error_deg: float = 0.0
     max_odometry_drift_m: float = 0.0
     final_odometry_drift_m: float = 0.0
+    final_distance_m: float = math.nan
     deviation_samples_m: list[float] = field(default_factory=list)
     samples: list[tuple[float, float, float, float, float, str]] = field(default_factory=list)
     path_xy: list[tuple[float, float]] = field(default_factory=list)
@@ -422,6 +424,7 @@ class SimResult:
             "max_pose_yaw_error_deg": self.max_pose_yaw_error_deg,
             "max_odometry_drift_m": self.max_odometry_drift_m,
             "final_odometry_drift_m": self.final_odometry_drift_m,
+            "final_distance_m": self.final_distance_m,
         }
 
 
@@ -436,7 +439,7 @@ def _resolve_path(config: Config, spec: str | FsPath) -> tuple[str, Path]:
     if not FsPath(text).exists() and not FsPath(text).suffix and "/" not in text:   # a name, not a file
         raise PathError(f"unknown path {text!r}; the configured paths ({config.paths.directory}) are: "
                         f"{', '.join(sorted(known)) or 'none'} (or give a path file)")
-    pf = load_path(text)                 # PathError naming the file, pose and key
+    pf = load_path(text, config.paths.max_poses)     # PathError naming the file, pose and key
     return pf.name, pf.path
 
 
@@ -738,6 +741,8 @@ class Simulation:
             max_pose_error_m=float(scores.max_pose_err), max_pose_error_t_s=float(scores.max_pose_err_tau),
             max_pose_yaw_error_deg=math.degrees(scores.max_yaw_err),
             max_odometry_drift_m=float(scores.max_odom), final_odometry_drift_m=float(scores.odom_drift),
+            final_distance_m=math.hypot(world.plant.true_pose[0] - self.path.poses[-1][0],
+                                        world.plant.true_pose[1] - self.path.poses[-1][1]),
             deviation_samples_m=list(scores.devs), samples=scores.samples,
             path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
             run_dir=str(out_dir) if out_dir is not None else None)
