@@ -18,8 +18,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lane-half-width", type=float, default=None, metavar="D",
                    help="lane half-width d [m], > 0 (default: the config's paths.lane_half_width_m)")
     p.add_argument("--operator", default="nominal", metavar="KIND",
-                   help="nominal (a simulated subject walking the path) or adversarial (random pushes at the "
-                        "limits in any direction); default nominal")
+                   help="nominal (a path-aware subject: knows the path and d), guided (a subject who knows only "
+                        "the robot's cues: the projected arrow, the LEDs, the destination once in sight, and "
+                        "what the part does) or adversarial (random pushes at the limits in any direction); "
+                        "default nominal")
+    p.add_argument("--no-arrow", action="store_true",
+                   help="guided operator: the projector shows no arrow (the A/B 'arrow cue off')")
+    p.add_argument("--destination-profile", default=None, metavar="PROFILE",
+                   help="guided operator: the profile it selects on the tablet once the destination is in sight "
+                        "(e.g. positioning); default none")
+    p.add_argument("--no-twist", action="store_true",
+                   help="the operator never turns the part at bends (default: nominal and guided operators do)")
+    p.add_argument("--tool-error", default="calibrated", choices=("none", "calibrated", "datasheet"),
+                   help="the simulated tools differ from the tool files by a drawn error with the spread of a "
+                        "calibration (default), of the tool files' stated uncertainty, or not at all")
+    p.add_argument("--arm-link", type=_arm_link, default=(0.005, 0.005), metavar="LATENCY_S,LOSS",
+                   help="arm link latency [s] (whole cycles) and datagram loss fraction, e.g. 0.01,0.02; "
+                        "default 0.005,0.005")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the subject / adversary and the sensor noise (default 0)")
     p.add_argument("--route", choices=("forward", "reverse"), default="forward", help="direction along the path")
@@ -46,6 +61,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-figure", action="store_true", help="do not draw figure.png")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
+
+
+def _arm_link(text: str) -> tuple[float, float]:
+    """``LATENCY_S,LOSS`` -> two floats (checked by ``SimOptions.validate``)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        a, b = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected LATENCY_S,LOSS, e.g. 0.01,0.02") from None
+    return a, b
 
 
 def _localization(text: str) -> tuple[float, float, float]:
@@ -88,7 +115,10 @@ def run(args: argparse.Namespace) -> int:
                          seed=args.seed, route=args.route, max_time_s=args.max_time, realtime=args.realtime,
                          profile=args.profile, pose_source=args.pose_source, slip=args.slip,
                          localization_sigma_m=args.localization[0], localization_sigma_yaw_deg=args.localization[1],
-                         localization_latency_s=args.localization[2], warmup_s=args.warmup)
+                         localization_latency_s=args.localization[2], warmup_s=args.warmup,
+                         arrow=not args.no_arrow, destination_profile=args.destination_profile,
+                         twist=not args.no_twist, tool_error=args.tool_error, arm_latency_s=args.arm_link[0],
+                         arm_loss=args.arm_link[1])
     options.validate()                     # bad d / operator / time before anything starts
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -106,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
           f"d = {result.lane_half_width_m:g} m, seed {result.seed}: {status}; deviation max "
           f"{result.max_deviation_m:.3f} m, mean {result.mean_deviation_m:.3f} m, std {result.std_deviation_m:.3f} m"
           f"{'' if result.lane_excess_m <= 0.01 else f'; LANE EXCEEDED by {result.lane_excess_m:.3f} m'}"
+          f"; at the lane border {result.wall_contact_s:.1f} s; peak push {result.peak_force_n:.0f} N"
           f"; faults: {', '.join(f['code'] for f in result.faults) or 'none'}; "
           f"{result.sim_time_s:.1f} s simulated in {result.wall_time_s:.1f} s")
     if result.pose_source != "plant" or args.slip or args.localization[0] or args.localization[2]:

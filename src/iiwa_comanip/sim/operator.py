@@ -1,5 +1,11 @@
 """Simulated operators: the person pushing and pulling the part (paper sec. 5 stand-in).
 
+Three models: the **nominal** operator here knows the path and the lane (path-aware: it steers along
+the polyline and its speed, bend radius, lookahead and wander scale with d, so it cannot test a claim
+about lane width -- ``experiment`` uses the cue-following operator of :mod:`iiwa_comanip.sim.guided`
+for that); the **adversarial** operator pushes at random; the **guided** operator
+(:mod:`iiwa_comanip.sim.guided`) knows only the robot's cues.
+
 An operator turns what a person sees -- the *true* platform pose and twist, and the path --
 into the wrench they apply on the part at their grip point, in the robot **base** frame:
 ``(fx [N], fy [N], tz [N·m])``. Both models are seeded (``numpy.random.Generator``) and
@@ -34,9 +40,11 @@ A :class:`Subject` is one person's parameter set (drawn by :func:`draw_subjects`
 5. **Force**: the person pushes like a PI controller on the velocity error in the map frame,
    ``F = F_ff + Kp·e + I``, ``İ = Ki·e``, ``F_ff = v_d / admittance`` (the person has learnt how
    hard the robot needs pushing, within ``admittance_error``), clipped to ``max_force_n``.
-6. **Twist**: a couple ``Mz = −yaw_damping · ω`` against any rotation of the part, plus (if the
-   grip point is off the part's centre) the couple that cancels the lever moment of F, clipped
-   to ``max_couple_nm``: ``tz = Mz − (r_grip × F)_z``.
+6. **Twist**: a couple ``Mz = −yaw_damping · ω`` against any rotation of the part -- or, with
+   ``twist=True`` (the simulator's default), the couple that turns the part toward the carrot's
+   direction at bends (:class:`~iiwa_comanip.sim.turning.PartTurner`, habit drawn from the subject's
+   seed) -- plus (if the grip point is off the part's centre) the couple that cancels the lever moment
+   of F, clipped to ``max_couple_nm``: ``tz = Mz − (r_grip × F)_z``.
 7. **Release** at the destination (within ``release_radius_m`` of the last pose): zero wrench
    from then on.
 
@@ -57,6 +65,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from iiwa_comanip.errors import ConfigError
+from iiwa_comanip.sim.turning import PartTurner, TurnHabit
 
 __all__ = [
     "Operator",
@@ -66,6 +75,7 @@ __all__ = [
     "AdversarialOperator",
     "PathGeometry",
     "min_jerk",
+    "turn_habit",
 ]
 
 Pose = tuple[float, float, float]
@@ -245,6 +255,16 @@ def draw_subjects(seed: int, n: int = 5) -> list[Subject]:
     return out
 
 
+def turn_habit(seed: int, max_couple_nm: float = 30.0) -> TurnHabit:
+    """A nominal subject's way of turning the part, drawn from its ``seed`` on a stream of its own (the
+    subjects' other draws are unchanged); the couple at most ``min(max_couple_nm, U(10, 22))`` N·m."""
+    rng = np.random.default_rng([int(seed), 7])
+    u = rng.uniform
+    return TurnHabit(gain_1_s=float(u(0.6, 1.5)), max_rate_rad_s=float(u(0.2, 0.4)), kp_nm_s=float(u(30.0, 60.0)),
+                     ki_nm=float(u(20.0, 60.0)), max_couple_nm=min(float(max_couple_nm), float(u(10.0, 22.0))),
+                     patience_s=float(u(2.0, 4.0)))
+
+
 # --------------------------------------------------------------------------- nominal
 #: speed fraction of a minimum-jerk stop as a function of the remaining-distance fraction
 _TAU = np.linspace(0.0, 1.0, 201)
@@ -285,13 +305,15 @@ class NominalOperator:
         yaw_damping_nm_s: couple per rad/s of seen platform rotation.
         release_radius_m: the person lets go within this distance of the last pose.
         creep_speed_m_s: the slowest the person walks before the destination.
+        twist: turn the part toward the walking direction at bends (step 6) instead of only damping
+            its rotation.
     """
 
     def __init__(self, subject: Subject, path: Any, lane_half_width_m: float, *,
                  admittance_m_s_per_n: float = 1.0 / 100.0,
                  grip_offset_m: tuple[float, float] = (0.0, 0.0),
                  max_couple_nm: float = 30.0, yaw_damping_nm_s: float = 20.0,
-                 release_radius_m: float = 0.08, creep_speed_m_s: float = 0.2) -> None:
+                 release_radius_m: float = 0.08, creep_speed_m_s: float = 0.2, twist: bool = False) -> None:
         if not (math.isfinite(lane_half_width_m) and lane_half_width_m > 0.0):
             raise ConfigError("<NominalOperator>", "lane_half_width_m", lane_half_width_m, "> 0 [m]")
         if not admittance_m_s_per_n > 0.0:
@@ -313,6 +335,7 @@ class NominalOperator:
         self._bend_v = [(sb, math.sqrt(s.lateral_accel_m_s2 * self._bend_radius(phi, kappa)))
                         for sb, phi in self.geometry.bends]
         self._rng = np.random.default_rng(s.seed)
+        self.turner = PartTurner(turn_habit(s.seed, max_couple_nm), enabled=twist)
         self._hist: deque[_Seen] = deque()
         self._progress_m = 0.0
         self._integral = np.zeros(2)
@@ -328,6 +351,7 @@ class NominalOperator:
     # -------------------------------------------------------------------------------
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.subject.seed)
+        self.turner.reset()
         self._hist.clear()
         self._progress_m = 0.0
         self._integral[:] = 0.0
@@ -418,7 +442,10 @@ class NominalOperator:
         # into the base frame of the true (current) pose: the hands are on the part
         fx = c * fx_m + s * fy_m
         fy = -s * fx_m + c * fy_m
-        mz = -self.yaw_damping * seen.wz
+        if self.turner.enabled:
+            mz = self.turner.couple(dt, math.atan2(uy, ux), syaw, seen.wz)
+        else:
+            mz = -self.yaw_damping * seen.wz
         tz = mz - (self.grip[0] * fy - self.grip[1] * fx)
         tz = min(max(tz, -self.max_couple_nm), self.max_couple_nm)
         return (fx, fy, tz)

@@ -62,8 +62,20 @@ Design choices (determinism):
   every run reports the pose error of what the controller saw and the drift of odometry alone.
   ``warmup_s``: simulated time the platform stands (no Start, operator not pushing) while the
   source takes its first external poses, as on the robot between power-on and Start.
-* Seeds: the subject (``draw_subjects(seed, 1)``) or the adversarial operator, the torque noise of
-  the simulated arms and the localization noise all derive from ``seed``.
+* Seeds: the subject (``draw_subjects(seed, 1)`` / ``draw_guided_subjects(seed, 1)``) or the adversarial
+  operator, the torque noise of the simulated arms, the localization noise and the disturbances all
+  derive from ``seed``.
+* **Operators** (:data:`OPERATORS`): ``"nominal"`` knows the path and d (path-aware pure pursuit,
+  :mod:`~iiwa_comanip.sim.operator`); ``"guided"`` knows only the robot's cues, the destination once in
+  sight and what it feels (:mod:`~iiwa_comanip.sim.guided`; its cues are the controller's last cycle,
+  read as the projector and the LEDs show them, ``arrow=False``: the projector off); ``"adversarial"``
+  pushes at random. The guided person's tablet actions (select a profile once the destination is in
+  sight: ``destination_profile``; cancel when giving up) are carried out before the next cycle.
+* **Disturbances** (:mod:`~iiwa_comanip.sim.disturbances`, for every operator): the simulated arms carry
+  tools that differ from the tool files by a drawn error (``tool_error``), the torque sensors add noise
+  and a constant offset, the arm link delays each datagram by ``arm_latency_s`` (whole cycles) and loses
+  it with probability ``arm_loss`` (barrier A waits for the datagrams actually sent), and the nominal and
+  guided operators turn the part at bends (``twist``).
 
 Pose scores (from Start to the end of the run, every cycle): ``max_pose_error_m`` distance of the
 pose the controller saw to the true position (``max_pose_error_t_s`` when, since Start);
@@ -72,8 +84,12 @@ pose the controller saw to the true position (``max_pose_error_t_s`` when, since
 Scores (Tables 1-2 of the paper): ``time_s`` from Start to ARRIVED; the deviation statistics over
 the 15 Hz samples from Start to ARRIVED (``mean``, population ``std``); ``max_deviation_m`` is the
 maximum over EVERY cycle of the run (including the stop after ARRIVED), so the lane check
-``max_deviation_m <= d + 0.01`` is not blind between samples. ``final_distance_m``: distance of the
-TRUE position at the end of the run (``settle_s`` after ARRIVED) to the last pose of the route.
+``max_deviation_m <= d + 0.01`` is not blind between samples. While co-manipulating, every cycle:
+``wall_contact_s`` the time the true position is within :data:`WALL_CONTACT_M` of the lane border
+(deviation >= d - 1 cm), ``peak_force_n`` the largest planar force the operator applied [N],
+``max_heading_change_deg`` the largest turn of the platform from its start heading.
+``final_distance_m``: distance of the TRUE position at the end of the run (``settle_s`` after ARRIVED)
+to the last pose of the route.
 """
 
 from __future__ import annotations
@@ -109,15 +125,20 @@ if TYPE_CHECKING:
     from iiwa_comanip.runtime.supervisor import Fault
     from iiwa_comanip.sim.arms import SimulatedArms
     from iiwa_comanip.sim.mock_hardware import MockDevices
+    from iiwa_comanip.sim.disturbances import ArmLinkChannel, ToolErrorName
+    from iiwa_comanip.sim.guided import GuidedSubject
     from iiwa_comanip.sim.operator import Operator, Subject
     from iiwa_comanip.sim.plant import PlatformPlant
 
 log = logging.getLogger(__name__)
 
 __all__ = ["SimClock", "CountingVirtualBus", "SimLocalization", "SimOptions", "SimResult", "Simulation",
-           "simulate", "SIM_TIMING", "LOCKSTEP_T0_S", "OPERATORS", "POSE_SOURCES", "LANE_TOLERANCE_M"]
+           "simulate", "SIM_TIMING", "LOCKSTEP_T0_S", "OPERATORS", "POSE_SOURCES", "LANE_TOLERANCE_M",
+           "WALL_CONTACT_M"]
 
-OPERATORS = ("nominal", "adversarial")
+OPERATORS = ("nominal", "guided", "adversarial")
+#: a cycle counts as wall contact when the true position is this close to the lane border [m]
+WALL_CONTACT_M = 0.01
 #: what the controller's pose comes from (see the module docstring)
 PoseSourceName = Literal["plant", "odometry", "external", "fused"]
 POSE_SOURCES: tuple[PoseSourceName, ...] = ("plant", "odometry", "external", "fused")
@@ -315,6 +336,10 @@ class SimOptions:
     and latency, ``localization_rate_hz`` rate of the external poses [Hz];
     ``pose_source`` one of :data:`POSE_SOURCES`; ``slip`` fraction of the twist lost to wheel slip
     in [0, 1); ``warmup_s`` simulated time standing before Start [s] (module docstring).
+    Disturbances: ``tool_error`` one of :data:`~iiwa_comanip.sim.disturbances.TOOL_ERRORS`;
+    ``arm_latency_s`` [s] (rounded to whole cycles) and ``arm_loss`` (fraction in [0, 1)) of the arm
+    link; ``twist`` the operator turns the part at bends. Guided operator: ``arrow`` the projector shows
+    the arrow; ``destination_profile`` the profile it selects once the destination is in sight.
     """
 
     path: str | FsPath = "paper_route"
@@ -325,7 +350,7 @@ class SimOptions:
     max_time_s: float = 180.0
     realtime: bool = False
     profile: str | None = None
-    subject: Subject | None = None
+    subject: Subject | GuidedSubject | None = None
     settle_s: float = 1.0
     torque_noise_nm: float = 0.2
     torque_bias_nm: float = 0.05
@@ -336,6 +361,12 @@ class SimOptions:
     pose_source: PoseSourceName = "plant"
     slip: float = 0.0
     warmup_s: float = 0.0
+    tool_error: ToolErrorName = "calibrated"
+    arm_latency_s: float = 0.005
+    arm_loss: float = 0.005
+    twist: bool = True
+    arrow: bool = True
+    destination_profile: str | None = None
 
     @property
     def localization_sigma_yaw_rad(self) -> float:
@@ -357,6 +388,14 @@ class SimOptions:
             raise ConfigError("--pose-source", "pose_source", self.pose_source, f"one of {', '.join(POSE_SOURCES)}")
         if not (isinstance(self.slip, (int, float)) and 0.0 <= self.slip < 1.0):
             raise ConfigError("--slip", "slip", self.slip, "a fraction in [0, 1)")
+        from iiwa_comanip.sim.disturbances import TOOL_ERRORS
+
+        if self.tool_error not in TOOL_ERRORS:
+            raise ConfigError("--tool-error", "tool_error", self.tool_error, f"one of {', '.join(TOOL_ERRORS)}")
+        if not (isinstance(self.arm_loss, (int, float)) and 0.0 <= self.arm_loss < 1.0):
+            raise ConfigError("--arm-link", "arm_loss", self.arm_loss, "a fraction in [0, 1)")
+        if not (isinstance(self.arm_latency_s, (int, float)) and 0.0 <= self.arm_latency_s <= 0.5):
+            raise ConfigError("--arm-link", "arm_latency_s", self.arm_latency_s, "in [0, 0.5] [s]")
         if not (math.isfinite(self.localization_rate_hz) and self.localization_rate_hz > 0):
             raise ConfigError("--localization", "localization_rate_hz", self.localization_rate_hz,
                               "a finite number > 0 [Hz]")
@@ -405,6 +444,11 @@ class SimResult:
     max_odometry_drift_m: float = 0.0
     final_odometry_drift_m: float = 0.0
     final_distance_m: float = math.nan
+    wall_contact_s: float = 0.0
+    peak_force_n: float = 0.0
+    max_heading_change_deg: float = 0.0
+    arm_datagrams_lost: int = 0
+    operator_requests: list[str] = field(default_factory=list)
     deviation_samples_m: list[float] = field(default_factory=list)
     samples: list[tuple[float, float, float, float, float, str]] = field(default_factory=list)
     path_xy: list[tuple[float, float]] = field(default_factory=list)
@@ -425,6 +469,9 @@ class SimResult:
             "max_odometry_drift_m": self.max_odometry_drift_m,
             "final_odometry_drift_m": self.final_odometry_drift_m,
             "final_distance_m": self.final_distance_m,
+            "wall_contact_s": self.wall_contact_s, "peak_force_n": self.peak_force_n,
+            "max_heading_change_deg": self.max_heading_change_deg, "arm_datagrams_lost": self.arm_datagrams_lost,
+            "operator_requests": self.operator_requests,
         }
 
 
@@ -579,6 +626,7 @@ class Simulation:
                 recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
             self._prime(rig, clock, barriers, world, t0, controller.params.dt_s)
             scores = _Scores(self.path, world, arms, cfg.recorder.rate_hz, recorder, progress)
+            scores.d = float(self.options.lane_half_width_m)
             k, start_k = self._lockstep(controller, runtime, rig, clock, barriers, world, sender, scores, t0)
             result = self._result(scores, world, barriers, k, start_k, controller.params.dt_s, out_dir)
         finally:
@@ -599,7 +647,9 @@ class Simulation:
         import numpy as np
 
         from iiwa_comanip.sim.arms import PartParams, SimulatedArms
-        from iiwa_comanip.sim.operator import AdversarialOperator, NominalOperator, draw_subjects
+        from iiwa_comanip.sim.disturbances import ArmLinkChannel, plant_tools
+        from iiwa_comanip.sim.guided import Cues, GuidedOperator, GuidedSubject, draw_guided_subjects
+        from iiwa_comanip.sim.operator import AdversarialOperator, NominalOperator, Subject, draw_subjects
         from iiwa_comanip.sim.plant import LocalizationParams, PlatformParams, PlatformPlant
 
         opt = self.options
@@ -608,8 +658,11 @@ class Simulation:
         if profile_name not in controller.profiles:
             raise ConfigError("--profile", "profile", opt.profile, f"one of {', '.join(sorted(controller.profiles))}")
         profile = controller.profiles[profile_name]
+        if opt.destination_profile is not None and opt.destination_profile not in controller.profiles:
+            raise ConfigError("--destination-profile", "destination_profile", opt.destination_profile,
+                              f"one of {', '.join(sorted(controller.profiles))}")
         ss = np.random.SeedSequence(int(opt.seed))
-        rng_arms, rng_loc = (np.random.default_rng(s) for s in ss.spawn(2))
+        rng_arms, rng_loc, rng_tools, rng_link = (np.random.default_rng(s) for s in ss.spawn(4))
         loc = LocalizationParams(latency_s=opt.localization_latency_s, sigma_xy_m=opt.localization_sigma_m,
                                  sigma_yaw_rad=opt.localization_sigma_yaw_rad)
         p0 = self.path.poses[0]
@@ -617,18 +670,35 @@ class Simulation:
         plant = PlatformPlant(PlatformParams.from_geometry(controller.params.geometry), start_pose,
                               slip=float(opt.slip), localization=loc, rng=rng_loc)
         pose_source = self._pose_source(self.config, controller.params.geometry, plant, start_pose)
-        sim_arms = SimulatedArms(controller.model, controller.tools, PartParams(),
+        files = {name: arm.tool_params for name, arm in self.config.robot.arms.items()}
+        tools = plant_tools(controller.tools, files, opt.tool_error, rng_tools)
+        sim_arms = SimulatedArms(controller.model, tools, PartParams(),
                                  torque_noise_nm=opt.torque_noise_nm, torque_bias_nm=opt.torque_bias_nm,
                                  rng=rng_arms)
+        channel = ArmLinkChannel(int(round(opt.arm_latency_s / controller.params.dt_s)), float(opt.arm_loss),
+                                 rng_link, controller.params.dt_s)
         subject_name = ""
+        grip = sim_arms.grip_offset_m
         if opt.operator == "nominal":
-            subject = opt.subject if opt.subject is not None else draw_subjects(int(opt.seed), 1)[0]
+            subject = opt.subject if isinstance(opt.subject, Subject) else draw_subjects(int(opt.seed), 1)[0]
             subject_name = subject.name
             # the robot's admittance as the person feels it: eq. 8-9 on the mean of the two arms
             admittance = profile.max_speed_m_s / (2.0 * profile.max_force_n)
-            grip = sim_arms.grip_offset_m
             operator: Operator = NominalOperator(subject, self.path, d, admittance_m_s_per_n=admittance,
-                                            grip_offset_m=(float(grip[0]), float(grip[1])))
+                                                 grip_offset_m=(float(grip[0]), float(grip[1])), twist=opt.twist)
+        elif opt.operator == "guided":
+            gsub = (opt.subject if isinstance(opt.subject, GuidedSubject)
+                    else draw_guided_subjects(int(opt.seed), 1)[0])
+            subject_name = gsub.name
+            show_arrow = bool(opt.arrow)
+
+            def cues() -> Cues | None:
+                return Cues.from_outputs(controller.last_output, arrow=show_arrow)
+
+            end = self.path.poses[-1]
+            operator = GuidedOperator(gsub, (float(end[0]), float(end[1])), cues,
+                                      grip_offset_m=(float(grip[0]), float(grip[1])), twist=opt.twist,
+                                      destination_profile=opt.destination_profile)
         else:
             s = self.config.safety
             # up to the saturation of the force mapping on both arms, below the supervisor's limit
@@ -636,7 +706,8 @@ class Simulation:
                                                                           1.6 * s.max_force_n),
                                            max_torque_nm=2.0 * profile.max_torque_nm)
         scored = pose_source if isinstance(pose_source, _ScoredPose) else None
-        return _World(plant, pose_source, scored, sim_arms, operator, subject_name, len(controller.arms))
+        return _World(plant, pose_source, scored, sim_arms, operator, subject_name, len(controller.arms), channel,
+                      start_pose[2])
 
     def _prime(self, rig: _Rig, clock: SimClock, barriers: _Barriers, world: _World, t0: float, dt: float) -> None:
         """The priming exchange at ``T0`` (fresh TPDOs on the simulated clock before the first cycle), then
@@ -682,6 +753,7 @@ class Simulation:
             # 1. the world (seq = k)
             tau = (k - start_k) * dt if start_k is not None else None
             self._step_world(world, rig, barriers, sender, k, t, dt, tau)
+            self._tablet(controller, world, scores)
             # 2. the controller cycle
             out = runtime.cycle(t)
             if start_k is None and k > warmup_k:   # Start once the controller has seen the pose
@@ -708,20 +780,39 @@ class Simulation:
         return k, start_k
 
     @staticmethod
+    def _tablet(controller: Controller, world: _World, scores: _Scores) -> None:
+        """The guided person's tablet actions of this cycle (select a profile, cancel), as the daemon would
+        carry out UI commands between two cycles."""
+        from iiwa_comanip.sim.guided import GuidedOperator
+
+        op = world.operator
+        if not isinstance(op, GuidedOperator):
+            return
+        for req in op.take_requests():
+            scores.requests.append(f"{req.kind}:{req.value}")
+            if req.kind == "profile":
+                controller.set_profile(req.value)
+            elif req.kind == "cancel":
+                controller.cancel(req.value)
+
+    @staticmethod
     def _step_world(world: _World, rig: _Rig, barriers: _Barriers, sender: ArmLinkSender, seq: int, t: float,
                     dt: float,
                     tau: float | None) -> None:
         """Step 1 of a cycle: the plant on the mock drives' wheel velocities, the operator's wrench
-        (``tau`` [s] since Start; None before it: nobody pushes), the arm samples over UDP, barrier A."""
+        (``tau`` [s] since Start; None before it: nobody pushes), the arm samples through the arm link's
+        latency and loss over UDP, barrier A (for the datagrams sent)."""
         plant = world.plant
         plant.step(dt, tuple(rig.mock.velocity_rad_s(n) for n in barriers.node_ids))
         wrench = (0.0, 0.0, 0.0)
         if tau is not None:
             wrench = world.operator.wrench(tau, plant.true_pose, plant.true_twist)
+        world.last_force_n = math.hypot(wrench[0], wrench[1])
         received0 = rig.link.stats.received
-        for arm, (q, torques) in world.sim_arms.sample(wrench).items():
-            sender.send(arm, seq, t, q, torques)
-        barriers.wait_arms(rig.link, received0, world.n_arms, t)
+        due = world.channel.send(seq, world.sim_arms.sample(wrench), t)
+        for dg in due:
+            sender.send(dg.arm, dg.seq, dg.t_s, dg.q, dg.tau)
+        barriers.wait_arms(rig.link, received0, len(due), t)
 
     def _result(self, scores: _Scores, world: _World, barriers: _Barriers, k: int, start_k: int | None,
                 dt: float, out_dir: str | FsPath | None) -> SimResult:
@@ -743,6 +834,9 @@ class Simulation:
             max_odometry_drift_m=float(scores.max_odom), final_odometry_drift_m=float(scores.odom_drift),
             final_distance_m=math.hypot(world.plant.true_pose[0] - self.path.poses[-1][0],
                                         world.plant.true_pose[1] - self.path.poses[-1][1]),
+            wall_contact_s=float(scores.wall_contact_s), peak_force_n=float(scores.peak_force_n),
+            max_heading_change_deg=math.degrees(scores.max_turn), arm_datagrams_lost=world.channel.lost,
+            operator_requests=list(scores.requests),
             deviation_samples_m=list(scores.devs), samples=scores.samples,
             path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
             run_dir=str(out_dir) if out_dir is not None else None)
@@ -759,6 +853,9 @@ class _World:
     operator: Operator
     subject_name: str
     n_arms: int                         #: datagrams per cycle (one per arm of the controller)
+    channel: ArmLinkChannel              #: the arm link's latency and loss
+    start_yaw: float                    #: the platform's heading at the start [rad]
+    last_force_n: float = 0.0           #: planar force of the operator's last wrench [N]
 
 
 class _Barriers:
@@ -848,6 +945,12 @@ class _Scores:
         self.arrived_tau: float | None = None
         self.end_tau: float | None = None
         self._next_sample = 0
+        self.d = float("inf")               #: the lane half-width (set by the simulation) [m]
+        self.wall_contact_s = 0.0
+        self.peak_force_n = 0.0
+        self.max_turn = 0.0
+        self.requests: list[str] = []
+        self._last_tau: float | None = None
 
     def note_fault(self, fault: Fault | None, t0: float, start_offset_s: float) -> None:
         """Each distinct fault once, its time since Start (``start_offset_s``: Start's cycle time after ``t0``)."""
@@ -870,6 +973,13 @@ class _Scores:
         dev = self.path.distance_to(x, y)
         if dev > self.max_dev:
             self.max_dev = dev
+        step = 0.0 if self._last_tau is None else tau - self._last_tau
+        self._last_tau = tau
+        if self.state is ControllerState.COMANIPULATING:
+            if dev >= self.d - WALL_CONTACT_M:
+                self.wall_contact_s += step
+            self.peak_force_n = max(self.peak_force_n, self.world.last_force_n)
+            self.max_turn = max(self.max_turn, abs(math.remainder(yaw - self.world.start_yaw, math.tau)))
         self._pose_errors(tau, x, y, yaw)
         state = self.state
         if self.arrived_tau is None and tau * self.rate_hz >= self._next_sample - 1e-9:
