@@ -20,14 +20,26 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path as FsPath
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
+from iiwa_comanip.errors import ConfigError
+from iiwa_comanip.sim.compare import CONDITIONS, sharp_bend_share
+from iiwa_comanip.sim.stats import cluster_bootstrap
+
 if TYPE_CHECKING:
+    from iiwa_comanip.layers.path import Path
     from iiwa_comanip.runtime.config import Config
+    from iiwa_comanip.sim.compare import ComparisonStats, Finding
+    from iiwa_comanip.sim.guided import GuidedSubject
+    from iiwa_comanip.sim.simulate import SimResult
 
 __all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "GroupStats", "group_stats", "table1", "table2", "write_tables",
-           "markdown_report", "run_experiment", "ROUTE_LABELS"]
+           "markdown_report", "run_experiment", "ROUTE_LABELS", "RunSpec", "ExperimentResult", "plan_runs",
+           "write_outputs", "WALL_CONTACT_M"]
+
+#: a run's max deviation "reaches d" within this [m] (the simulator's wall-contact band)
+WALL_CONTACT_M = 0.01
 
 ROUTE_LABELS = {"forward": "shelf->insp", "reverse": "insp->shelf"}
 
@@ -156,38 +168,279 @@ def markdown_report(t1: dict[tuple[float, str], GroupStats], t2: dict[float, Gro
     return "\n".join(lines) + "\n"
 
 
+# ------------------------------------------------------------------------------------------ runs
+@dataclass(frozen=True)
+class RunSpec:
+    """One simulated run of the experiment: a subject on a route under a condition (:mod:`.compare`)."""
+
+    index: int
+    condition: str
+    subject_index: int
+    subject: GuidedSubject
+    route: str
+    seed: int
+    lane_half_width_m: float
+    arrow: bool
+    lane_mode: str
+    destination_profile: str | None
+    path: str
+    max_time_s: float
+    run_dir: str | None
+
+
+@dataclass
+class ExperimentResult:
+    """What :func:`run_experiment` measured: ``runs[condition][(subject index, route)]`` (SimResults), the
+    comparisons' statistics and the findings, the wall time and the worker count."""
+
+    runs: dict[str, dict[tuple[int, str], SimResult]]
+    stats: dict[str, ComparisonStats]
+    findings: list[Finding]
+    wall_time_s: float
+    jobs: int
+
+    def all_runs(self) -> list[SimResult]:
+        return [r for by_key in self.runs.values() for r in by_key.values()]
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(config_file: str) -> None:
+    """Each worker process loads the config and the Pinocchio model once."""
+    from iiwa_comanip.runtime.config import load_config
+    from iiwa_comanip.runtime.controller import build_controller
+
+    config = load_config(config_file)
+    _WORKER["config"] = config
+    _WORKER["model"] = build_controller(config).model
+
+
+def _run(spec: RunSpec) -> tuple[int, SimResult]:
+    """One run in this process with the worker's config and model (``_worker_init`` or the caller's)."""
+    import dataclasses
+
+    from iiwa_comanip.runtime.controller import build_controller
+    from iiwa_comanip.sim.simulate import SimOptions, simulate
+
+    config = _WORKER["config"]
+    if spec.lane_mode != config.paths.lane_mode:
+        config = dataclasses.replace(config, paths=dataclasses.replace(config.paths, lane_mode=spec.lane_mode))
+    opts = SimOptions(path=spec.path, lane_half_width_m=spec.lane_half_width_m, operator="guided", seed=spec.seed,
+                      route=spec.route, max_time_s=spec.max_time_s, subject=spec.subject, arrow=spec.arrow,
+                      destination_profile=spec.destination_profile)
+    res = simulate(config, opts, spec.run_dir, controller=build_controller(config, model=_WORKER["model"]))
+    res.deviation_samples_m = list(res.deviation_samples_m)
+    return spec.index, res
+
+
+def plan_runs(out_dir: str | FsPath | None, conditions: Sequence[str], subjects: Sequence[GuidedSubject], *,
+              path: str, seed: int, widths: Sequence[float], routes: Sequence[str], max_time_s: float) -> list[RunSpec]:
+    """Every run: condition x subject x route; subject ``i`` has seed ``1000·seed + i`` in every condition and
+    on both routes (the pairing of the comparisons)."""
+    specs: list[RunSpec] = []
+    for cname in conditions:
+        cond = CONDITIONS[cname]
+        for i, subject in enumerate(subjects):
+            for route in routes:
+                run_dir = (str(FsPath(out_dir) / "runs" / cname / f"{subject.name}-{route}")
+                           if out_dir is not None else None)
+                specs.append(RunSpec(len(specs), cname, i, subject, route, 1000 * seed + i,
+                                     float(widths[cond.width_index]), cond.arrow, cond.lane_mode,
+                                     cond.destination_profile, path, max_time_s, run_dir))
+    return specs
+
+
 def run_experiment(config: Config, out_dir: str | FsPath, *, path: str = "paper_route", seed: int = 0,
                    n_subjects: int = 5, widths: Sequence[float] = (0.25, 0.5),
                    routes: Sequence[str] = ("forward", "reverse"), max_time_s: float = 180.0,
-                   on_run: Callable[[int, int, Any], None] | None = None, keep_runs: bool = True) -> list[Any]:
-    """All runs of the protocol; writes ``runs/<subject>-<route>-d<d>/`` (if ``keep_runs``), the
-    tables, ``experiment.md`` and ``figure8.png`` to ``out_dir``; returns the results."""
-    from iiwa_comanip.runtime.controller import build_controller
-    from iiwa_comanip.sim.figures import figure8
-    from iiwa_comanip.sim.operator import draw_subjects
-    from iiwa_comanip.sim.simulate import SimOptions, simulate
+                   compare: Sequence[str] = (), jobs: int = 1,
+                   on_run: Callable[[int, int, RunSpec, SimResult], None] | None = None,
+                   keep_runs: bool = True) -> ExperimentResult:
+    """The paper's protocol (conditions ``base`` and ``wide``: d = ``widths``) and the comparisons ``compare``
+    (names of :data:`~iiwa_comanip.sim.compare.COMPARISONS`), all with the cue-following operator.
 
+    Writes to ``out_dir``: ``runs/<condition>/<subject>-<route>/`` (if ``keep_runs``), ``runs.csv``,
+    ``table1.csv``, ``table2.csv``, ``compare.csv`` (with comparisons), ``experiment.md``, ``figure8.png`` and
+    ``compare.png`` (with comparisons). ``jobs`` > 1 runs that many worker processes (at most 2 on the
+    shipped machine); each loads ``config.file`` (a config changed in memory needs ``jobs = 1``). The
+    results do not depend on ``jobs``: every run is deterministic for its seed.
+    """
+    import time
+
+    from iiwa_comanip.sim.compare import COMPARISONS, compare as compare_stats, conditions_for, findings
+    from iiwa_comanip.sim.guided import draw_guided_subjects
+
+    if len(widths) != 2:
+        raise ConfigError("--widths", "widths", widths, "two lane half-widths [m]: narrow,wide")
+    wall0 = time.monotonic()
     out = FsPath(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    subjects = draw_subjects(seed, n_subjects)
-    model = build_controller(config).model        # Pinocchio loaded once, a fresh controller per run
-    plan = [(s, i, route, d) for i, s in enumerate(subjects) for d in widths for route in routes]
-    results = []
-    for n, (subject, i, route, d) in enumerate(plan):
-        run_dir = out / "runs" / f"{subject.name}-{route}-d{d:g}" if keep_runs else None
-        opts = SimOptions(path=path, lane_half_width_m=d, operator="nominal", seed=seed * 1000 + i,
-                          route=route, max_time_s=max_time_s, subject=subject)
-        res = simulate(config, opts, run_dir, controller=build_controller(config, model=model))
-        results.append(res)
-        if on_run is not None:
-            on_run(n + 1, len(plan), res)
-    t1, t2 = table1(results), table2(results)
+    subjects = draw_guided_subjects(seed, n_subjects)
+    conditions = conditions_for(list(compare))
+    specs = plan_runs(out if keep_runs else None, conditions, subjects, path=path, seed=seed, widths=widths,
+                      routes=routes, max_time_s=max_time_s)
+    done: dict[int, SimResult] = {}
+    jobs = max(1, min(int(jobs), len(specs)))
+    if jobs == 1:
+        from iiwa_comanip.runtime.controller import build_controller
+
+        _WORKER["config"] = config
+        _WORKER["model"] = build_controller(config).model
+        for spec in specs:
+            i, res = _run(spec)
+            done[i] = res
+            if on_run is not None:
+                on_run(len(done), len(specs), spec, res)
+    else:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")        # canopen and the sockets use threads: no fork
+        with ctx.Pool(jobs, initializer=_worker_init, initargs=(str(config.file),)) as pool:
+            for i, res in pool.imap_unordered(_run, specs):
+                done[i] = res
+                if on_run is not None:
+                    on_run(len(done), len(specs), specs[i], res)
+    runs: dict[str, dict[tuple[int, str], SimResult]] = {c: {} for c in conditions}
+    for spec in specs:
+        runs[spec.condition][(spec.subject_index, spec.route)] = done[spec.index]
+    names = [c.name for c in COMPARISONS if c.name in compare]
+    stats = {c.name: compare_stats(runs, c, seed=seed) for c in COMPARISONS if c.name in names}
+    base_wide = list(runs["base"].values()) + list(runs["wide"].values())
+    reach = cluster_bootstrap(_by_subject(base_wide, lambda r: 1.0 if r.max_deviation_m >= r.lane_half_width_m
+                                           - WALL_CONTACT_M else 0.0), seed=seed)
+    near = sharp_bend_share(base_wide, _sharp_bends(_route_path(config, path)), seed=seed + 1)
+    found = findings(stats, reach=reach, near_bend=near)
+    result = ExperimentResult(runs, stats, found, time.monotonic() - wall0, jobs)
+    write_outputs(result, out, path=path, seed=seed, subjects=subjects, widths=widths, routes=routes, specs=specs)
+    return result
+
+
+def _by_subject(runs: Iterable[SimResult], get: Callable[[SimResult], float]) -> list[list[float]]:
+    groups: dict[str, list[float]] = {}
+    for r in runs:
+        groups.setdefault(r.subject, []).append(get(r))
+    return [groups[k] for k in sorted(groups)]
+
+
+def _route_path(config: Config, path: str) -> Path:
+    from iiwa_comanip.sim.simulate import _resolve_path
+
+    return _resolve_path(config, path)[1]
+
+
+def _sharp_bends(path: Path, sharp_deg: float = 45.0) -> list[tuple[float, float]]:
+    """The positions of the vertices where the path turns by ``sharp_deg`` or more."""
+    xy = [(float(p[0]), float(p[1])) for p in path.simplified.path.poses]
+    out = []
+    for a, b, c in zip(xy, xy[1:], xy[2:]):
+        h0 = math.atan2(b[1] - a[1], b[0] - a[0])
+        h1 = math.atan2(c[1] - b[1], c[0] - b[0])
+        if abs(math.remainder(h1 - h0, math.tau)) >= math.radians(sharp_deg):
+            out.append(b)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ outputs
+_RUN_COLUMNS = ("condition", "subject", "route", "seed", "d_m", "arrow", "lane_mode", "destination_profile",
+                "completed", "end_state", "time_s", "mean_deviation_m", "max_deviation_m", "wall_contact_s",
+                "peak_force_n", "final_distance_m", "lane_excess_m", "max_heading_change_deg", "faults", "requests",
+                "barrier_timeouts")
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "nan" if not math.isfinite(v) else f"{v:.4f}"
+    return str(v)
+
+
+def write_runs_csv(specs: Sequence[RunSpec], results: Mapping[int, SimResult], file: FsPath) -> FsPath:
+    """``runs.csv``: one row per run (the conditions and every score)."""
+    with open(file, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(_RUN_COLUMNS)
+        for sp in specs:
+            r = results[sp.index]
+            w.writerow([_cell(v) for v in (
+                sp.condition, sp.subject.name, sp.route, sp.seed, sp.lane_half_width_m, sp.arrow, sp.lane_mode,
+                sp.destination_profile or "", r.completed, r.end_state, r.time_s, r.mean_deviation_m,
+                r.max_deviation_m, r.wall_contact_s, r.peak_force_n, r.final_distance_m, r.lane_excess_m,
+                r.max_heading_change_deg, " ".join(f["code"] for f in r.faults), " | ".join(r.operator_requests),
+                r.barrier_timeouts)])
+    return file
+
+
+def write_outputs(result: ExperimentResult, out: FsPath, *, path: str, seed: int, subjects: Sequence[GuidedSubject],
+                  widths: Sequence[float], routes: Sequence[str], specs: Sequence[RunSpec]) -> None:
+    """The files of :func:`run_experiment` (its docstring)."""
+    from iiwa_comanip.sim.compare import comparison_markdown, comparison_rows, findings_markdown
+    from iiwa_comanip.sim.figures import compare_figure, figure8
+
+    by_index = {sp.index: result.runs[sp.condition][(sp.subject_index, sp.route)] for sp in specs}
+    write_runs_csv(specs, by_index, out / "runs.csv")
+    protocol = list(result.runs["base"].values()) + list(result.runs["wide"].values())
+    t1, t2 = table1(protocol), table2(protocol)
     write_tables(t1, t2, out)
-    notes = [f"{n_subjects} simulated subjects (seed {seed}), path `{path}`, both routes, d = "
-             f"{', '.join(f'{d:g}' for d in widths)} m; {len(results)} runs. Time: mean and sample σ over the "
-             "completed runs; deviation: 15 Hz samples of the true platform position pooled over the runs."]
-    (out / "experiment.md").write_text(markdown_report(t1, t2, notes=notes), encoding="utf-8")
-    # Figure 8: the first subject, shelf -> inspection, with both lane widths
-    first = [r for r in results if r.subject == subjects[0].name and r.route == routes[0]]
-    figure8(first or results[:2], out / "figure8.png")
-    return results
+    if result.stats:
+        rows = comparison_rows(result.stats)
+        with open(out / "compare.csv", "w", newline="", encoding="utf-8") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            for row in rows:
+                w.writerow({k: _cell(v) for k, v in row.items()})
+        compare_figure(result.stats, out / "compare.png")
+    first = subjects[0].name
+    pair = [result.runs[c][(0, routes[0])] for c in ("base", "wide")]
+    figure8(pair, out / "figure8.png",
+            titles=[f"{first} {ROUTE_LABELS.get(routes[0], routes[0])}, d = {r.lane_half_width_m:g} m"
+                    + (f": {r.time_s:.1f} s" if r.completed and r.time_s is not None else ": not completed")
+                    for r in pair])
+    every = result.all_runs()
+    worst = max((r.lane_excess_m for r in every), default=0.0)
+    faults = sorted({f["code"] for r in every for f in r.faults})
+    timeouts = sum(r.barrier_timeouts for r in every)
+    n_cond = len(result.runs)
+    cmd = (f"iiwa-comanip experiment --path {path} --seed {seed} --subjects {len(subjects)} "
+           f"--widths {widths[0]:g},{widths[1]:g}"
+           + (f" --compare {','.join(result.stats)}" if result.stats else "") + f" --jobs {result.jobs} --out DIR")
+    labels = {name: CONDITIONS[name].label.replace("narrow d", f"d = {widths[0]:g} m")
+              .replace("wide d", f"d = {widths[1]:g} m") for name in result.runs}
+    notes = [
+        f"`{cmd}`: {len(every)} simulated runs ({n_cond} condition(s) x {len(subjects)} subjects x "
+        f"{len(routes)} routes) in {result.wall_time_s / 60.0:.1f} min of wall time with {result.jobs} worker "
+        "process(es) on this machine (2 cores, shared).",
+        "",
+        "The subjects are **cue-following** simulated operators (`sim.guided`, `--operator guided`): they know "
+        "only what a person beside the part knows -- the projected arrow of eq. 28 as the projector draws it, "
+        "the LEDs, the destination once in sight (2-4 m) and the lane's walls felt through the part -- with a "
+        "reaction delay of 0.2-0.4 s, noise on the arrow's angle, and their own walking speed, acceleration and "
+        "push limit; they know neither the path, nor d, nor the controller's gain. Every run has the "
+        "disturbances of `sim.disturbances`: tools differing from the tool files by the calibration's spread, "
+        "torque sensor noise (0.2 N·m) and offsets (0.05 N·m), an arm link with 5 ms latency and 0.5 % loss, and "
+        "the part turned at bends. Tables 1-2 come from the conditions `base` and `wide` "
+        f"(d = {widths[0]:g} and {widths[1]:g} m), all {len(subjects)} subjects (the paper: 5). Time: mean and "
+        "sample σ over the completed runs; deviation: 15 Hz samples of the TRUE platform position pooled.",
+    ]
+    md = markdown_report(t1, t2, title="Simulated experiment vs. the paper", notes=notes).rstrip("\n").split("\n")
+    md += ["", "![Figure 8: trajectory percentage and deviation of two transports (guided operator)](figure8.png)", ""]
+    if result.stats:
+        md += ["## A/B comparisons", "",
+               "Pooled mean over the runs with a 95 % bootstrap interval (10 000 resamples of the subjects, both "
+               "routes of a subject together); B − A is the paired difference (same subject, seed and route), "
+               "over the pairs where both sides have a value (time and final distance: completed runs only).",
+               ""]
+        md += comparison_markdown(result.stats, labels)
+        md += ["![A/B: paired differences with their 95 % intervals](compare.png)", ""]
+    md += ["## The paper's findings", "",
+           "Reproduced: the deciding interval excludes 0 on the paper's side; contradicted: it excludes 0 on the "
+           "other side; not reproduced: it contains 0 (no evidence either way at this sample size).", ""]
+    md += findings_markdown(result.findings)
+    md += ["## Checks", "",
+           f"- Largest excursion of the true platform position beyond the lane, every 5 ms cycle of every run: "
+           f"{worst * 1000:.1f} mm (must hold: at most 10 mm).",
+           f"- Faults latched: {', '.join(faults) or 'none'}; barrier timeouts (a run no longer guaranteed "
+           f"reproducible): {timeouts}.",
+           ""]
+    (out / "experiment.md").write_text("\n".join(md), encoding="utf-8")

@@ -3,6 +3,7 @@
 * :func:`run_figure`: one run, like the paper's Figure 8 (trajectory percentage and deviation from
   the nominal path over time), with the top view of the path, the lane and the true trajectory.
 * :func:`figure8`: several runs side by side, the paper's Figure 8 layout (one column per run).
+* :func:`compare_figure`: the A/B comparisons, paired differences with their intervals (a forest plot).
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ from __future__ import annotations
 import math
 from pathlib import Path as FsPath
 from typing import Any
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
-__all__ = ["run_figure", "figure8", "lane_outline"]
+__all__ = ["run_figure", "figure8", "lane_outline", "compare_figure"]
 
 
 def _pyplot() -> Any:
@@ -100,6 +101,49 @@ def figure8(results: Sequence[Any], file: str | FsPath, titles: Sequence[str] | 
         title = titles[i] if titles else (f"{r.subject} {r.route}, d = {r.lane_half_width_m:g} m"
                                            + (f": {r.time_s:.1f} s" if r.completed else ""))
         _plot_time_series(axes[0][i], axes[1][i], r, title)
+    fig.tight_layout()
+    out = FsPath(file)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def compare_figure(stats: Mapping[str, Any], file: str | FsPath,
+                   metrics: Sequence[str] = ("completed", "time_s", "mean_deviation_m", "max_deviation_m",
+                                             "wall_contact_s", "peak_force_n")) -> FsPath:
+    """The A/B results: per metric a panel with one row per comparison, the paired difference B − A and its
+    95 % interval (``stats``: name -> :class:`~iiwa_comanip.sim.compare.ComparisonStats`)."""
+    from iiwa_comanip.sim.compare import METRICS
+
+    plt = _pyplot()
+    by_name = {m.name: m for m in METRICS}
+    names = list(stats)
+    cols = 3
+    rows = int(math.ceil(len(metrics) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 0.55 * len(names) * rows + 1.6 * rows),
+                             squeeze=False)
+    for k, metric in enumerate(metrics):
+        ax = axes[k // cols][k % cols]
+        m = by_name[metric]
+        ys = list(range(len(names)))[::-1]
+        for y, name in zip(ys, names):
+            iv = stats[name].diff[metric]
+            if not math.isfinite(iv.mean):
+                ax.text(0.0, y, "n/a", ha="center", va="center", fontsize=8, color="0.4")
+                continue
+            side = iv.excludes_zero()
+            color = "tab:blue" if side > 0 else ("tab:red" if side < 0 else "0.35")
+            ax.errorbar([iv.mean], [y], xerr=[[iv.mean - iv.lo], [iv.hi - iv.mean]], fmt="o", color=color,
+                        capsize=3, ms=4, lw=1.2)
+        ax.axvline(0.0, color="k", lw=0.8, ls="--")
+        ax.set_yticks(ys)
+        ax.set_yticklabels(names if k % cols == 0 else [""] * len(names), fontsize=8)
+        ax.set_title(f"{m.label}" + (f" [{m.unit}]" if m.unit else ""), fontsize=9)
+        ax.grid(alpha=0.3, axis="x")
+        ax.tick_params(axis="x", labelsize=8)
+    for k in range(len(metrics), rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.suptitle("A/B: paired difference B − A (same subjects and seeds), 95 % bootstrap interval", fontsize=10)
     fig.tight_layout()
     out = FsPath(file)
     fig.savefig(out, dpi=110)
