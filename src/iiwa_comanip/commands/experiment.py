@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     def on_run(n: int, total: int, spec: RunSpec, res: SimResult) -> None:
         if args.quiet:
             return
-        status = f"{res.time_s:6.2f} s" if res.completed and res.time_s is not None else f"NOT completed ({res.end_state})"
+        done = res.completed and res.time_s is not None
+        status = f"{res.time_s:6.2f} s" if done else f"NOT completed ({res.end_state})"
         print(f"[{n:3d}/{total}] {spec.condition:13s} {res.subject:4s} {res.route:7s} d = {res.lane_half_width_m:<4g}: "
               f"{status}, max dev {res.max_deviation_m:.3f} m, mean {res.mean_deviation_m:.3f} m, wall "
               f"{res.wall_contact_s:.1f} s, push {res.peak_force_n:.0f} N ({res.wall_time_s:.1f} s wall)",

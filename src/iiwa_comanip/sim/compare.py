@@ -256,50 +256,94 @@ def findings(stats: Mapping[str, ComparisonStats], reach: Interval | None = None
             "interval lies above 0.5", near_bend, "", 2, "reproduced" if ok else "not reproduced",
             "an arrow-guided subject leaves the centre line mostly where the arrow's target jumps to the next leg "
             "(the sharp bend) and where the destination comes in sight."))
+    def sign(st: ComparisonStats, metric: str, route: str) -> int:
+        iv = st.by_route[metric].get(route)
+        return iv.excludes_zero() if iv is not None else 0
+
+    def w_f2(v: str, st: ComparisonStats) -> str:
+        head = "Per route " + by_route(st, "mean_deviation_m") + ". "
+        if v == "reproduced":
+            return head + ("The wider lane leaves more room where the subjects leave the centre line: the overshoot "
+                           "at the sharp bend and the cut toward the destination in sight; on the straights the "
+                           "arrow keeps them near the path whatever d.")
+        return head + ("Guided by the arrow, the subjects stay near the path whatever d; the lane width shows only "
+                       "where they reach the border, too seldom here to move the mean.")
+
+    def w_f3(v: str, st: ComparisonStats) -> str:
+        return ("Mean deviation / d per route " + by_route(st, "relative_deviation") + ". "
+                + ("The arrow, not the walls, keeps the subjects near the path: doubling d does not double the "
+                   "deviation." if v == "reproduced" else
+                   "The subjects use the wider lane in proportion: the deviation scales with d."))
+
+    def w_f4(v: str, st: ComparisonStats) -> str:
+        head = "Per route " + by_route(st, "time_s") + ". "
+        fwd, rev = sign(st, "time_s", "forward"), sign(st, "time_s", "reverse")
+        parts = []
+        if fwd < 0 or rev < 0:
+            parts.append("where the wide lane saves time, the subject heads for the destination once in sight and "
+                         "cuts the last sharp bend (the forward route ends 1.6 m after it), which the narrow lane "
+                         "turns into a slide along its wall")
+        if fwd > 0 or rev > 0:
+            parts.append("where it costs time, the sharp bend comes first (the reverse route starts 1.6 m before "
+                         "it, the destination out of sight): the arrow never points past a sharp bend, nothing is "
+                         "cut, and a wider lane lets the overshoot at the bend grow before the walls stop it")
+        if not parts:
+            parts.append("the arrow never points past a sharp bend, so a subject who follows it takes the same line "
+                         "whatever d; only the walls differ, and they are seldom reached")
+        text = "; ".join(parts)
+        return head + text[0].upper() + text[1:] + "."
+
+    def w_f5a(v: str, st: ComparisonStats) -> str:
+        return ("Per route " + by_route(st, "wall_contact_s") + ". The walls are reached at the sharp bend and on "
+                "the way to the destination; a wider lane is reached less often there.")
+
+    def w_f5b(v: str, st: ComparisonStats) -> str:
+        return ("Per route " + by_route(st, "peak_force_n") + ". The peak push comes from starting (the learnt push "
+                "overshoots the 8 N per arm dead band) and from pressing along walls; "
+                + ("fewer wall contacts lower it." if v == "reproduced" else
+                   "it depends on the subject far more than on d."))
+
+    def w_f6(v: str, st: ComparisonStats) -> str:
+        return ("Per route " + by_route(st, "mean_deviation_m") + ". Without the arrow the subjects find the way by "
+                "the walls (the part slides along the lane border, the LEDs and the felt motion say where it gives) "
+                "and by the destination once in sight; with it they aim at the next vertex and come back to the "
+                "centre line after the sharp bend.")
+
     add("F2", "mean deviation is lower with d = 0.25 m than with 0.5 m", "sec. 5, Table 2 (0.118 vs 0.163 m)",
-        "width", "mean_deviation_m", 1, "paired difference of the mean deviation, wide - narrow, > 0",
-        lambda v, st: ("per route " + by_route(st, "mean_deviation_m") + ". The wider lane leaves more room "
-                       "where the subjects leave the centre line (the overshoot at the sharp bend, the cut "
-                       "toward the destination); on the straights the arrow keeps them near the path either way."))
+        "width", "mean_deviation_m", 1, "paired difference of the mean deviation, wide - narrow, > 0", w_f2)
     add("F3", "the mean deviation grows much less than the lane (only 0.05 m more for a lane twice as wide)",
         "sec. 5, Table 2 (0.47 d vs 0.33 d)", "width", "relative_deviation", -1,
-        "paired difference of the mean deviation as a fraction of d, wide - narrow, < 0",
-        lambda v, st: ("the arrow, not the walls, keeps the subjects near the path: the lane width enters only "
-                       "where they reach the border."))
+        "paired difference of the mean deviation as a fraction of d, wide - narrow, < 0", w_f3)
     add("F4", "users cover the path in less time with a wider lane", "sec. 5, Table 2 (27.0 vs 23.4 s)",
-        "width", "time_s", -1, "paired difference of the time to ARRIVED, wide - narrow, < 0",
-        lambda v, st: ("per route " + by_route(st, "time_s") + ". Where the wide lane saves time, it is the "
-                       "shortcut toward the destination in sight across the last sharp bend (the forward route "
-                       "ends 1.6 m after it); where the sharp bend comes first (reverse route) a wider lane "
-                       "also lets the overshoot grow, which costs time."))
+        "width", "time_s", -1, "paired difference of the time to ARRIVED, wide - narrow, < 0", w_f4)
     add("F5a", "transport is more comfortable with a greater d: fewer wall contacts", "sec. 5 (conclusion)",
-        "width", "wall_contact_s", -1, "paired difference of the time at the lane border, wide - narrow, < 0",
-        lambda v, st: "per route " + by_route(st, "wall_contact_s") + ".")
+        "width", "wall_contact_s", -1, "paired difference of the time at the lane border, wide - narrow, < 0", w_f5a)
     add("F5b", "transport is more comfortable with a greater d: less push needed", "sec. 5 (conclusion)",
-        "width", "peak_force_n", -1, "paired difference of the peak operator force, wide - narrow, < 0",
-        lambda v, st: ("the peak push is set by starting the 8 N per arm dead band and by the walls; per route "
-                       + by_route(st, "peak_force_n") + "."))
+        "width", "peak_force_n", -1, "paired difference of the peak operator force, wide - narrow, < 0", w_f5b)
     add("F6", "the projected arrows keep the operators close to the path even with wide lanes",
         "sec. 6 (and sec. 5: 'allow them to re-enter the path after sharp bends')", "arrow-wide",
-        "mean_deviation_m", 1, "paired difference of the mean deviation, arrow off - on, wide lane, > 0",
-        lambda v, st: ("without the arrow the subjects find the way by the walls (the part slides along the "
-                       "lane border) and the destination once in sight; per route "
-                       + by_route(st, "mean_deviation_m") + "."))
+        "mean_deviation_m", 1, "paired difference of the mean deviation, arrow off - on, wide lane, > 0", w_f6)
     add("F6b", "the projected arrows keep the operators close to the path (narrow lane)", "sec. 5-6", "arrow",
-        "mean_deviation_m", 1, "paired difference of the mean deviation, arrow off - on, narrow lane, > 0",
-        lambda v, st: "per route " + by_route(st, "mean_deviation_m") + ".")
+        "mean_deviation_m", 1, "paired difference of the mean deviation, arrow off - on, narrow lane, > 0", w_f6)
     add("F7", "the path management layer (eq. 21-27 as written) lets the operators complete the transports",
         "sec. 3.3, sec. 5", "lane-mode", "completed", 1,
         "paired difference of the completion rate, paper mode - projection, >= 0 (the paper's subjects completed "
         "every transport); contradicted if its interval lies below 0",
-        lambda v, st: ("read literally, eq. 23 bounds the L-frame x coordinate (along the segment) by d too: the "
-                       "platform cannot get further than d from the segment's first pose, so the subjects stall "
-                       "on the first segment and give up; the projection reading (slide along the wall) completes."))
+        lambda v, st: ("Read literally, eq. 23 bounds the L-frame x coordinate (along the segment) by d as it "
+                       "bounds y: the platform cannot get further than d from the segment's first pose, so the "
+                       "subjects stall on the first segment and give up; the projection reading (slide along the "
+                       "wall) completes. The paper's robot must have bounded only the lateral coordinate."
+                       if v == "contradicted" else
+                       "Completion rate paper mode " + st.b["completed"].text(2) + "."))
     add("F8", "a positioning profile gives a slower, more precise final approach", "sec. 3.1 (profiles)", "profile",
         "final_distance_m", -1, "paired difference of the final distance to the destination, positioning - transit, "
         "< 0",
-        lambda v, st: ("ARRIVED already needs the platform within the arrival radius and almost stopped (end "
-                       "braking), so both profiles end close; time per route " + by_route(st, "time_s") + "."))
+        lambda v, st: ("Time per route " + by_route(st, "time_s") + "; peak push "
+                       + st.diff["peak_force_n"].text(0, "N") + ". ARRIVED already needs the platform within "
+                       "the arrival radius and almost stopped (end braking), so both profiles end close to the "
+                       "destination; "
+                       + ("the slower profile ends closer." if v == "reproduced" else
+                          "the slower profile does not end measurably closer.")))
     return out
 
 

@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 __all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "GroupStats", "group_stats", "table1", "table2", "write_tables",
            "markdown_report", "run_experiment", "ROUTE_LABELS", "RunSpec", "ExperimentResult", "plan_runs",
-           "write_outputs", "WALL_CONTACT_M"]
+           "write_outputs", "run_specs", "WALL_CONTACT_M"]
 
 #: a run's max deviation "reaches d" within this [m] (the simulator's wall-contact band)
 WALL_CONTACT_M = 0.01
@@ -230,8 +230,35 @@ def _run(spec: RunSpec) -> tuple[int, SimResult]:
                       route=spec.route, max_time_s=spec.max_time_s, subject=spec.subject, arrow=spec.arrow,
                       destination_profile=spec.destination_profile)
     res = simulate(config, opts, spec.run_dir, controller=build_controller(config, model=_WORKER["model"]))
-    res.deviation_samples_m = list(res.deviation_samples_m)
     return spec.index, res
+
+
+def run_specs(config: Config, specs: Sequence[RunSpec], *, jobs: int = 1,
+              on_run: Callable[[int, int, RunSpec, SimResult], None] | None = None) -> dict[int, SimResult]:
+    """Run ``specs`` (``RunSpec.index`` must be its position) in this process (``jobs = 1``, with ``config``)
+    or on ``jobs`` worker processes (each loads ``config.file``); ``on_run(done, total, spec, result)`` as
+    runs finish. Returns ``{index: result}``; each result depends only on its spec (deterministic)."""
+    done: dict[int, SimResult] = {}
+    if jobs <= 1 or len(specs) <= 1:
+        from iiwa_comanip.runtime.controller import build_controller
+
+        _WORKER["config"] = config
+        _WORKER["model"] = build_controller(config).model
+        for spec in specs:
+            i, res = _run(spec)
+            done[i] = res
+            if on_run is not None:
+                on_run(len(done), len(specs), spec, res)
+        return done
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")        # canopen and the sockets use threads: no fork
+    with ctx.Pool(min(jobs, len(specs)), initializer=_worker_init, initargs=(str(config.file),)) as pool:
+        for i, res in pool.imap_unordered(_run, specs):
+            done[i] = res
+            if on_run is not None:
+                on_run(len(done), len(specs), specs[i], res)
+    return done
 
 
 def plan_runs(out_dir: str | FsPath | None, conditions: Sequence[str], subjects: Sequence[GuidedSubject], *,
@@ -280,27 +307,8 @@ def run_experiment(config: Config, out_dir: str | FsPath, *, path: str = "paper_
     conditions = conditions_for(list(compare))
     specs = plan_runs(out if keep_runs else None, conditions, subjects, path=path, seed=seed, widths=widths,
                       routes=routes, max_time_s=max_time_s)
-    done: dict[int, SimResult] = {}
     jobs = max(1, min(int(jobs), len(specs)))
-    if jobs == 1:
-        from iiwa_comanip.runtime.controller import build_controller
-
-        _WORKER["config"] = config
-        _WORKER["model"] = build_controller(config).model
-        for spec in specs:
-            i, res = _run(spec)
-            done[i] = res
-            if on_run is not None:
-                on_run(len(done), len(specs), spec, res)
-    else:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")        # canopen and the sockets use threads: no fork
-        with ctx.Pool(jobs, initializer=_worker_init, initargs=(str(config.file),)) as pool:
-            for i, res in pool.imap_unordered(_run, specs):
-                done[i] = res
-                if on_run is not None:
-                    on_run(len(done), len(specs), specs[i], res)
+    done = run_specs(config, specs, jobs=jobs, on_run=on_run)
     runs: dict[str, dict[tuple[int, str], SimResult]] = {c: {} for c in conditions}
     for spec in specs:
         runs[spec.condition][(spec.subject_index, spec.route)] = done[spec.index]
@@ -397,6 +405,9 @@ def write_outputs(result: ExperimentResult, out: FsPath, *, path: str, seed: int
             titles=[f"{first} {ROUTE_LABELS.get(routes[0], routes[0])}, d = {r.lane_half_width_m:g} m"
                     + (f": {r.time_s:.1f} s" if r.completed and r.time_s is not None else ": not completed")
                     for r in pair])
+    from iiwa_comanip.sim.simulate import SimOptions
+
+    dflt = SimOptions()
     every = result.all_runs()
     worst = max((r.lane_excess_m for r in every), default=0.0)
     faults = sorted({f["code"] for r in every for f in r.faults})
@@ -417,9 +428,11 @@ def write_outputs(result: ExperimentResult, out: FsPath, *, path: str, seed: int
         "the LEDs, the destination once in sight (2-4 m) and the lane's walls felt through the part -- with a "
         "reaction delay of 0.2-0.4 s, noise on the arrow's angle, and their own walking speed, acceleration and "
         "push limit; they know neither the path, nor d, nor the controller's gain. Every run has the "
-        "disturbances of `sim.disturbances`: tools differing from the tool files by the calibration's spread, "
-        "torque sensor noise (0.2 N·m) and offsets (0.05 N·m), an arm link with 5 ms latency and 0.5 % loss, and "
-        "the part turned at bends. Tables 1-2 come from the conditions `base` and `wide` "
+        f"disturbances of `sim.disturbances`: tools differing from the tool files by a drawn error "
+        f"(`{dflt.tool_error}`), torque sensor noise ({dflt.torque_noise_nm:g} N·m) and offsets "
+        f"({dflt.torque_bias_nm:g} N·m std), an arm link with {dflt.arm_latency_s * 1000:g} ms latency and "
+        f"{dflt.arm_loss * 100:g} % loss, and the part turned at bends. Tables 1-2 come from the conditions `base` "
+        "and `wide` "
         f"(d = {widths[0]:g} and {widths[1]:g} m), all {len(subjects)} subjects (the paper: 5). Time: mean and "
         "sample σ over the completed runs; deviation: 15 Hz samples of the TRUE platform position pooled.",
     ]

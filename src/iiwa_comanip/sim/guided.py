@@ -282,7 +282,7 @@ class GuidedOperator:
         self._anchor_t = 0.0
         self._requests: list[Request] = []
         self._crumbs: list[tuple[float, float, float]] = []     # (t, x, y) every 0.5 m walked
-        self._closest = (math.inf, 0.0, math.inf)                # arrow: (closest so far, since t, last distance)
+        self._closest = (math.inf, 0.0, math.inf)                # arrow: (reference distance, since t, last)
         self._hands = (0.0, 0.0, 0.0)           # force (map frame) and couple the hands deliver
         self._asked_profile = False
         self.started = False
@@ -409,13 +409,13 @@ class GuidedOperator:
             why = f"the part did not move for {self.subject.give_up_s:.0f} s"
         cue = seen.cues
         if cue is not None and cue.arrow_distance_m is not None:
-            closest, since, last = self._closest
+            ref, since, last = self._closest
             dist = cue.arrow_distance_m
-            if dist > last + 0.5 or dist < closest - 0.1:       # a new target, or closer to this one
-                closest, since = dist, t
+            if dist > last + 0.5 or dist <= ref - 0.1 + 1e-9:   # a new target, or 0.1 m closer to this one
+                ref, since = dist, t
             elif t - since >= self.subject.give_up_s:
                 why = f"the arrow came no closer for {self.subject.give_up_s:.0f} s"
-            self._closest = (min(closest, dist), since, dist)
+            self._closest = (ref, since, dist)
         if not self._crumbs or math.hypot(x - self._crumbs[-1][1], y - self._crumbs[-1][2]) >= 0.5:
             arrow = seen.cues is not None and seen.cues.arrow_angle_rad is not None
             if not arrow and any(t - tc > 15.0 and math.hypot(x - cx, y - cy) < 0.3 for tc, cx, cy in self._crumbs):
