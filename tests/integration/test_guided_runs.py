@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+import pickle
 from dataclasses import replace
 from pathlib import Path as FsPath
 
@@ -19,7 +20,7 @@ from iiwa_comanip.cli import main
 from iiwa_comanip.pathfile import load_path, save_path
 from iiwa_comanip.resources import config_dir
 from iiwa_comanip.runtime.config import load_config
-from iiwa_comanip.sim.experiment import RunSpec, run_specs
+from iiwa_comanip.sim.experiment import RunFailed, RunSpec, run_specs
 from iiwa_comanip.sim.guided import draw_guided_subjects
 from iiwa_comanip.sim.simulate import LANE_TOLERANCE_M, SimOptions, simulate
 from iiwa_comanip.sim.turning import TurnHabit
@@ -161,3 +162,19 @@ def test_experiment_results_do_not_depend_on_the_worker_count(tmp_path: FsPath) 
                      "--out", str(tmp_path / jobs)]) == 0
     assert (tmp_path / "1" / "runs.csv").read_bytes() == (tmp_path / "2" / "runs.csv").read_bytes()
     assert (tmp_path / "1" / "compare.csv").read_bytes() == (tmp_path / "2" / "compare.csv").read_bytes()
+
+
+def test_a_failing_run_is_reported_not_fatal_and_crosses_the_process_boundary(config, tmp_path: FsPath) -> None:
+    """A run that fails (here: a path file that does not exist) is listed in ``failures``; the others run;
+    the failure reaches the parent from a worker process (picklable), so the pool does not hang."""
+    sub = draw_guided_subjects(0, 1)[0]
+    good = RunSpec(0, "base", 0, sub, "forward", 0, 0.25, True, "projection", None, "straight_demo", 3.0, None)
+    bad = replace(good, index=1, path=str(tmp_path / "missing.toml"))
+    failures: list[RunFailed] = []
+    done = run_specs(config, [good, bad], jobs=2, failures=failures)
+    assert list(done) == [0] and done[0].sim_time_s >= 3.0
+    assert len(failures) == 1 and "base/G1-forward" in str(failures[0]) and "missing.toml" in str(failures[0])
+    again = pickle.loads(pickle.dumps(failures[0]))
+    assert isinstance(again, RunFailed) and str(again) == str(failures[0])
+    with pytest.raises(RunFailed):
+        run_specs(config, [bad], jobs=1)

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
-from iiwa_comanip.errors import ConfigError
+from iiwa_comanip.errors import ComanipError, ConfigError, HardwareError
 from iiwa_comanip.sim.compare import CONDITIONS, sharp_bend_share
 from iiwa_comanip.sim.stats import cluster_bootstrap
 
@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 __all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "GroupStats", "group_stats", "table1", "table2", "write_tables",
            "markdown_report", "run_experiment", "ROUTE_LABELS", "RunSpec", "ExperimentResult", "plan_runs",
-           "write_outputs", "run_specs", "WALL_CONTACT_M"]
+           "write_outputs", "run_specs", "WALL_CONTACT_M", "RunFailed", "ATTEMPTS"]
 
 #: a run's max deviation "reaches d" within this [m] (the simulator's wall-contact band)
 WALL_CONTACT_M = 0.01
@@ -198,6 +198,7 @@ class ExperimentResult:
     findings: list[Finding]
     wall_time_s: float
     jobs: int
+    failed: list[str] = field(default_factory=list)      #: runs that failed every attempt (machine trouble)
 
     def all_runs(self) -> list[SimResult]:
         return [r for by_key in self.runs.values() for r in by_key.values()]
@@ -216,9 +217,28 @@ def _worker_init(config_file: str) -> None:
     _WORKER["model"] = build_controller(config).model
 
 
+class RunFailed(ComanipError):
+    """A run of the experiment failed ``attempts`` times (``reason``: the last error); picklable, so a worker's
+    failure reaches the parent process as it is."""
+
+    def __init__(self, run: str, reason: str, attempts: int = 1) -> None:
+        self.run, self.reason, self.attempts = run, reason, attempts
+        super().__init__(f"experiment run {run}: {reason} ({attempts} attempt(s))")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, int]]:
+        return (RunFailed, (self.run, self.reason, self.attempts))
+
+
+#: a run is tried this often: the drives' bring-up runs on the wall clock and can fail on a loaded machine,
+#: and a run with a barrier timeout is no longer guaranteed to be the run of its seed
+ATTEMPTS = 3
+
+
 def _run(spec: RunSpec) -> tuple[int, SimResult]:
-    """One run in this process with the worker's config and model (``_worker_init`` or the caller's)."""
+    """One run in this process with the worker's config and model (``_worker_init`` or the caller's), tried
+    up to :data:`ATTEMPTS` times while the bring-up fails (:class:`HardwareError`) or a barrier timed out."""
     import dataclasses
+    import logging
 
     from iiwa_comanip.runtime.controller import build_controller
     from iiwa_comanip.sim.simulate import SimOptions, simulate
@@ -229,35 +249,70 @@ def _run(spec: RunSpec) -> tuple[int, SimResult]:
     opts = SimOptions(path=spec.path, lane_half_width_m=spec.lane_half_width_m, operator="guided", seed=spec.seed,
                       route=spec.route, max_time_s=spec.max_time_s, subject=spec.subject, arrow=spec.arrow,
                       destination_profile=spec.destination_profile)
-    res = simulate(config, opts, spec.run_dir, controller=build_controller(config, model=_WORKER["model"]))
+    label = f"{spec.condition}/{spec.subject.name}-{spec.route}"
+    res: SimResult | None = None
+    for attempt in range(1, ATTEMPTS + 1):
+        try:
+            res = simulate(config, opts, spec.run_dir, controller=build_controller(config, model=_WORKER["model"]))
+        except HardwareError as exc:
+            if attempt == ATTEMPTS:
+                raise RunFailed(label, str(exc), attempt) from None
+            logging.getLogger(__name__).warning("%s: %s; trying again", label, exc)
+            continue
+        except Exception as exc:  # noqa: BLE001 - the process boundary: an error the parent can unpickle
+            raise RunFailed(label, f"{type(exc).__name__}: {exc}", attempt) from None
+        if res.barrier_timeouts == 0:
+            break
+        logging.getLogger(__name__).warning("%s: %d barrier timeout(s); trying again", label, res.barrier_timeouts)
+    assert res is not None
     return spec.index, res
 
 
+def _attempt(spec: RunSpec) -> tuple[int, SimResult | RunFailed]:
+    """:func:`_run`, its failure returned instead of raised (the worker goes on with the next run)."""
+    try:
+        return _run(spec)
+    except RunFailed as exc:
+        return spec.index, exc
+
+
 def run_specs(config: Config, specs: Sequence[RunSpec], *, jobs: int = 1,
-              on_run: Callable[[int, int, RunSpec, SimResult], None] | None = None) -> dict[int, SimResult]:
+              on_run: Callable[[int, int, RunSpec, SimResult], None] | None = None,
+              failures: list[RunFailed] | None = None) -> dict[int, SimResult]:
     """Run ``specs`` (``RunSpec.index`` must be its position) in this process (``jobs = 1``, with ``config``)
     or on ``jobs`` worker processes (each loads ``config.file``); ``on_run(done, total, spec, result)`` as
-    runs finish. Returns ``{index: result}``; each result depends only on its spec (deterministic)."""
+    runs finish. Returns ``{index: result}``; each result depends only on its spec (deterministic). A run
+    that failed :data:`ATTEMPTS` times is missing from the result and appended to ``failures`` (raised when
+    ``failures`` is None)."""
     done: dict[int, SimResult] = {}
+    finished = 0
+
+    def take(i: int, res: SimResult | RunFailed) -> None:
+        nonlocal finished
+        finished += 1
+        if isinstance(res, RunFailed):
+            if failures is None:
+                raise res
+            failures.append(res)
+            return
+        done[i] = res
+        if on_run is not None:
+            on_run(finished, len(specs), specs[i], res)
+
     if jobs <= 1 or len(specs) <= 1:
         from iiwa_comanip.runtime.controller import build_controller
 
         _WORKER["config"] = config
         _WORKER["model"] = build_controller(config).model
         for spec in specs:
-            i, res = _run(spec)
-            done[i] = res
-            if on_run is not None:
-                on_run(len(done), len(specs), spec, res)
+            take(*_attempt(spec))
         return done
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")        # canopen and the sockets use threads: no fork
     with ctx.Pool(min(jobs, len(specs)), initializer=_worker_init, initargs=(str(config.file),)) as pool:
-        for i, res in pool.imap_unordered(_run, specs):
-            done[i] = res
-            if on_run is not None:
-                on_run(len(done), len(specs), specs[i], res)
+        for i, res in pool.imap_unordered(_attempt, specs):
+            take(i, res)
     return done
 
 
@@ -308,10 +363,12 @@ def run_experiment(config: Config, out_dir: str | FsPath, *, path: str = "paper_
     specs = plan_runs(out if keep_runs else None, conditions, subjects, path=path, seed=seed, widths=widths,
                       routes=routes, max_time_s=max_time_s)
     jobs = max(1, min(int(jobs), len(specs)))
-    done = run_specs(config, specs, jobs=jobs, on_run=on_run)
+    failed: list[RunFailed] = []
+    done = run_specs(config, specs, jobs=jobs, on_run=on_run, failures=failed)
     runs: dict[str, dict[tuple[int, str], SimResult]] = {c: {} for c in conditions}
     for spec in specs:
-        runs[spec.condition][(spec.subject_index, spec.route)] = done[spec.index]
+        if spec.index in done:
+            runs[spec.condition][(spec.subject_index, spec.route)] = done[spec.index]
     names = [c.name for c in COMPARISONS if c.name in compare]
     stats = {c.name: compare_stats(runs, c, seed=seed) for c in COMPARISONS if c.name in names}
     base_wide = list(runs["base"].values()) + list(runs["wide"].values())
@@ -319,7 +376,7 @@ def run_experiment(config: Config, out_dir: str | FsPath, *, path: str = "paper_
                                            - WALL_CONTACT_M else 0.0), seed=seed)
     near = sharp_bend_share(base_wide, _sharp_bends(_route_path(config, path)), seed=seed + 1)
     found = findings(stats, reach=reach, near_bend=near)
-    result = ExperimentResult(runs, stats, found, time.monotonic() - wall0, jobs)
+    result = ExperimentResult(runs, stats, found, time.monotonic() - wall0, jobs, [str(f) for f in failed])
     write_outputs(result, out, path=path, seed=seed, subjects=subjects, widths=widths, routes=routes, specs=specs)
     return result
 
@@ -386,8 +443,9 @@ def write_outputs(result: ExperimentResult, out: FsPath, *, path: str, seed: int
     from iiwa_comanip.sim.compare import comparison_markdown, comparison_rows, findings_markdown
     from iiwa_comanip.sim.figures import compare_figure, figure8
 
-    by_index = {sp.index: result.runs[sp.condition][(sp.subject_index, sp.route)] for sp in specs}
-    write_runs_csv(specs, by_index, out / "runs.csv")
+    by_index = {sp.index: result.runs[sp.condition][(sp.subject_index, sp.route)] for sp in specs
+                if (sp.subject_index, sp.route) in result.runs[sp.condition]}
+    write_runs_csv([sp for sp in specs if sp.index in by_index], by_index, out / "runs.csv")
     protocol = list(result.runs["base"].values()) + list(result.runs["wide"].values())
     t1, t2 = table1(protocol), table2(protocol)
     write_tables(t1, t2, out)
@@ -400,7 +458,7 @@ def write_outputs(result: ExperimentResult, out: FsPath, *, path: str, seed: int
                 w.writerow({k: _cell(v) for k, v in row.items()})
         compare_figure(result.stats, out / "compare.png")
     first = subjects[0].name
-    pair = [result.runs[c][(0, routes[0])] for c in ("base", "wide")]
+    pair = [result.runs[c][(0, routes[0])] for c in ("base", "wide") if (0, routes[0]) in result.runs[c]]
     figure8(pair, out / "figure8.png",
             titles=[f"{first} {ROUTE_LABELS.get(routes[0], routes[0])}, d = {r.lane_half_width_m:g} m"
                     + (f": {r.time_s:.1f} s" if r.completed and r.time_s is not None else ": not completed")
@@ -455,5 +513,7 @@ def write_outputs(result: ExperimentResult, out: FsPath, *, path: str, seed: int
            f"{worst * 1000:.1f} mm (must hold: at most 10 mm).",
            f"- Faults latched: {', '.join(faults) or 'none'}; barrier timeouts (a run no longer guaranteed "
            f"reproducible): {timeouts}.",
+           f"- Runs that failed every attempt (the drives' wall-clock bring-up on a loaded machine; left out of "
+           f"the statistics): {len(result.failed)}" + "".join(f"\n  - {f}" for f in result.failed),
            ""]
     (out / "experiment.md").write_text("\n".join(md), encoding="utf-8")

@@ -541,7 +541,6 @@ class GuidedOperator:
         pu = (-side * n[1], side * n[0])                                   # n turned by 90° to that side
         self._probe = (pu, t + sub.probe_s)
         self._probe_side = -side                                           # next time, the other side
-        self._walls = [(n, tw) for n, tw in self._walls]                   # keep the walls: slide along
         self._stuck_s = 0.0
 
     def _push(self, dt: float, v_d: tuple[float, float], v: tuple[float, float], speed: float) -> tuple[float, float]:
