@@ -72,6 +72,7 @@ def assert_on_the_line(out: np.ndarray, v0: np.ndarray, target: np.ndarray) -> N
 @given(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-0.8, 0.8))
 @example(0.0, 0.5, 0.65625)     # found by hypothesis: omega_z the slowest axis, v_y the jerk-limited one
 @example(0.5, 0.0, 0.65625)     # the same with v_x
+@example(0.0, 0.4375, 0.5625)   # reported in #12 item 5, the same kind
 @example(1.2, -0.3, 0.1)        # v_x slowest, v_y and omega_z follow
 @example(0.3, 0.3, -0.8)        # omega_z both slowest and limiting
 @example(0.0, 0.0, 0.4)         # a single axis
