@@ -4,6 +4,9 @@ Format (all keys shown; ``description`` is optional)::
 
     name = "paper_route"                 # unique among the loaded files
     description = "shelf -> inspection"  # shown in the UI
+    heading_band_deg = 30.0              # optional: the platform's yaw stays within ±30 deg of the
+                                         # path's tangent (layers/heading.py); 0: off; absent: the
+                                         # robot config's [paths] heading_band_deg
 
     [[pose]]                             # M >= 2 poses, in order, map frame
     x = 0.0                              # [m]
@@ -34,7 +37,7 @@ from iiwa_comanip.layers.path import Path
 
 __all__ = ["PathFile", "load_path", "load_path_files", "load_paths", "parse_path", "save_path"]
 
-_TOP_KEYS = ("name", "description", "pose")
+_TOP_KEYS = ("name", "description", "heading_band_deg", "pose")
 _POSE_KEYS = ("x", "y", "yaw_deg")
 
 
@@ -71,6 +74,11 @@ def parse_path(data: dict[str, Any], file: str = "<memory>", max_poses: int | No
     description = data.get("description", "")
     if not isinstance(description, str):
         raise PathError(f"description = {description!r}: must be a string", file=file, key="description")
+    band = data.get("heading_band_deg")
+    if band is not None and (isinstance(band, bool) or not isinstance(band, int | float) or not math.isfinite(band)
+                             or not 0.0 <= band < 180.0):
+        raise PathError(f"heading_band_deg = {band!r}: must be a number in [0, 180) [deg] (0: off)",
+                        file=file, key="heading_band_deg")
     if "pose" not in data:
         raise PathError("missing [[pose]] tables", file=file, key="pose")
     raw = data["pose"]
@@ -98,6 +106,8 @@ def parse_path(data: dict[str, Any], file: str = "<memory>", max_poses: int | No
     except PathError as exc:
         raise PathError(exc.reason, file=file, pose_index=exc.pose_index,
                         key="pose" if exc.pose_index is None else None) from exc
+    if band is not None:
+        path.heading_band_deg = float(band)
     return PathFile(name=name, path=path, description=description, file=file)
 
 
@@ -138,10 +148,13 @@ def load_paths(directory: str | os.PathLike[str], max_poses: int | None = None) 
 
 
 def save_path(file: str | os.PathLike[str], name: str, path: Path, description: str = "") -> None:
-    """Write ``path`` as a path file (atomically: temporary file + rename). Yaws are written in degrees."""
+    """Write ``path`` as a path file (atomically: temporary file + rename). Yaws are written in degrees;
+    the path's ``heading_band_deg``, if set, is kept."""
     doc: dict[str, Any] = {"name": name}
     if description:
         doc["description"] = description
+    if path.heading_band_deg is not None:
+        doc["heading_band_deg"] = path.heading_band_deg
     doc["pose"] = [{"x": x, "y": y, "yaw_deg": math.degrees(yaw)} for x, y, yaw in path.poses]
     parse_path(doc, str(file))  # refuse to write what we could not read back
     target = FsPath(file)

@@ -294,7 +294,7 @@ class Path:
     """
 
     __slots__ = ("_poses", "_ax", "_ay", "_bx", "_by", "_ux", "_uy", "_len", "_s0", "_length", "_grid",
-                 "_simplified", "_walls", "_reversed")
+                 "_simplified", "_walls", "_reversed", "heading_band_deg")
 
     def __init__(self, poses: tuple[tuple[float, float, float], ...]) -> None:
         # Private: use Path.from_poses, which validates.
@@ -323,6 +323,9 @@ class Path:
         self._simplified: Simplified | None = None
         self._walls: Simplified | None = None
         self._reversed: Path | None = None
+        #: the path file's heading band half-width [deg] (0: off; None: not set, the config's default;
+        #: ``layers/heading.py``); the reverse route shares it. Not part of equality.
+        self.heading_band_deg: float | None = None
 
     @classmethod
     def from_poses(cls, poses: Iterable[Sequence[float]]) -> Path:
@@ -514,6 +517,7 @@ class Path:
             rev = Path(tuple((x, y, _wrap(yaw + math.pi)) for x, y, yaw in reversed(self._poses)))
             rev._reversed = self
             self._reversed = rev
+        self._reversed.heading_band_deg = self.heading_band_deg
         return self._reversed
 
     def __eq__(self, other: object) -> bool:

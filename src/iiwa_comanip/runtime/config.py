@@ -339,6 +339,12 @@ class PathsSection:
                                 unit="deg", lo=0.0, hi=180.0, lo_open=True)
     max_poses: int = opt(10000, doc="path files with more poses are refused (the loop's cost does not grow with "
                          "it; memory and the load time do)", lo=2, hi=1000000)
+    heading_band_deg: float = opt(0.0, doc="heading band: the platform's yaw stays within this of the path's "
+                                  "tangent, for paths whose file sets no heading_band_deg and a Start that "
+                                  "gives none; 0: off", unit="deg", lo=0.0, hi=180.0, hi_open=True)
+    heading_blend_m: float = opt(1.0, doc="the heading band's tangent turns across each vertex over this arc "
+                                 "length on either side (at most half of each segment)", unit="m", lo=0.0,
+                                 hi=10.0, lo_open=True)
     paths: Mapping[str, Any] = derived(factory=lambda: types.MappingProxyType({}))
 
 

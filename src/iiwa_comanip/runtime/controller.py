@@ -48,6 +48,7 @@ from iiwa_comanip.layers import feedback
 from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState, LookAhead
 from iiwa_comanip.layers.filter import MovingAverage
 from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
+from iiwa_comanip.layers.heading import AngularBraking, HeadingBand
 from iiwa_comanip.layers.path import Braking, Lane, LaneMode, Path, PathStep
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
 from iiwa_comanip.runtime.residual import RestResidual
@@ -109,6 +110,11 @@ class ControllerParams:
     #: taken off the operator's d before the lane is enforced [m]: the lane lives on the *estimated*
     #: pose, so a localization error e lets the true platform reach d + e; a margin >= e keeps it in d
     pose_margin_m: float = 0.0
+    #: heading band half-width [deg] for a path that sets none (``heading_band_deg`` in its file) and a
+    #: Start that gives none; 0: off (``layers/heading.py``)
+    heading_band_deg: float = 0.0
+    #: the band's reference blends the path's tangent across each vertex over this [m] on either side
+    heading_blend_m: float = 1.0
     min_lane_half_width_m: float = 0.05
     max_lane_half_width_m: float = 2.0
     led_dead_band_m_s: float = 0.03
@@ -170,6 +176,8 @@ class CycleOutputs:
     deviation_m: float = 0.0
     arrow: feedback.Direction | None = None
     next_index: int = 0
+    #: the heading band's reference ψ_ref at its position [rad] (None: no band); yaw - it = the heading error
+    heading_ref_rad: float | None = None
     #: per arm: the estimated TCP wrench ``[F [N]; T [Nm]]`` in the TCP frame (model output, for the record)
     tcp_wrenches: dict[str, np.ndarray] = field(default_factory=dict)
     F_e: np.ndarray | Sequence[float] = ZERO3         #: fused operator force in the base frame [N] (eq. 5)
@@ -184,6 +192,7 @@ class _Mission:
     lane: Lane
     lane_half_width_m: float
     arrow: LookAhead
+    band: HeadingBand | None = None
 
 
 class Controller:
@@ -234,23 +243,27 @@ class Controller:
 
     # ------------------------------------------------------------------ commands
     def start(self, path_name: str, route: str = "forward", profile: str | None = None,
-              lane_half_width_m: float = 0.25, vacuum_ok: bool | None = None) -> None:
+              lane_half_width_m: float = 0.25, vacuum_ok: bool | None = None,
+              heading_band_deg: float | None = None) -> None:
         """Start co-manipulation along ``path_name``; raises :class:`StartRefused` with the reason.
 
         ``vacuum_ok``: the grippers' vacuum inputs; ``None`` uses the latest :class:`CycleInputs`
         value. With ``ControllerParams.require_vacuum`` a Start needs it ``True``.
+        ``heading_band_deg``: the heading band's half-width [deg] (0: off; ``None``: the path file's
+        ``heading_band_deg``, else ``ControllerParams.heading_band_deg``).
         """
         if vacuum_ok is None:
             vacuum_ok = self._vacuum_ok
         try:
-            self._start(path_name, route, profile, lane_half_width_m, vacuum_ok)
+            self._start(path_name, route, profile, lane_half_width_m, vacuum_ok, heading_band_deg)
         except StartRefused as exc:
             self.last_command_result = {"kind": "start", "accepted": False, "reason": exc.reason}
             log.warning("start refused: %s", exc.reason)
             raise
         self.last_command_result = {"kind": "start", "accepted": True, "reason": self.last_reason}
 
-    def _start(self, path_name: str, route: str, profile: str | None, d: float, vacuum_ok: bool | None) -> None:
+    def _start(self, path_name: str, route: str, profile: str | None, d: float, vacuum_ok: bool | None,
+               heading_band_deg: float | None = None) -> None:
         if self.state is ControllerState.FAULT:
             raise StartRefused(f"a fault is active ({self.fault.code.value if self.fault else '?'}): reset first")
         if self.state is ControllerState.COMANIPULATING:
@@ -267,6 +280,13 @@ class Controller:
                 and self.params.min_lane_half_width_m <= d <= self.params.max_lane_half_width_m):
             raise StartRefused(f"lane half-width {d!r} m outside [{self.params.min_lane_half_width_m}, "
                                f"{self.params.max_lane_half_width_m}] m")
+        band_deg = heading_band_deg
+        if band_deg is None:
+            own = getattr(self.paths[path_name], "heading_band_deg", None) if path_name in self.paths else None
+            band_deg = self.params.heading_band_deg if own is None else own
+        if not (isinstance(band_deg, (int, float)) and not isinstance(band_deg, bool) and math.isfinite(band_deg)
+                and 0.0 <= band_deg < 180.0):
+            raise StartRefused(f"heading band {band_deg!r} deg outside [0, 180) deg (0: off)")
         if self.params.require_vacuum and vacuum_ok is not True:
             raise StartRefused("the grippers' vacuum is not established on both arms")
         self._check_fri_start()
@@ -291,13 +311,19 @@ class Controller:
             raise StartRefused(f"the platform is {dev:.2f} m from path {path_name!r} ({route}), "
                                f"outside the lane of half-width {within}: bring it into the lane first")
         lane.reset(self._pose)
+        band = None
+        if band_deg > 0.0:
+            band = HeadingBand(path, math.radians(band_deg), self._angular_braking(self.profiles[self.profile_name]),
+                               lane.braking, blend_m=self.params.heading_blend_m)
+            band.reset(self._pose, lane.observe(self._pose).tracked_m)   # OutsideHeadingBandError: refused
         corners = path.simplified
         arrow = LookAhead(corners.arc_m, corners.heading_rad, self.params.lookahead_m,
                           math.radians(self.params.sharp_bend_deg))
-        self.mission = _Mission(path_name, route, path, lane, float(d), arrow)
+        self.mission = _Mission(path_name, route, path, lane, float(d), arrow, band)
         self.filter.reset()
         self._transition(ControllerState.COMANIPULATING,
-                         f"start: path {path_name} {route}, profile {self.profile_name}, d = {d:.2f} m")
+                         f"start: path {path_name} {route}, profile {self.profile_name}, d = {d:.2f} m"
+                         + (f", heading band ±{band_deg:g} deg" if band is not None else ""))
         self._events.append(FeedbackEvent.START)
 
     def start_teaching(self, profile: str | None = "positioning") -> None:
@@ -439,8 +465,12 @@ class Controller:
                 V_f = self.filter.update(V)
                 ps = mission.lane.step(inp.pose, V_f, p.dt_s, speed_m_s=self._speed_m_s)
                 V_p = ps.twist
+                if mission.band is not None:       # the heading band (layers/heading.py) on V_p
+                    V_p, _ = mission.band.limit(inp.pose, V_p, ps.tracked_m)
             else:
                 ps = mission.lane.observe(inp.pose) if hasattr(mission.lane, "observe") else None
+                if ps is not None and mission.band is not None:
+                    mission.band.follow(inp.pose, ps.tracked_m)
             if ps is not None:
                 progress, deviation = ps.progress, ps.deviation_m
                 corners = mission.path.simplified
@@ -484,6 +514,15 @@ class Controller:
                 if (all(math.isfinite(c) for c in cmd)
                         and max(abs(a - b) for a, b in zip(self.limiter.twist, cmd)) > p.guard_reset_m_s):
                     self.limiter.reset(current_twist=cmd)    # no wind-up: restart from what was sent
+        if mission is not None and pose_finite and mission.band is not None and ps is not None and moving:
+            # the heading band on the twist the drives follow, with the drives' braking (as the lane guard)
+            guarded, clipped = mission.band.limit(inp.pose, cmd, ps.tracked_m, self._guard_braking,
+                                                  self._drive_angular_braking(), update=False)
+            if clipped:
+                cmd = guarded
+                if (all(math.isfinite(c) for c in cmd)
+                        and max(abs(a - b) for a, b in zip(self.limiter.twist, cmd)) > p.guard_reset_m_s):
+                    self.limiter.reset(current_twist=cmd)
         if not all(math.isfinite(c) for c in cmd):
             cmd = ZERO3
         self._speed_m_s = math.hypot(cmd[0], cmd[1])
@@ -495,6 +534,8 @@ class Controller:
         out = CycleOutputs(wheel_rad_s=wheel_t, twist_cmd=cmd, quick_stop=emergency, leds=leds, events=events,
                            state=self.state, V=_vec3(V), V_f=_vec3(V_f), V_p=_vec3(V_p), forces_n=forces,
                            progress=progress, deviation_m=deviation, arrow=arrow, next_index=next_index,
+                           heading_ref_rad=(mission.band.reference.at(mission.band.position_m)
+                                            if mission is not None and mission.band is not None else None),
                            tcp_wrenches=wrenches, F_e=F_e, T_e=T_e)
         self.last_output = out
         return out
@@ -526,6 +567,8 @@ class Controller:
             "route": m.route if m else None,
             "profile": self.profile_name,
             "lane_half_width_m": m.lane_half_width_m if m else None,
+            "heading_band_deg": math.degrees(m.band.half_width_rad) if m and m.band else None,
+            "heading_error_deg": (round(math.degrees(m.band.error_at(yaw)), 2) if m and m.band else None),
             "progress_pct": round(100.0 * out.progress, 2) if out else 0.0,
             "deviation_m": round(out.deviation_m, 4) if out else 0.0,
             "pose": {"x": x, "y": y, "yaw": yaw},
@@ -575,6 +618,9 @@ class Controller:
         self.limiter.set_limits(self._limits(profile))
         if self.mission is not None and hasattr(self.mission.lane, "set_braking"):
             self.mission.lane.set_braking(self._braking(profile))
+        if self.mission is not None and self.mission.band is not None:
+            self.mission.band.linear = self.mission.lane.braking
+            self.mission.band.angular = self._angular_braking(profile)
 
     @staticmethod
     def _limits(profile: ForceProfile) -> MotionLimits:
@@ -587,6 +633,22 @@ class Controller:
         return Braking(decel_m_s2=self.params.brake_fraction * profile.max_accel_m_s2,
                        jerk_m_s3=profile.max_jerk_m_s3, latency_s=self.params.brake_latency_s,
                        ahead_tolerance_m=self.params.brake_ahead_tolerance_m)
+
+    def _angular_braking(self, profile: ForceProfile) -> AngularBraking:
+        """The heading band's margin on V_p: the limiter's angular deceleration (``brake_fraction`` of the
+        profile's), its angular jerk and the same latency as the lane's (``layers/heading.py``)."""
+        return AngularBraking(self.params.brake_fraction * profile.max_angular_accel_rad_s2,
+                              profile.max_angular_jerk_rad_s3, self.params.brake_latency_s)
+
+    def _drive_angular_braking(self) -> AngularBraking | None:
+        """The heading band's post-limiter guard: the drives' wheel ramp as a yaw deceleration,
+        ``alpha·r/(lx + ly)`` (the wheels carry ``L·ω/r``), times ``drive_brake_fraction``."""
+        p = self.params
+        if p.drive_decel_rad_s2 is None:
+            return None
+        g = p.geometry
+        return AngularBraking(p.drive_brake_fraction * p.drive_decel_rad_s2 * g.wheel_radius_m / (g.lx_m + g.ly_m),
+                              math.inf, p.drive_brake_latency_s)
 
     def _drive_braking(self) -> Braking | None:
         """The post-limiter guard's margin: what the wheel drives can brake.
@@ -627,6 +689,7 @@ def build_controller(config: Config, model: RobotModel | None = None) -> Control
         arrival_speed_m_s=config.paths.arrival_speed_m_s, lookahead_m=config.paths.lookahead_m,
         sharp_bend_deg=config.paths.sharp_bend_deg,
         pose_margin_m=config.paths.pose_margin_m,
+        heading_band_deg=config.paths.heading_band_deg, heading_blend_m=config.paths.heading_blend_m,
         drive_decel_rad_s2=config.can.profile_decel_rad_s2,
         led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s)
     return Controller(model, config.tools, config.profiles.profiles, config.paths.paths, params,
