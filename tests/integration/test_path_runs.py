@@ -4,8 +4,11 @@ with ``teach-path --hw sim`` ARRIVE, stopped within the arrival radius of the la
 platform never further than d + 0.01 m from the path; inserting collinear poses changes neither the
 arrival nor the time (within 2 %).
 
-CI's cheap variant is seed 0 of each case; the ``slow`` sweep adds seeds 1-2, the reverse routes and the
-time comparison on both paths and lane widths.
+CI's cheap variant is seed 0 of the resampled paths on both routes and lane widths; the ``slow`` sweep
+adds the shipped paths themselves (seed 0) and seeds 1-2 of both, and the time comparison on both paths
+and lane widths. With the heading band on (``layers/heading.py``, the operator twisting the part at
+bends: ``torque_about_midpoint`` in the profile so the twist turns the platform) the run still arrives
+and the true yaw stays within the band.
 """
 
 from __future__ import annotations
@@ -85,10 +88,20 @@ def check_arrives(config, path: FsPath | str, d: float, seed: int = 0, route: st
     return r
 
 
+@pytest.mark.parametrize("route", ["forward", "reverse"])
 @pytest.mark.parametrize("d", [0.25, 0.5])
 @pytest.mark.parametrize("name", SHIPPED)
-def test_dense_shipped_paths_arrive(config, dense_files, name: str, d: float) -> None:
-    check_arrives(config, dense_files[(name, "pure")], d)
+def test_dense_shipped_paths_arrive(config, dense_files, name: str, d: float, route: str) -> None:
+    check_arrives(config, dense_files[(name, "pure")], d, route=route)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("route", ["forward", "reverse"])
+@pytest.mark.parametrize("d", [0.25, 0.5])
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_paths_arrive_sweep(config, name: str, d: float, route: str, seed: int) -> None:
+    check_arrives(config, name, d, seed=seed, route=route)
 
 
 @pytest.mark.parametrize("d", [0.25, 0.5])
@@ -122,6 +135,50 @@ def test_collinear_poses_time_sweep(config, dense_files, d: float, seed: int) ->
         base = check_arrives(config, name, d, seed=seed)
         dense = check_arrives(config, dense_files[(name, "keep")], d, seed=seed)
         assert abs(dense.time_s - base.time_s) <= 0.02 * base.time_s, (name, base.time_s, dense.time_s)
+
+
+@pytest.fixture(scope="module")
+def twisting_config(tmp_path_factory):
+    """The shipped config with ``torque_about_midpoint`` in every profile: the simulated operator's twist
+    (opposite arm forces) turns the platform."""
+    import shutil
+
+    d = tmp_path_factory.mktemp("twist") / "config"
+    shutil.copytree(config_dir(), d)
+    prof = d / "profiles.toml"
+    text = prof.read_text()
+    assert text.count('mapping = "paper"\n') >= 2
+    prof.write_text(text.replace('mapping = "paper"\n', 'mapping = "paper"\ntorque_about_midpoint = true\n'))
+    return load_config(d / "robot.toml")
+
+
+def check_band(config, path: str, d: float, band_deg: float, seed: int = 0, route: str = "forward"):
+    r = simulate(config, SimOptions(path=path, lane_half_width_m=d, seed=seed, route=route, heading_band_deg=band_deg))
+    label = (path, d, band_deg, seed, route)
+    assert r.faults == [] and r.end_state == "ARRIVED", (label, r.end_state, r.faults)
+    assert r.final_distance_m <= config.paths.arrival_radius_m, (label, r.final_distance_m)
+    assert r.max_deviation_m <= d + LANE_TOLERANCE_M, (label, r.max_deviation_m)
+    assert r.max_heading_error_deg is not None and r.max_heading_error_deg <= band_deg + 0.5, (label, r.max_heading_error_deg)
+    return r
+
+
+def test_heading_band_run_stays_in_the_band_and_arrives(twisting_config) -> None:
+    """paper_route, d = 0.25, band ±30 deg: the operator turns the part at the bends (107 deg at the
+    station bay); without the band the same run lags the path's tangent by more than the band."""
+    free = simulate(twisting_config, SimOptions(path="paper_route", lane_half_width_m=0.25, seed=0,
+                                                heading_band_deg=0.0))
+    assert free.end_state == "ARRIVED" and free.max_heading_error_deg is None
+    r = check_band(twisting_config, "paper_route", 0.25, 30.0)
+    assert r.max_heading_change_deg > 80.0          # it did turn into the station bay
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "route", "d", "band", "seed"), [
+    ("paper_route", "reverse", 0.25, 30.0, 0), ("paper_route", "forward", 0.5, 30.0, 1),
+    ("paper_route", "forward", 0.25, 20.0, 2), ("paper_route", "reverse", 0.5, 20.0, 2),
+    ("straight_demo", "forward", 0.25, 15.0, 0), ("straight_demo", "reverse", 0.5, 20.0, 1)])
+def test_heading_band_runs_sweep(twisting_config, name: str, route: str, d: float, band: float, seed: int) -> None:
+    check_band(twisting_config, name, d, band, seed=seed, route=route)
 
 
 @pytest.mark.slow

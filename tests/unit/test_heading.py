@@ -176,3 +176,89 @@ def test_yaw_never_leaves_the_band(path: Path, d: float, theta: float, start_r: 
 def test_wrap() -> None:
     assert wrap(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
     assert wrap(-0.25) == -0.25
+
+
+# ----------------------------------------------------------------------------------- wiring
+@pytest.fixture(scope="module")
+def config():
+    from iiwa_comanip.runtime.config import load_config
+
+    return load_config(None)
+
+
+def _cycle(ctl, t: float, pose):
+    import numpy as np
+
+    from iiwa_comanip.runtime.controller import CycleInputs
+
+    def sample(arm):
+        q = np.asarray(ctl.model.hold_q(arm))
+        return type("S", (), {"q": q, "tau": np.asarray(ctl.model.gravity_torques(arm, q))})()
+
+    return ctl.step(CycleInputs(t_s=t, arm_samples={a: sample(a) for a in ctl.arms},
+                                arm_ages_s={a: 0.001 for a in ctl.arms}, pose=pose))
+
+
+def test_start_takes_the_band_from_the_start_then_the_path_file_then_the_config(config) -> None:
+    from dataclasses import replace
+
+    from iiwa_comanip.runtime.controller import ControllerState, build_controller
+
+    ctl = build_controller(config)
+    pose = tuple(ctl.paths["paper_route"].poses[0])
+    _cycle(ctl, 0.0, pose)
+    ctl.start("paper_route", lane_half_width_m=0.25)
+    assert ctl.mission is not None and ctl.mission.band is None            # off by default
+    assert ctl.status()["heading_band_deg"] is None
+    ctl = build_controller(config)
+    ctl.paths["paper_route"].heading_band_deg = 25.0
+    try:
+        _cycle(ctl, 0.0, pose)
+        ctl.start("paper_route", lane_half_width_m=0.25)
+        assert ctl.mission.band is not None and ctl.status()["heading_band_deg"] == pytest.approx(25.0)
+        out = _cycle(ctl, 0.005, pose)
+        assert out.state is ControllerState.COMANIPULATING and out.heading_ref_rad == pytest.approx(0.0)
+        ctl2 = build_controller(config)
+        _cycle(ctl2, 0.0, pose)
+        ctl2.start("paper_route", lane_half_width_m=0.25, heading_band_deg=0.0)         # the Start's wins
+        assert ctl2.mission.band is None
+    finally:
+        ctl.paths["paper_route"].heading_band_deg = None
+    ctl3 = build_controller(config)
+    ctl3.params = replace(ctl3.params, heading_band_deg=10.0)
+    turned = (pose[0], pose[1], math.radians(12.0))
+    _cycle(ctl3, 0.0, turned)
+    with pytest.raises(StartRefused, match=r"\+12.0 deg .* ±10.0 deg"):
+        ctl3.start("paper_route", lane_half_width_m=0.25)
+    with pytest.raises(StartRefused, match="heading band"):
+        ctl3.start("paper_route", lane_half_width_m=0.25, heading_band_deg=-1.0)
+    ctl3.start("paper_route", lane_half_width_m=0.25, heading_band_deg=15.0)
+    assert ctl3.status()["heading_error_deg"] == pytest.approx(12.0)
+
+
+def test_path_file_key(tmp_path) -> None:
+    from iiwa_comanip.errors import PathError
+    from iiwa_comanip.pathfile import load_path, parse_path, save_path
+
+    doc = {"name": "p", "heading_band_deg": 20, "pose": [{"x": 0, "y": 0, "yaw_deg": 0}, {"x": 1, "y": 0, "yaw_deg": 0}]}
+    pf = parse_path(doc)
+    assert pf.path.heading_band_deg == 20.0 and pf.path.reversed().heading_band_deg == 20.0
+    save_path(tmp_path / "p.toml", "p", pf.path)
+    assert load_path(tmp_path / "p.toml").path.heading_band_deg == 20.0
+    assert parse_path({**doc, "heading_band_deg": 0}).path.heading_band_deg == 0.0
+    assert parse_path({k: v for k, v in doc.items() if k != "heading_band_deg"}).path.heading_band_deg is None
+    for bad in (180, -1, True, "20", math.nan):
+        with pytest.raises(PathError, match="heading_band_deg"):
+            parse_path({**doc, "heading_band_deg": bad})
+
+
+def test_api_start_field() -> None:
+    from iiwa_comanip.ui.server import ApiError, validate_start
+
+    base = {"path": "paper_route", "route": "forward"}
+    assert validate_start({**base, "heading_band_deg": 30}, ["paper_route"], ["transit"], 2.0)["heading_band_deg"] == 30.0
+    assert "heading_band_deg" not in validate_start({**base, "heading_band_deg": None}, ["paper_route"], ["transit"], 2.0)
+    for bad, code in ((180, 422), (-0.5, 422), ("x", 400), (True, 400)):
+        with pytest.raises(ApiError) as exc:
+            validate_start({**base, "heading_band_deg": bad}, ["paper_route"], ["transit"], 2.0)
+        assert exc.value.status == code

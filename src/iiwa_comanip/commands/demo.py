@@ -45,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "127.0.0.1:8080; 0.0.0.0:8080 to reach it from a tablet, with a real token in "
                         "$IIWA_COMANIP_UI_TOKEN)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated operator (default 0)")
+    p.add_argument("--heading-band", type=float, default=None, metavar="DEG",
+                   help="start with the heading band: the yaw stays within ±DEG of the path's tangent (the "
+                        "simulated operator then turns the part at bends); default: the path's / config's")
     p.add_argument("--config", type=Path, default=None, help="robot config TOML (default: the shipped one)")
     p.add_argument("--run-dir", type=Path, default=None,
                    help="trace, summary and run.mcap here (default: a new directory under the recorder directory)")
@@ -206,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
 
     def options() -> DaemonOptions:
         operator = NominalOperator(subject, path, d,
-                                   admittance_m_s_per_n=profile.max_speed_m_s / (2.0 * profile.max_force_n))
+                                   admittance_m_s_per_n=profile.max_speed_m_s / (2.0 * profile.max_force_n),
+                                   twist=args.heading_band is not None and args.heading_band > 0.0)
         ui_bind = args.ui_bind
         host, port = parse_bind(ui_bind) if ui_bind else (config.ui.bind_host, config.ui.port)
         problem = None if args.no_ui else port_problem(host, port)
@@ -217,7 +221,9 @@ def run(args: argparse.Namespace) -> int:
         return DaemonOptions(hardware=MockHardware(operator), ui=False if args.no_ui else None, ui_optional=True,
                              ui_bind=ui_bind, realtime=False, max_time_s=args.max_time, run_dir=run_dir,
                              on_cycle=status, stop_when=status.done, mcap=args.mcap, foxglove=args.foxglove,
-                             auto_start={"path": name, "route": "forward", "lane_half_width_m": d})
+                             auto_start={"path": name, "route": "forward", "lane_half_width_m": d,
+                                         **({} if args.heading_band is None
+                                            else {"heading_band_deg": float(args.heading_band)})})
 
     print(f"demo: path {name} forward, d = {d:g} m, simulated operator {subject.name} (seed {args.seed}), "
           f"mock drives on a virtual CAN bus; up to {args.max_time:g} s")

@@ -17,6 +17,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="path file (config/paths/*.toml), or the name of a configured path (e.g. paper_route)")
     p.add_argument("--lane-half-width", type=float, default=None, metavar="D",
                    help="lane half-width d [m], > 0 (default: the config's paths.lane_half_width_m)")
+    p.add_argument("--heading-band", type=float, default=None, metavar="DEG",
+                   help="heading band: the platform's yaw stays within ±DEG of the path's tangent; 0: off "
+                        "(default: the path file's heading_band_deg, else the config's paths.heading_band_deg)")
     p.add_argument("--operator", default="nominal", metavar="KIND",
                    help="nominal (a path-aware subject: knows the path and d), guided (a subject who knows only "
                         "the robot's cues: the projected arrow, the LEDs, the destination once in sight, and "
@@ -127,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
                          foxglove=args.foxglove,
                          arrow=not args.no_arrow, destination_profile=args.destination_profile,
                          twist=not args.no_twist, tool_error=args.tool_error, arm_latency_s=args.arm_link[0],
-                         arm_loss=args.arm_link[1])
+                         arm_loss=args.arm_link[1], heading_band_deg=args.heading_band)
     options.validate()                     # bad d / operator / time before anything starts
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -143,7 +143,9 @@ class Runtime:
         if kind == "start":
             try:
                 ctl.start(str(args.get("path")), str(args.get("route", "forward")), args.get("profile"),
-                          float(args.get("lane_half_width_m", self.config.paths.lane_half_width_m)))
+                          float(args.get("lane_half_width_m", self.config.paths.lane_half_width_m)),
+                          heading_band_deg=(None if args.get("heading_band_deg") is None
+                                            else float(args["heading_band_deg"])))
             except StartRefused:
                 pass                                     # the reason is in last_command_result
         elif kind == "cancel":

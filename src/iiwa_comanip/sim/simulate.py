@@ -377,6 +377,8 @@ class SimOptions:
     twist: bool = True
     arrow: bool = True
     destination_profile: str | None = None
+    #: heading band half-width [deg] at Start (0: off; None: the path file's, else the config's)
+    heading_band_deg: float | None = None
 
     @property
     def localization_sigma_yaw_rad(self) -> float:
@@ -459,6 +461,8 @@ class SimResult:
     wall_contact_s: float = 0.0
     peak_force_n: float = 0.0
     max_heading_change_deg: float = 0.0
+    #: the heading band on: the largest |true yaw - the band's reference| while comanipulating [deg]
+    max_heading_error_deg: float | None = None
     arm_datagrams_lost: int = 0
     operator_requests: list[str] = field(default_factory=list)
     deviation_samples_m: list[float] = field(default_factory=list)
@@ -482,7 +486,8 @@ class SimResult:
             "final_odometry_drift_m": self.final_odometry_drift_m,
             "final_distance_m": self.final_distance_m,
             "wall_contact_s": self.wall_contact_s, "peak_force_n": self.peak_force_n,
-            "max_heading_change_deg": self.max_heading_change_deg, "arm_datagrams_lost": self.arm_datagrams_lost,
+            "max_heading_change_deg": self.max_heading_change_deg,
+            "max_heading_error_deg": self.max_heading_error_deg, "arm_datagrams_lost": self.arm_datagrams_lost,
             "operator_requests": self.operator_requests,
         }
 
@@ -798,7 +803,8 @@ class Simulation:
             # 2. the controller cycle
             out = runtime.cycle(t)
             if start_k is None and k > warmup_k:   # Start once the controller has seen the pose
-                controller.start(self.path_name, opt.route, opt.profile, float(opt.lane_half_width_m))
+                controller.start(self.path_name, opt.route, opt.profile, float(opt.lane_half_width_m),
+                                 heading_band_deg=opt.heading_band_deg)
                 start_k = k
             # 3. the drives
             barriers.wait_drives()
@@ -876,7 +882,9 @@ class Simulation:
             final_distance_m=math.hypot(world.plant.true_pose[0] - self.path.poses[-1][0],
                                         world.plant.true_pose[1] - self.path.poses[-1][1]),
             wall_contact_s=float(scores.wall_contact_s), peak_force_n=float(scores.peak_force_n),
-            max_heading_change_deg=math.degrees(scores.max_turn), arm_datagrams_lost=world.channel.lost,
+            max_heading_change_deg=math.degrees(scores.max_turn),
+            max_heading_error_deg=None if scores.max_heading_err is None else math.degrees(scores.max_heading_err),
+            arm_datagrams_lost=world.channel.lost,
             operator_requests=list(scores.requests),
             deviation_samples_m=list(scores.devs), samples=scores.samples,
             path_xy=[(float(p[0]), float(p[1])) for p in self.path.poses],
@@ -990,6 +998,7 @@ class _Scores:
         self.wall_contact_s = 0.0
         self.peak_force_n = 0.0
         self.max_turn = 0.0
+        self.max_heading_err: float | None = None
         self.requests: list[str] = []
         self._last_tau: float | None = None
 
@@ -1021,6 +1030,9 @@ class _Scores:
                 self.wall_contact_s += step
             self.peak_force_n = max(self.peak_force_n, self.world.last_force_n)
             self.max_turn = max(self.max_turn, abs(math.remainder(yaw - self.world.start_yaw, math.tau)))
+            if out.heading_ref_rad is not None:
+                err = abs(math.remainder(yaw - out.heading_ref_rad, math.tau))
+                self.max_heading_err = err if self.max_heading_err is None else max(self.max_heading_err, err)
         self._pose_errors(tau, x, y, yaw)
         state = self.state
         if self.arrived_tau is None and tau * self.rate_hz >= self._next_sample - 1e-9:

@@ -11,7 +11,7 @@ Endpoints (every error is JSON ``{"error": "..."}``):
                                 daemon's defaults (:meth:`~iiwa_comanip.ui.bridge.UiCatalog.defaults`)
 ``/metrics``            GET     Prometheus text: loop lateness, overruns, faults, inputs, drives (``ui.metrics``)
 ``/api/stream``         WS      the status as JSON text at up to ``status_rate_hz`` (default 20 Hz)
-``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?}``
+``/api/start``          POST    ``{"path", "route", "profile"?, "lane_half_width_m"?, "heading_band_deg"?}``
 ``/api/cancel``         POST    empty body or ``{}``
 ``/api/reset``          POST    empty body or ``{}``
 ``/api/profile``        POST    ``{"profile"}``
@@ -121,7 +121,7 @@ class TokenBucket:
 
 
 # --------------------------------------------------------------------------- validation
-_START_KEYS = {"path", "route", "profile", "lane_half_width_m"}
+_START_KEYS = {"path", "route", "profile", "lane_half_width_m", "heading_band_deg"}
 
 
 #: integers longer than this are out of range wherever they appear (Python's int() refuses > 4300 digits)
@@ -182,8 +182,8 @@ def _name(obj: dict[str, Any], key: str, known: list[str], optional: bool) -> st
 
 def validate_start(obj: dict[str, Any], paths: list[str], profiles: list[str],
                    max_lane_half_width_m: float) -> dict[str, Any]:
-    """Start body -> command args (``path``, ``route``, and ``profile`` / ``lane_half_width_m``
-    only when given), or :class:`ApiError` 400/422."""
+    """Start body -> command args (``path``, ``route``, and ``profile`` / ``lane_half_width_m`` /
+    ``heading_band_deg`` [deg, 0: off] only when given), or :class:`ApiError` 400/422."""
     _check_keys(obj, _START_KEYS, {"path", "route"})
     path = _name(obj, "path", paths, optional=False)
     route = _name(obj, "route", list(ROUTES), optional=False)
@@ -195,11 +195,20 @@ def validate_start(obj: dict[str, Any], paths: list[str], profiles: list[str],
         if isinstance(lane, OutOfRange) or not math.isfinite(lane) or not 0.0 < lane <= max_lane_half_width_m:
             raise ApiError(422, f"lane_half_width_m = {lane!r}: allowed (0, {max_lane_half_width_m:g}] m")
         lane = float(lane)
+    band = obj.get("heading_band_deg")
+    if band is not None:
+        if isinstance(band, bool) or not isinstance(band, (int, float)):
+            raise ApiError(400, f"heading_band_deg must be a number, got {type(band).__name__}")
+        if isinstance(band, OutOfRange) or not math.isfinite(band) or not 0.0 <= band < 180.0:
+            raise ApiError(422, f"heading_band_deg = {band!r}: allowed [0, 180) deg (0: off)")
+        band = float(band)
     args: dict[str, Any] = {"path": path, "route": route}
     if profile is not None:          # absent or null: the controller keeps its current profile
         args["profile"] = profile
     if lane is not None:             # absent or null: the path's configured lane half width
         args["lane_half_width_m"] = lane
+    if band is not None:             # absent or null: the path file's, else [paths] heading_band_deg
+        args["heading_band_deg"] = band
     return args
 
 
