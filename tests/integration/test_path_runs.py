@@ -158,7 +158,8 @@ def check_band(config, path: str, d: float, band_deg: float, seed: int = 0, rout
     assert r.faults == [] and r.end_state == "ARRIVED", (label, r.end_state, r.faults)
     assert r.final_distance_m <= config.paths.arrival_radius_m, (label, r.final_distance_m)
     assert r.max_deviation_m <= d + LANE_TOLERANCE_M, (label, r.max_deviation_m)
-    assert r.max_heading_error_deg is not None and r.max_heading_error_deg <= band_deg + 0.5, (label, r.max_heading_error_deg)
+    assert r.max_heading_error_deg is not None, label
+    assert r.max_heading_error_deg <= band_deg + 0.5, (label, r.max_heading_error_deg)
     return r
 
 

@@ -240,7 +240,8 @@ def test_path_file_key(tmp_path) -> None:
     from iiwa_comanip.errors import PathError
     from iiwa_comanip.pathfile import load_path, parse_path, save_path
 
-    doc = {"name": "p", "heading_band_deg": 20, "pose": [{"x": 0, "y": 0, "yaw_deg": 0}, {"x": 1, "y": 0, "yaw_deg": 0}]}
+    poses = [{"x": 0, "y": 0, "yaw_deg": 0}, {"x": 1, "y": 0, "yaw_deg": 0}]
+    doc = {"name": "p", "heading_band_deg": 20, "pose": poses}
     pf = parse_path(doc)
     assert pf.path.heading_band_deg == 20.0 and pf.path.reversed().heading_band_deg == 20.0
     save_path(tmp_path / "p.toml", "p", pf.path)
@@ -256,8 +257,9 @@ def test_api_start_field() -> None:
     from iiwa_comanip.ui.server import ApiError, validate_start
 
     base = {"path": "paper_route", "route": "forward"}
-    assert validate_start({**base, "heading_band_deg": 30}, ["paper_route"], ["transit"], 2.0)["heading_band_deg"] == 30.0
-    assert "heading_band_deg" not in validate_start({**base, "heading_band_deg": None}, ["paper_route"], ["transit"], 2.0)
+    paths, profiles = ["paper_route"], ["transit"]
+    assert validate_start({**base, "heading_band_deg": 30}, paths, profiles, 2.0)["heading_band_deg"] == 30.0
+    assert "heading_band_deg" not in validate_start({**base, "heading_band_deg": None}, paths, profiles, 2.0)
     for bad, code in ((180, 422), (-0.5, 422), ("x", 400), (True, 400)):
         with pytest.raises(ApiError) as exc:
             validate_start({**base, "heading_band_deg": bad}, ["paper_route"], ["transit"], 2.0)
