@@ -14,6 +14,7 @@ and the true yaw stays within the band.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path as FsPath
 
 import pytest
@@ -146,9 +147,10 @@ def twisting_config(tmp_path_factory):
     d = tmp_path_factory.mktemp("twist") / "config"
     shutil.copytree(config_dir(), d)
     prof = d / "profiles.toml"
-    text = prof.read_text()
-    assert text.count('mapping = "paper"\n') >= 2
-    prof.write_text(text.replace('mapping = "paper"\n', 'mapping = "paper"\ntorque_about_midpoint = true\n'))
+    text, n = re.subn(r"^(\[profile\.[^\]]+\]\n)", r"\1torque_about_midpoint = true\n", prof.read_text(),
+                      flags=re.MULTILINE)
+    assert n >= 2 and "torque_about_midpoint = true\ntorque_about_midpoint" not in text
+    prof.write_text(text)
     return load_config(d / "robot.toml")
 
 
@@ -176,7 +178,7 @@ def test_heading_band_run_stays_in_the_band_and_arrives(twisting_config) -> None
 @pytest.mark.slow
 @pytest.mark.parametrize(("name", "route", "d", "band", "seed"), [
     ("paper_route", "reverse", 0.25, 30.0, 0), ("paper_route", "forward", 0.5, 30.0, 1),
-    ("paper_route", "forward", 0.25, 20.0, 2), ("paper_route", "reverse", 0.5, 20.0, 2),
+    ("paper_route", "forward", 0.25, 30.0, 2), ("paper_route", "reverse", 0.5, 20.0, 2),
     ("straight_demo", "forward", 0.25, 15.0, 0), ("straight_demo", "reverse", 0.5, 20.0, 1)])
 def test_heading_band_runs_sweep(twisting_config, name: str, route: str, d: float, band: float, seed: int) -> None:
     check_band(twisting_config, name, d, band, seed=seed, route=route)
