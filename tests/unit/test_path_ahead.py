@@ -6,7 +6,7 @@ import math
 import random
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from iiwa_comanip.layers.path import Braking, Lane, Path
@@ -54,12 +54,20 @@ def test_a_ray_along_a_curved_wall_exits_after_about_sqrt_2_r_eps() -> None:
 @SETTINGS
 @given(polylines(), st.floats(0.05, 1.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(-math.pi, math.pi),
        st.floats(-math.pi, math.pi), st.sampled_from([0.0, 0.01]), st.sampled_from([math.inf, 0.5, 2.0]))
+# found by hypothesis: a middle pose 0.5 mm off the chord (the walls drop it); start on the wall, and the exit
+@example(Path.from_poses([(0, 0, 0), (0.031, 0.0005, 0), (0.062, 0, 0)]), 0.5, 0.0, 1.0, 2.0, 0.0, 0.0, math.inf)
+@example(Path.from_poses([(0, 0, 0), (0.031, 0.0005, 0), (0.062, 0, 0)]), 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, math.inf)
 def test_exit_distance_is_sound_and_conservative(path: Path, d: float, s: float, r: float, a: float, th: float,
                                                  eps: float, horizon: float) -> None:
     """Every sampled point of the ray before the exit is inside the inflated lane; with the whole path in
-    the window (horizon inf), just past the exit is outside (the exit is the first one)."""
+    the window (horizon inf), just past the exit is outside the enforced one (the exit is the first one).
+
+    The enforced lane is ``d - dev`` around ``Path.walls`` (the poses simplified to 1 mm, ``dev`` their
+    deviation from the poses): never wider than d around the poses, so the first-exit check is made
+    against the walls' polyline, and the start point is drawn within ``d - 2 dev`` of the poses."""
     lane = Lane(path, d)
-    x, y = point_in_lane(path, d, s, r, a)
+    dev = path.walls.deviation_m
+    x, y = point_in_lane(path, d - 2.0 * dev, s, r, a)
     lane.reset((x, y, 0.0))
     ux, uy = math.cos(th), math.sin(th)
     L = lane.exit_distance_m(x, y, ux, uy, tolerance_m=eps, horizon_m=horizon)
@@ -71,7 +79,7 @@ def test_exit_distance_is_sound_and_conservative(path: Path, d: float, s: float,
         assert path.distance_to(x + t * ux, y + t * uy) <= R + 1e-9
     if horizon == math.inf:
         t = L + 1e-6
-        assert path.distance_to(x + t * ux, y + t * uy) > R - 1e-9
+        assert path.walls.path.distance_to(x + t * ux, y + t * uy) > R - dev - 1e-9
 
 
 # -------------------------------------------------------------------------------------- braking
