@@ -149,14 +149,6 @@ $("start").onclick = () => {
     }
     body.lane_half_width_m = d;
   }
-  if ($("band").value !== "") {                 // optional: the yaw within ±band of the path's tangent; 0: off
-    const b = Number($("band").value);
-    if (!(isNum(b) && b >= 0 && b < 180)) {
-      say("Heading band: a number of degrees from 0 (off) to below 180, or empty.");
-      return;
-    }
-    body.heading_band_deg = b;
-  }
   command("start", body);
 };
 $("cancel").onclick = () => command("cancel");
