@@ -6,14 +6,14 @@ the mock drives, barriers on the CAN frames and the datagrams), without its oper
 drives the cycles itself, injects faults and attacks between them and reads the plant's true pose. No
 wall-clock timeout of the controller or the drives can fire because the machine is slow: they all run on
 the simulated clock (heartbeats, produced on wall-clock threads, are relaxed as in ``simulate``). The
-barrier waits are the only wall-clock limits, generous and scaled by ``IIWA_TEST_TIME_SCALE``.
+barrier waits are the only wall-clock limits, generous and scaled by the machine-speed factor
+(``iiwa_comanip.timescale``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import select
 import threading
 import time
@@ -33,9 +33,10 @@ from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 from iiwa_comanip.sim.mock_hardware import MockDevices
 from iiwa_comanip.sim.plant import PlatformParams, PlatformPlant
 from iiwa_comanip.sim.simulate import SIM_TIMING, CountingVirtualBus, SimClock, _FrameCounter
+from iiwa_comanip.timescale import timeout_scale
 
 #: one factor on every wall-clock wait of the rig (a loaded or emulated machine sets it > 1)
-TIME_SCALE = float(os.environ.get("IIWA_TEST_TIME_SCALE", "1") or 1)
+TIME_SCALE = timeout_scale()
 BARRIER_S = 10.0 * TIME_SCALE
 T0 = 30.0
 _SYNC, _TPDO, _EMCY = 0x80, 0x180, 0x80

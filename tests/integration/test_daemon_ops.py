@@ -2,7 +2,7 @@
 (stop order) against the daemon: in this process (``Daemon`` with ``--hw mock`` devices) where the test
 must reach inside, else as ``iiwa-comanip run`` in a subprocess.
 
-Durations that depend on the machine are scaled by ``IIWA_TEST_TIME_SCALE``.
+Durations that depend on the machine are scaled by the machine-speed factor (``iiwa_comanip.timescale``).
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ import pytest
 from iiwa_comanip.runtime.config import Config, load_config
 from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions, Runtime
 from iiwa_comanip.sim.mock_hardware import MockHardware
+from iiwa_comanip.timescale import timeout_scale
 
 pytestmark = pytest.mark.slow
 
-SCALE = float(os.environ.get("IIWA_TEST_TIME_SCALE", "1") or 1)
+SCALE = timeout_scale()
 
 
 def mock_config(*, source: str = "odometry", ui: bool = False) -> Config:
@@ -270,21 +271,24 @@ def start_run(tmp_path: Path, name: str, *extra: str) -> tuple[subprocess.Popen[
     return proc, notify
 
 
-def test_sighup_gives_the_controlled_stop(tmp_path: Path) -> None:
-    """SIGHUP (the terminal or SSH session of a foreground daemon closed) killed it at once, exit 129."""
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+def test_each_stop_signal_gives_the_controlled_stop(tmp_path: Path, sig: signal.Signals) -> None:
+    """SIGHUP (the terminal or SSH session of a foreground daemon closed) killed it at once, exit 129;
+    SIGINT (Ctrl-C) and SIGTERM (systemd) must give the same controlled stop: drives disabled, summary."""
     proc, notify = start_run(tmp_path, "a")
     try:
         assert notify.wait_for("READY=1", 90.0 * SCALE), notify.messages
-        proc.send_signal(signal.SIGHUP)
+        proc.send_signal(sig)
         out, _ = proc.communicate(timeout=30 * SCALE)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, out[-3000:]
-    assert "controlled stop (signal SIGHUP)" in out
+    assert f"controlled stop (signal {sig.name})" in out
     assert "wheel drives disabled: " + ", ".join(["SWITCH ON DISABLED"] * 4) in out, out[-3000:]
-    assert json.loads((tmp_path / "a-run" / "summary.json").read_text())["state"] == "IDLE"
+    summary = json.loads((tmp_path / "a-run" / "summary.json").read_text())
+    assert summary["state"] == "IDLE" and summary["final"] is True and summary["errors"] == []
 
 
 def test_a_second_daemon_on_the_channel_is_refused_naming_the_first(tmp_path: Path) -> None:

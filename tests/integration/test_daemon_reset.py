@@ -17,11 +17,13 @@ from pathlib import Path
 import httpx
 import pytest
 
+from iiwa_comanip.timescale import timeout_scale
+
 pytestmark = pytest.mark.slow
 
 TOKEN = "reset-test-token-1234"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-SCALE = float(os.environ.get("IIWA_TEST_TIME_SCALE", "1") or 1)
+SCALE = timeout_scale()
 
 
 def _free_port() -> int:

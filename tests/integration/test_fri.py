@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import socket
 import threading
 import time
@@ -27,10 +26,11 @@ from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.runtime.supervisor import FaultCode
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 from iiwa_comanip.sim.fri_robot import Endpoint, FriRobot, FriRobotParams
+from iiwa_comanip.timescale import timeout_scale
 
 ARMS = ("left", "right")
 #: every wait below that depends on this machine's speed is stretched by this one factor
-SCALE = float(os.environ.get("IIWA_TEST_TIME_SCALE", "1") or 1)
+SCALE = timeout_scale()
 
 
 def wait_for(predicate, timeout_s: float, step_s: float = 0.01):

@@ -28,11 +28,12 @@ from mcap.reader import make_reader
 from iiwa_comanip.inspect_run import describe, load_run, read_mcap
 from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.sim.simulate import SimOptions, simulate
+from iiwa_comanip.timescale import timeout_scale
 
 pytestmark = pytest.mark.slow
 
 #: machine-speed timeouts scale with this one factor (loaded CI machines)
-SCALE = float(os.environ.get("IIWA_TEST_TIMEOUT_SCALE", "1"))
+SCALE = timeout_scale()
 LOOP_TOPICS = ("/arms/left/joints", "/arms/right/joints", "/forces", "/twist", "/drives", "/control",
                "/pose/estimate")
 
