@@ -74,14 +74,27 @@ def test_a_mock_daemon_with_localization_does_not_start_in_pose_stale(tmp_path: 
     """The mock localization was ticked by the loop only: nothing was sent while the drives started
     (blocking), so the first cycles saw a pose older than external_max_age_s (0.2 s): POSE_STALE in IDLE."""
     states: list[tuple[float, str, str]] = []
+    inputs: list[dict[str, dict[str, int]]] = []
 
     def on_cycle(rt: Runtime, t: float) -> None:
         ctl = rt.controller
         states.append((t, ctl.state.value, ctl.fault.message if ctl.fault else ""))
+        if t > 1.0 and not inputs:
+            inputs.append(rt.status(t)["inputs"])
 
     run_daemon(mock_config(source=source), tmp_path, hardware=SlowStart(0.6), seconds=1.5, on_cycle=on_cycle)
     faults = [s for s in states if s[1] == "FAULT"]
     assert states and not faults, faults[:3]
+    # #14 problem 5: the reject counters of every input, in the status (/api/status) and in summary.json
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())["inputs"]
+    for seen in (inputs[0], summary):
+        assert set(seen) == {"arm_link", "pose_stream", "pose_source"}, seen
+        assert seen["arm_link"]["accepted"] > 0 and seen["pose_stream"]["accepted"] > 0, seen
+        assert seen["pose_stream"]["rejected"] == seen["pose_stream"]["resync_pending"], seen
+        assert seen["arm_link"]["bad_sender"] == seen["pose_stream"]["bad_sender"] == 0, seen
+        assert all(isinstance(v, int) for counters in seen.values() for v in counters.values()), seen
+    assert ("refused_gate" if source == "fused" else "refused") in summary["pose_source"]
+    assert summary["pose_stream"]["accepted"] >= inputs[0]["pose_stream"]["accepted"]
 
 
 # ------------------------------------------------------------------ problem 5: loop statistics on time, off the loop
