@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -22,15 +24,20 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from iiwa_comanip.inspect_run import describe, load_run, read_mcap
+from iiwa_comanip.pathfile import load_paths
+from iiwa_comanip.resources import config_dir
 from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.sim.simulate import SimOptions, simulate
 from iiwa_comanip.timescale import timeout_scale
 
 pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
 
 #: machine-speed timeouts scale with this one factor (loaded CI machines)
 SCALE = timeout_scale()
@@ -88,6 +95,63 @@ def test_simulated_run_mcap_holds_every_channel_at_its_rate(tmp_path: Path) -> N
     assert m.topic("/robot_description")[0].data["data"].lstrip().startswith("<?xml")
     text = describe(load_run(out))
     assert "run.mcap" in text and "/pose/measured" in text and "faults: none" in text
+    # the path and the lane as scene entities: the path's poses, and lane borders at d from the path
+    scene = m.topic("/scene/path")[-1].data
+    (entity,) = scene.entities
+    assert entity.frame_id == "map" and len(entity.lines) == 2
+    path_xy = np.array([(p.x, p.y) for p in entity.lines[0].points])
+    taught = np.array(load_paths(config_dir() / "paths")["straight_demo"].poses)[:, :2]
+    assert np.allclose(path_xy[[0, -1]], taught[[0, -1]]) and len(path_xy) >= 2
+    border = np.array([(p.x, p.y) for p in entity.lines[1].points])
+    assert len(border) > 2 * len(path_xy)
+    _check_lane_outline(path_xy, border, 0.25)
+    # the shipped Foxglove layout shows what the record holds: its 3D topics are channels, each plotted
+    # path names a number (the state: a string) in the last message of its channel
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    assert set(panels["3D!robot"]["topics"]) <= set(counts)
+    plotted = [p["value"] for panel in panels.values() for p in panel.get("paths", [])]
+    assert len(plotted) >= 8
+    for value in plotted:
+        topic, _, field = value.partition(".")
+        leaf = _resolve(m.topic(topic)[-1].data, field)
+        assert isinstance(leaf, str) if field == "state" else math.isfinite(leaf), (value, leaf)
+
+
+def _resolve(data: object, field: str) -> object:
+    """``data["a"]["b"][0]`` for the Foxglove message path ``a.b[0]``."""
+    for name, index in re.findall(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?", field):
+        data = data[name]                                          # type: ignore[index]
+        if index:
+            data = data[int(index)]                                # type: ignore[index]
+    return data
+
+
+def _check_lane_outline(path_xy: np.ndarray, border: np.ndarray, d: float) -> None:
+    """The drawn lane (LineList point pairs) lies inside the lane, and every point of the lane's true
+    border (points at distance ``d`` from the path, sampled around each pose and along each segment)
+    is within the 15-degree chords' error of a drawn piece."""
+    assert (np.array([_distance_to_polyline(q, path_xy) for q in border]) <= d + 1e-6).all()
+    samples = [p + d * np.array([math.cos(a), math.sin(a)]) for p in path_xy for a in np.radians(np.arange(0, 360, 3))]
+    for a, b in zip(path_xy, path_xy[1:]):
+        n = np.array([a[1] - b[1], b[0] - a[0]]) / np.linalg.norm(b - a) * d
+        samples += [a + t * (b - a) + s * n for t in np.linspace(0, 1, 9) for s in (-1, 1)]
+    true_border = [q for q in samples if _distance_to_polyline(q, path_xy) >= d - 1e-9]
+    pieces = border.reshape(-1, 2, 2)
+    tol = d * (1 - math.cos(math.radians(7.5))) + 1e-6
+    for q in true_border:
+        gap = min(_distance_to_polyline(q, piece) for piece in pieces)
+        assert gap <= tol, (q, gap)
+
+
+def _distance_to_polyline(q: np.ndarray, xy: np.ndarray) -> float:
+    """Distance [m] from ``q`` to the polyline through ``xy`` (a hand computation, segment by segment)."""
+    best = math.inf
+    for a, b in zip(xy, xy[1:]):
+        ab = b - a
+        t = 0.0 if not ab.any() else float(np.clip(np.dot(q - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(q - (a + t * ab))))
+    return best
 
 
 def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) -> None:

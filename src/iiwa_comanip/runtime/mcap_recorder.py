@@ -676,21 +676,34 @@ def _quat_from_x(v: Sequence[float]) -> tuple[float, float, float, float]:
 
 
 def _lane_border(xy: np.ndarray, d: float, arc_step_rad: float = math.radians(15)) -> list[tuple[float, float]]:
-    """Segment pairs (LineList) outlining the lane: both offset lines of every segment and the arcs of
-    radius ``d`` around every pose (the lane is the union of capsules of half-width ``d``)."""
+    """Segment pairs (LineList) outlining the lane (the union of capsules of half-width ``d`` around the
+    path's segments): both offset lines of every segment, the arc of radius ``d`` on the outer side of
+    every turn (from one segment's normal to the next one's) and a circle around each end. On the inner
+    side of a turn the offset lines cross and run on inside the lane by ``d tan(turn / 2)``."""
     pts: list[tuple[float, float]] = []
+
+    def arc(x: float, y: float, a0: float, sweep: float) -> None:
+        n = max(1, math.ceil(abs(sweep) / arc_step_rad))
+        for i in range(n):
+            b0, b1 = a0 + sweep * i / n, a0 + sweep * (i + 1) / n
+            pts.extend([(x + d * math.cos(b0), y + d * math.sin(b0)), (x + d * math.cos(b1), y + d * math.sin(b1))])
+
+    heading_in: float | None = None
     for k in range(len(xy) - 1):
         (x0, y0), (x1, y1) = xy[k], xy[k + 1]
         L = math.hypot(x1 - x0, y1 - y0)
         if L < 1e-9:
             continue
+        h = math.atan2(y1 - y0, x1 - x0)
+        if heading_in is not None:                 # the turn at (x0, y0): its outer side is an arc
+            turn = math.remainder(h - heading_in, 2 * math.pi)
+            if abs(turn) > 1e-9:
+                arc(float(x0), float(y0), heading_in - math.copysign(math.pi / 2, turn), turn)
+        heading_in = h
         nx, ny = -(y1 - y0) / L * d, (x1 - x0) / L * d
         pts += [(x0 + nx, y0 + ny), (x1 + nx, y1 + ny), (x0 - nx, y0 - ny), (x1 - nx, y1 - ny)]
-    n = max(8, int(2 * math.pi / arc_step_rad))
     for x, y in (xy[0], xy[-1]):
-        for i in range(n):
-            a0, a1 = 2 * math.pi * i / n, 2 * math.pi * (i + 1) / n
-            pts += [(x + d * math.cos(a0), y + d * math.sin(a0)), (x + d * math.cos(a1), y + d * math.sin(a1))]
+        arc(float(x), float(y), 0.0, 2 * math.pi)
     return [(float(a), float(b)) for a, b in pts]
 
 
