@@ -21,6 +21,7 @@ import httpx
 import pytest
 
 from iiwa_comanip.resources import config_dir
+from iiwa_comanip.inspect_run import read_mcap
 from iiwa_comanip.timescale import scaled
 
 TOKEN = "cli-test-token-0042"
@@ -76,6 +77,7 @@ def test_demo_prints_the_tablet_url_with_its_token_and_keeps_its_port_run_after_
     assert second.returncode in (0, 3), shown(second)
     assert "cannot use port" not in second.stderr, shown(second)
     assert f"{url}/tablet#token={TOKEN}" in second.stdout, shown(second)
+    assert read_mcap(tmp_path / "run2" / "run.mcap").complete, shown(second)     # #16: by default, whole run
 
 
 @pytest.mark.slow
@@ -139,3 +141,4 @@ def test_simulate_takes_the_lane_width_from_the_config(tmp_path: Path) -> None:
     assert res.returncode == 0, shown(res)
     assert json.loads((out / "summary.json").read_text())["lane_half_width_m"] == d
     assert f"d = {d:g} m" in res.stdout, shown(res)
+    assert read_mcap(out / "run.mcap").complete, shown(res)                     # #16: by default, whole run
