@@ -88,3 +88,28 @@ def test_constraints_pin_every_robot_dependency_within_its_range() -> None:
         assert name in pins, f"{name} not pinned in constraints/robot.txt (tools/pin-robot)"
         assert req.specifier.contains(pins[name], prereleases=True), f"{name}=={pins[name]} outside {req.specifier}"
     assert not {"matplotlib", "tqdm"} & set(pins)
+
+
+def test_constraints_pin_the_whole_robot_install() -> None:
+    """Not only the direct dependencies: everything they require in turn (their metadata, as installed
+    here, markers evaluated for this machine), so ``pip install -c constraints/robot.txt '.[gpio]'`` installs
+    the versions tested and nothing unpinned; the file says how it is regenerated, and README says so too."""
+    from importlib.metadata import PackageNotFoundError, requires
+
+    text = (ROOT / "constraints" / "robot.txt").read_text()
+    pins = {_norm(ln.partition("==")[0]) for ln in text.splitlines() if ln.strip() and not ln.startswith("#")}
+    assert "tools/pin-robot" in text and "tools/pin-robot" in (ROOT / "README.md").read_text()
+    todo = list({**BASE, **EXTRAS["gpio"]}.values())
+    seen: set[str] = set()
+    while todo:
+        req = todo.pop()
+        name = _norm(req.name)
+        if name in seen or (req.marker is not None and not req.marker.evaluate({"extra": ""})):
+            continue
+        seen.add(name)
+        assert name in pins, f"{name} (needed by the robot install) not pinned in constraints/robot.txt"
+        try:
+            todo += [Requirement(r) for r in requires(req.name) or []]
+        except PackageNotFoundError:          # not installed here (gpiod in a dev install): its pin suffices
+            continue
+    assert len(seen) >= len(BASE)
