@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from iiwa_comanip.errors import CalibrationError, ConfigError
+from iiwa_comanip.errors import CalibrationError, ConfigError, not_utf8_detail
 
 __all__ = ["BaseParam", "ArmParams", "param_names", "load_arm_params", "arm_params_text", "write_arm_params",
            "PARAM_KINDS", "grouping"]
@@ -181,6 +181,8 @@ def load_arm_params(path: str | os.PathLike[str]) -> ArmParams:
         raise ConfigError(f, "(file)", f, "a readable arm-parameter file", exc.strerror or str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f, "(syntax)", p.name, "valid TOML", str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f, "(encoding)", p.name, "UTF-8 text", not_utf8_detail(exc)) from None
     for key in data:
         if key not in _KEYS:
             raise ConfigError(f, key, data[key], "a known key: " + ", ".join(sorted(_KEYS)))

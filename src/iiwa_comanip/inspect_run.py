@@ -18,6 +18,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from iiwa_comanip.errors import not_utf8_detail
+
 __all__ = ["McapMessage", "McapRead", "RunInfo", "csv_to_mcap", "describe", "load_run", "read_mcap"]
 
 
@@ -124,6 +126,7 @@ class RunInfo:
     trace: list[dict[str, str]]
     mcaps: list[Path]
     summary_error: str | None = None
+    trace_error: str | None = None      #: why trace.csv could not be read (None: read, or absent)
 
 
 def load_run(run_dir: str | Path) -> RunInfo:
@@ -138,12 +141,17 @@ def load_run(run_dir: str | Path) -> RunInfo:
     except (OSError, ValueError) as exc:
         err = f"summary.json unreadable: {exc}"
     rows: list[dict[str, str]] = []
+    trace_err = None
     try:
         with (d / "trace.csv").open(newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
     except FileNotFoundError:
         pass
-    return RunInfo(d, summary, rows, sorted(d.glob("*.mcap")), err)
+    except UnicodeDecodeError as exc:
+        trace_err = f"not UTF-8 text: {not_utf8_detail(exc)}"
+    except (OSError, csv.Error) as exc:
+        trace_err = str(exc)
+    return RunInfo(d, summary, rows, sorted(d.glob("*.mcap")), err, trace_err)
 
 
 def _f(v: Any, fmt: str = ".3f") -> str:
@@ -221,6 +229,8 @@ def describe(run: RunInfo, *, before_s: float = 3.0, step_s: float = 0.5) -> str
                        f"cycles written, {mc.get('dropped')} dropped")
     if run.trace:
         out.append(f"  trace.csv: {len(run.trace)} rows")
+    elif run.trace_error is not None:
+        out.append(f"  trace.csv: unreadable: {run.trace_error}")
     reads = []
     for p in run.mcaps:
         m = read_mcap(p)

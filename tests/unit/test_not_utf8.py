@@ -69,3 +69,24 @@ def test_mock_drives_config_that_is_not_utf8(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 1 and "Traceback" not in res.stderr
     assert str(f) in res.stderr and "UTF-8" in res.stderr and "line 2" in res.stderr, res.stderr
+
+
+def test_an_arm_parameter_file_that_is_not_utf8(tmp_path: Path) -> None:
+    from iiwa_comanip.arm_params import load_arm_params
+
+    f = tmp_path / "left.toml"
+    f.write_bytes(b'arm = "left"\n' + LATIN1)
+    with pytest.raises(ConfigError) as err:
+        load_arm_params(f)
+    assert str(f) in str(err.value) and "UTF-8" in str(err.value) and "line 2" in str(err.value), err.value
+
+
+def test_inspect_of_a_run_whose_trace_is_not_utf8_says_so_in_one_line(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "trace.csv").write_bytes(b"t_s,state\n0.0,IDLE\n" + LATIN1)
+    res = subprocess.run([sys.executable, "-m", "iiwa_comanip", "inspect", str(run), "--no-convert"],
+                         capture_output=True, text=True, timeout=60)
+    assert "Traceback" not in res.stderr, res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if "trace.csv" in ln]
+    assert len(lines) == 1 and "not UTF-8" in lines[0] and "line 3" in lines[0], res.stdout
