@@ -162,8 +162,20 @@ def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) 
     cfg = dataclasses.replace(cfg, recorder=dataclasses.replace(cfg.recorder, mcap="fault", mcap_ring_s=2.0,
                                                                 mcap_after_fault_s=1.0))
     run_dir = tmp_path / "run"
-    daemon = Daemon(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=6.0,
-                                       run_dir=run_dir, on_cycle=Injector((("drive-fault", 3.5),))))
+    captured: list[tuple[float, bool]] = []          # (t_s, fault latched) of every cycle the loop captured
+
+    class Watched(Daemon):
+        def _start_recorder(self, *a, **kw):  # type: ignore[no-untyped-def]
+            super()._start_recorder(*a, **kw)
+            capture = self.mcap.capture               # type: ignore[union-attr]
+
+            def watched(t_s, *rest):  # type: ignore[no-untyped-def]
+                captured.append((t_s, rest[5] is not None))
+                capture(t_s, *rest)
+            self.mcap.capture = watched               # type: ignore[union-attr,method-assign]
+
+    daemon = Watched(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=6.0,
+                                        run_dir=run_dir, on_cycle=Injector((("drive-fault", 3.5),))))
     assert daemon.run() == 0
     files = sorted(p.name for p in run_dir.glob("*.mcap"))
     assert files == ["fault-1-DRIVE_FAULT.mcap"]
@@ -176,15 +188,52 @@ def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) 
     last = m.topic("/control")[-1].log_time_ns
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["mcap"]["files"] == files and summary["fault_counts"] == {"DRIVE_FAULT": 1}
-    # the ring held the last 2 s of cycles, or the whole run if the fault came sooner (a loaded machine can
-    # stall the mock drives into a TPDO-timeout fault before the injected one)
-    expected = min(2.0, (t_fault - summary["mcap"]["start_ns"]) * 1e-9)
-    assert (t_fault - first) * 1e-9 == pytest.approx(expected, abs=0.03)
-    assert 0.95 <= (last - t_fault) * 1e-9 <= 1.05
+    # the file holds exactly the cycles of the 2 s before the fault latched and the 1 s after it, as the loop
+    # ran them (the oracle: the times the loop passed to capture; a loaded machine stalls the loop, and
+    # can stall the mock drives into a TPDO-timeout fault before the injected one: whichever came first)
+    assert summary["mcap"]["dropped"] == 0
+    t0 = captured[0][0]
+    t_f = next(t for t, latched in captured if latched)
+    want = [t - t0 for t, _ in captured if t_f - 2.0 - 1e-9 <= t <= t_f + 1.0 + 1e-9]
+    got = [(x.log_time_ns - summary["mcap"]["start_ns"]) * 1e-9 for x in m.topic("/control")]
+    assert len(got) == len(want) and max(abs(a - b) for a, b in zip(got, want)) < 1e-6, (len(got), len(want))
+    assert (t_fault - summary["mcap"]["start_ns"]) * 1e-9 == pytest.approx(t_f - t0, abs=1e-6)
+    assert (t_fault - first) * 1e-9 <= 2.0 + 1e-6 and (last - t_fault) * 1e-9 <= 1.0 + 1e-6
     before = [x for x in m.topic("/control") if x.log_time_ns < t_fault]
     assert before and all(x.data["state"] != "FAULT" for x in before)
     text = describe(load_run(run_dir))
     assert "fault DRIVE_FAULT" in text and "-1.50" in text and "+0.00" in text   # the seconds before it
+
+
+def test_log_times_start_at_the_first_cycle_not_at_the_recorder_start(tmp_path: Path) -> None:
+    """The record's clock: ``log_time`` of a cycle is the wall clock of the loop's first cycle plus the
+    loop time since. It was the recorder's construction time, which comes before the drives are enabled
+    (seconds on a loaded machine): every message was stamped that much too early, and a SIGKILL seemed to
+    lose those seconds. Ordered, no threshold: enabling began before the first message, which is not
+    later than the first cycle's return."""
+    from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.sim.mock_hardware import MockHardware
+
+    marks: dict[str, int] = {}
+
+    class SlowEnable(Daemon):
+        def _enable_drives(self, *a, **kw):  # type: ignore[no-untyped-def]
+            time.sleep(0.3)                                   # the recorder exists; the loop has not begun
+            marks["enable"] = time.time_ns()
+            return super()._enable_drives(*a, **kw)
+
+    def first_cycle(rt: object, t: float) -> None:
+        marks.setdefault("first_cycle", time.time_ns())
+
+    cfg = load_config(None)
+    cfg = dataclasses.replace(cfg, recorder=dataclasses.replace(cfg.recorder, mcap="always"))
+    run_dir = tmp_path / "run"
+    assert SlowEnable(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=0.5,
+                                         run_dir=run_dir, on_cycle=first_cycle)).run() == 0
+    m = read_mcap(run_dir / "run.mcap")
+    first = m.topic("/control")[0].log_time_ns
+    assert marks["enable"] < first <= marks["first_cycle"], (marks, first)
+    assert json.loads((run_dir / "summary.json").read_text())["mcap"]["start_ns"] == first
 
 
 class _LiveClient(threading.Thread):

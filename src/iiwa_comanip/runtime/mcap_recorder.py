@@ -326,7 +326,10 @@ class McapRecorder:
         self.flush_interval_s = float(flush_interval_s)
         self.backpressure = backpressure
         self.metadata = dict(metadata or {})
+        # log_time's origin: the wall clock at the first captured cycle (set by capture; until then the
+        # construction's, which comes seconds before the loop's first cycle when the drives start)
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
+        self._epoch_at_first_cycle = epoch_ns is None
         self.stats = McapStats(mode=mode, start_ns=self.epoch_ns)
         self._queue: deque[tuple[Any, ...]] = deque()
         self._ring: deque[tuple[Any, ...]] = deque()     # the cycles of the last ring_s (caller's time)
@@ -365,6 +368,9 @@ class McapRecorder:
         (with ``backpressure`` it waits for room: lock-step simulation only)."""
         if self._closed:
             return
+        if self._epoch_at_first_cycle:
+            self._epoch_at_first_cycle = False
+            self.epoch_ns = self.stats.start_ns = time.time_ns()
         q = self._queue
         if len(q) >= self.queue_size:
             if not self.backpressure:
@@ -484,8 +490,11 @@ class McapRecorder:
                 code = getattr(getattr(fault, "code", None), "value", "fault")
                 self._open_file(f"fault-{self._faults_written}-{code}.mcap")
                 self._file_until_s = t_rel + self.after_fault_s
+                ring = self._ring               # the last ring_s before this cycle (a stalled loop: fewer)
+                while ring and ring[0][0] < t_s - self.ring_s - 1e-9:
+                    ring.popleft()
                 if self._file_ch is not None:
-                    for old in self._ring:
+                    for old in ring:
                         self._encode(old, old[0] - self._t0, self._file_ch, tf_due=True)
                 self._ring.clear()
             self._last_fault = fault
