@@ -305,3 +305,23 @@ def test_daemon_run_whose_record_fails_is_unhealthy_and_exits_non_zero(tmp_path:
     assert "trace.csv" in st_["recorder"]["error"]                              # type: ignore[index]
     assert st_["state"] == "IDLE" and st_["faults"] == []                       # fault-free run
     assert (tmp_path / "fb" / "run" / "summary.json").is_file()
+
+
+# ------------------------------------------------------------------------------------------ MCAP queue bound
+def test_a_full_mcap_queue_drops_and_counts_and_never_blocks_the_loop(tmp_path: Path) -> None:
+    """#16 item 1: the loop's capture into a full queue (a writer that cannot keep up; here paused) drops
+    the cycle and counts it, without waiting; the count is in the stats the summary and status report."""
+    from iiwa_comanip.runtime.mcap_recorder import McapRecorder
+
+    rec = McapRecorder(tmp_path, "always", ("left", "right"), rate_hz=200.0, queue_s=0.05)
+    try:
+        assert rec.queue_size == 16                       # max(16, 0.05 s x 200 Hz)
+        rec.paused = True
+        for k in range(40):                               # (a capture that waited would hang here)
+            rec.capture(k * 0.005, {}, None, None, None, None, None, None)
+        assert (rec.stats.cycles_captured, rec.stats.dropped) == (16, 24)
+        assert rec.stats.as_dict()["dropped"] == 24
+        rec._queue.clear()                                # placeholders: nothing for the writer to encode
+    finally:
+        stats = rec.close()
+    assert stats.dropped == 24 and stats.error is None
