@@ -45,8 +45,11 @@ class ScaledBrowser:
         return getattr(self._browser, name)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def browser():
+    """Package scope: Playwright's sync API keeps an event loop running in the main thread while it is
+    open, so after tests/e2e (``pytest tests`` runs it first) every ``asyncio.run`` of a later test
+    failed ("cannot be called from a running event loop")."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
