@@ -2,7 +2,7 @@
 (stop order) against the daemon: in this process (``Daemon`` with ``--hw mock`` devices) where the test
 must reach inside, else as ``iiwa-comanip run`` in a subprocess.
 
-Durations that depend on the machine are scaled by ``IIWA_TEST_TIME_SCALE``.
+Durations that depend on the machine are scaled by the machine-speed factor (``iiwa_comanip.timescale``).
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ import pytest
 from iiwa_comanip.runtime.config import Config, load_config
 from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions, Runtime
 from iiwa_comanip.sim.mock_hardware import MockHardware
+from iiwa_comanip.timescale import timeout_scale
 
 pytestmark = pytest.mark.slow
 
-SCALE = float(os.environ.get("IIWA_TEST_TIME_SCALE", "1") or 1)
+SCALE = timeout_scale()
 
 
 def mock_config(*, source: str = "odometry", ui: bool = False) -> Config:
@@ -73,14 +74,27 @@ def test_a_mock_daemon_with_localization_does_not_start_in_pose_stale(tmp_path: 
     """The mock localization was ticked by the loop only: nothing was sent while the drives started
     (blocking), so the first cycles saw a pose older than external_max_age_s (0.2 s): POSE_STALE in IDLE."""
     states: list[tuple[float, str, str]] = []
+    inputs: list[dict[str, dict[str, int]]] = []
 
     def on_cycle(rt: Runtime, t: float) -> None:
         ctl = rt.controller
         states.append((t, ctl.state.value, ctl.fault.message if ctl.fault else ""))
+        if t > 1.0 and not inputs:
+            inputs.append(rt.status(t)["inputs"])
 
     run_daemon(mock_config(source=source), tmp_path, hardware=SlowStart(0.6), seconds=1.5, on_cycle=on_cycle)
     faults = [s for s in states if s[1] == "FAULT"]
     assert states and not faults, faults[:3]
+    # #14 problem 5: the reject counters of every input, in the status (/api/status) and in summary.json
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())["inputs"]
+    for seen in (inputs[0], summary):
+        assert set(seen) == {"arm_link", "pose_stream", "pose_source"}, seen
+        assert seen["arm_link"]["accepted"] > 0 and seen["pose_stream"]["accepted"] > 0, seen
+        assert seen["pose_stream"]["rejected"] == seen["pose_stream"]["resync_pending"], seen
+        assert seen["arm_link"]["bad_sender"] == seen["pose_stream"]["bad_sender"] == 0, seen
+        assert all(isinstance(v, int) for counters in seen.values() for v in counters.values()), seen
+    assert ("refused_gate" if source == "fused" else "refused") in summary["pose_source"]
+    assert summary["pose_stream"]["accepted"] >= inputs[0]["pose_stream"]["accepted"]
 
 
 # ------------------------------------------------------------------ problem 5: loop statistics on time, off the loop
@@ -270,21 +284,24 @@ def start_run(tmp_path: Path, name: str, *extra: str) -> tuple[subprocess.Popen[
     return proc, notify
 
 
-def test_sighup_gives_the_controlled_stop(tmp_path: Path) -> None:
-    """SIGHUP (the terminal or SSH session of a foreground daemon closed) killed it at once, exit 129."""
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+def test_each_stop_signal_gives_the_controlled_stop(tmp_path: Path, sig: signal.Signals) -> None:
+    """SIGHUP (the terminal or SSH session of a foreground daemon closed) killed it at once, exit 129;
+    SIGINT (Ctrl-C) and SIGTERM (systemd) must give the same controlled stop: drives disabled, summary."""
     proc, notify = start_run(tmp_path, "a")
     try:
         assert notify.wait_for("READY=1", 90.0 * SCALE), notify.messages
-        proc.send_signal(signal.SIGHUP)
+        proc.send_signal(sig)
         out, _ = proc.communicate(timeout=30 * SCALE)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, out[-3000:]
-    assert "controlled stop (signal SIGHUP)" in out
+    assert f"controlled stop (signal {sig.name})" in out
     assert "wheel drives disabled: " + ", ".join(["SWITCH ON DISABLED"] * 4) in out, out[-3000:]
-    assert json.loads((tmp_path / "a-run" / "summary.json").read_text())["state"] == "IDLE"
+    summary = json.loads((tmp_path / "a-run" / "summary.json").read_text())
+    assert summary["state"] == "IDLE" and summary["final"] is True and summary["errors"] == []
 
 
 def test_a_second_daemon_on_the_channel_is_refused_naming_the_first(tmp_path: Path) -> None:

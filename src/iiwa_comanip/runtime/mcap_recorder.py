@@ -326,7 +326,10 @@ class McapRecorder:
         self.flush_interval_s = float(flush_interval_s)
         self.backpressure = backpressure
         self.metadata = dict(metadata or {})
+        # log_time's origin: the wall clock at the first captured cycle (set by capture; until then the
+        # construction's, which comes seconds before the loop's first cycle when the drives start)
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
+        self._epoch_at_first_cycle = epoch_ns is None
         self.stats = McapStats(mode=mode, start_ns=self.epoch_ns)
         self._queue: deque[tuple[Any, ...]] = deque()
         self._ring: deque[tuple[Any, ...]] = deque()     # the cycles of the last ring_s (caller's time)
@@ -365,6 +368,9 @@ class McapRecorder:
         (with ``backpressure`` it waits for room: lock-step simulation only)."""
         if self._closed:
             return
+        if self._epoch_at_first_cycle:
+            self._epoch_at_first_cycle = False
+            self.epoch_ns = self.stats.start_ns = time.time_ns()
         q = self._queue
         if len(q) >= self.queue_size:
             if not self.backpressure:
@@ -484,8 +490,11 @@ class McapRecorder:
                 code = getattr(getattr(fault, "code", None), "value", "fault")
                 self._open_file(f"fault-{self._faults_written}-{code}.mcap")
                 self._file_until_s = t_rel + self.after_fault_s
+                ring = self._ring               # the last ring_s before this cycle (a stalled loop: fewer)
+                while ring and ring[0][0] < t_s - self.ring_s - 1e-9:
+                    ring.popleft()
                 if self._file_ch is not None:
-                    for old in self._ring:
+                    for old in ring:
                         self._encode(old, old[0] - self._t0, self._file_ch, tf_due=True)
                 self._ring.clear()
             self._last_fault = fault
@@ -676,21 +685,34 @@ def _quat_from_x(v: Sequence[float]) -> tuple[float, float, float, float]:
 
 
 def _lane_border(xy: np.ndarray, d: float, arc_step_rad: float = math.radians(15)) -> list[tuple[float, float]]:
-    """Segment pairs (LineList) outlining the lane: both offset lines of every segment and the arcs of
-    radius ``d`` around every pose (the lane is the union of capsules of half-width ``d``)."""
+    """Segment pairs (LineList) outlining the lane (the union of capsules of half-width ``d`` around the
+    path's segments): both offset lines of every segment, the arc of radius ``d`` on the outer side of
+    every turn (from one segment's normal to the next one's) and a circle around each end. On the inner
+    side of a turn the offset lines cross and run on inside the lane by ``d tan(turn / 2)``."""
     pts: list[tuple[float, float]] = []
+
+    def arc(x: float, y: float, a0: float, sweep: float) -> None:
+        n = max(1, math.ceil(abs(sweep) / arc_step_rad))
+        for i in range(n):
+            b0, b1 = a0 + sweep * i / n, a0 + sweep * (i + 1) / n
+            pts.extend([(x + d * math.cos(b0), y + d * math.sin(b0)), (x + d * math.cos(b1), y + d * math.sin(b1))])
+
+    heading_in: float | None = None
     for k in range(len(xy) - 1):
         (x0, y0), (x1, y1) = xy[k], xy[k + 1]
         L = math.hypot(x1 - x0, y1 - y0)
         if L < 1e-9:
             continue
+        h = math.atan2(y1 - y0, x1 - x0)
+        if heading_in is not None:                 # the turn at (x0, y0): its outer side is an arc
+            turn = math.remainder(h - heading_in, 2 * math.pi)
+            if abs(turn) > 1e-9:
+                arc(float(x0), float(y0), heading_in - math.copysign(math.pi / 2, turn), turn)
+        heading_in = h
         nx, ny = -(y1 - y0) / L * d, (x1 - x0) / L * d
         pts += [(x0 + nx, y0 + ny), (x1 + nx, y1 + ny), (x0 - nx, y0 - ny), (x1 - nx, y1 - ny)]
-    n = max(8, int(2 * math.pi / arc_step_rad))
     for x, y in (xy[0], xy[-1]):
-        for i in range(n):
-            a0, a1 = 2 * math.pi * i / n, 2 * math.pi * (i + 1) / n
-            pts += [(x + d * math.cos(a0), y + d * math.sin(a0)), (x + d * math.cos(a1), y + d * math.sin(a1))]
+        arc(float(x), float(y), 0.0, 2 * math.pi)
     return [(float(a), float(b)) for a, b in pts]
 
 
