@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -32,6 +34,18 @@ FAULTS = [("safety-stop", "FRI_SAFETY_STOP"), ("quality-drop", "FRI_QUALITY"), (
 class Rig:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
+        self.procs: list[Peer] = []
+        # the notify socket in this machine's own temp directory: the logs may be on a shared file system
+        # (tools/vcan-run's 9p, --basetemp in the work tree) that cannot hold a socket
+        self._sock_dir = Path(tempfile.mkdtemp(prefix="fri-hil-"))
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self) -> None:
+        tmp = self.tmp
         path, data = hil_robot_config(tmp, _free_udp_port())
         data["arm_link"]["protocol"] = "fri"
         data["arm_link"]["fri"].update(bind_host="127.0.0.1", left_port=_free_udp_port(),
@@ -39,7 +53,6 @@ class Rig:
                                        right_robot_host="127.0.0.1")
         path.write_text(tomli_w.dumps(data))
         self.config, self.data = path, data
-        self.procs: list[Peer] = []
         self.drives = self._peer("drives", [sys.executable, str(HERE / "peer.py"), "drives",
                                             json.dumps(hil_drive_config())])
         period = int(min(100, max(5, round(5 * TIME_SCALE))))
@@ -47,7 +60,7 @@ class Rig:
                                               "--send-period-ms", str(period), "--quality-window",
                                               f"{0.5 * TIME_SCALE:g}", "--answer-deadline-ms",
                                               f"{max(period, 50 * TIME_SCALE):g}", "--push", "40,0,0"])
-        self.notify = NotifySocket(tmp / "notify.sock")
+        self.notify = NotifySocket(self._sock_dir / "notify.sock")
         assert self.drives.json(scaled(30.0))["ready"]
         line = self.robot.line(scaled(30.0))
         assert line.startswith("fri-robot: sending left,right"), line
@@ -82,9 +95,12 @@ class Rig:
             except subprocess.TimeoutExpired:
                 proc.proc.kill()
                 proc.proc.wait()
-        self.notify.close()
+        notify = getattr(self, "notify", None)
+        if notify is not None:
+            notify.close()
         for p in self.procs:
             p.close()
+        shutil.rmtree(self._sock_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

@@ -164,19 +164,7 @@ class LockstepRig:
         t = self.t
         self.clock.set(t)
         self.plant.step(self.dt, tuple(self.mock.velocity_rad_s(n) for n in self.node_ids))
-        expected = self.link.stats.received + self.extra_datagrams
-        self.extra_datagrams = 0
-        if self.arm_link_enabled:
-            self.seq += 1
-            for arm, (q, tau) in self.arms.sample(self.wrench).items():
-                self.sender.send(arm, self.seq, t, q, tau)
-                expected += 1
-        deadline = time.monotonic() + BARRIER_S
-        while self.link.stats.received < expected:          # barrier A: this cycle's datagrams are in
-            self.link.poll(t)
-            if time.monotonic() > deadline:
-                self.barrier_timeouts += 1
-                break
+        self._feed_arms(t)
         if self.pose_tx is not None and self.localization_enabled and self.k % 10 == 0:
             if self.before_pose is not None:
                 self.before_pose(self)
@@ -188,6 +176,22 @@ class LockstepRig:
         self.mock.step(t)
         self._wait_emcy()                                    # barrier C: EMCYs the step sent
         return out
+
+    def _feed_arms(self, t: float) -> None:
+        """This cycle's arm samples on the arm link, and barrier A: they (and the attacks) are in."""
+        expected = self.link.stats.received + self.extra_datagrams
+        self.extra_datagrams = 0
+        if self.arm_link_enabled:
+            self.seq += 1
+            for arm, (q, tau) in self.arms.sample(self.wrench).items():
+                self.sender.send(arm, self.seq, t, q, tau)
+                expected += 1
+        deadline = time.monotonic() + BARRIER_S
+        while self.link.stats.received < expected:
+            self.link.poll(t)
+            if time.monotonic() > deadline:
+                self.barrier_timeouts += 1
+                break
 
     def wait_pose_datagram(self) -> None:
         """Until the pose receiver's socket is readable (loopback delivery), so the cycle's poll sees it."""

@@ -18,6 +18,7 @@ from iiwa_comanip.runtime.supervisor import FaultCode
 from iiwa_comanip.sim.arms import PartParams, SimulatedArms
 
 from _lockstep import LockstepRig
+from _lockstep_fri import FriLockstepRig
 
 pytestmark = [pytest.mark.slow,
               # CAN_ERROR: python-can's heartbeat thread ends on the injected send error (reported as a fault)
@@ -83,6 +84,10 @@ class Case:
             r.bus.send = broken
         elif c == "LOOP_OVERRUN":
             r.rt.overrun_streak = 1000
+        elif c in FRI_INJECTIONS:                          # the left arm's Sunrise controller (the emulator)
+            assert isinstance(r, FriLockstepRig)
+            r.robot.controllers["left"].inject(FRI_INJECTIONS[c])
+            self.persist()
         else:
             raise AssertionError(f"no injection for {c}")
 
@@ -91,6 +96,9 @@ class Case:
         if self.code == "ARM_MALFORMED":
             self.rig.sender.send_raw(b"\x01" * 40)
             self.rig.extra_datagrams += 1
+        elif self.code == "FRI_MALFORMED":                # the robot host sends garbage instead of its messages
+            assert isinstance(self.rig, FriLockstepRig)
+            self.rig.send_garbage("left")
 
     def clear(self) -> None:
         r, c = self.rig, self.code
@@ -103,15 +111,23 @@ class Case:
             r.mock.drive(r.node_ids[2]).persistent_fault = False   # the drive's fault is repaired
         if "send" in self.saved:
             r.bus.send = self.saved.pop("send")
+        if c in FRI_INJECTIONS:                            # safety stop released, link repaired, session restarted
+            assert isinstance(r, FriLockstepRig)
+            r.robot.controllers["left"].clear()
 
 
 #: every fault code of the supervisor (a new code needs its case above)
 CODES = [c.value for c in FaultCode]
+#: the FRI faults (arms over KUKA FRI, ``FriLockstepRig``) and the emulator's injection that causes each;
+#: FRI_MALFORMED: the left robot sends one garbage datagram per cycle instead of its monitoring messages
+FRI_INJECTIONS = {"FRI_SAFETY_STOP": "safety-stop", "FRI_QUALITY": "quality-drop", "FRI_SESSION": "session-idle",
+                  "FRI_MALFORMED": "silence"}
 
 
 def test_every_fault_code_has_a_recovery_case() -> None:
     covered = {"ARM_STALE", "ARM_MALFORMED", "NON_FINITE", "FORCE_LIMIT", "ARM_DISAGREEMENT", "SINGULARITY",
-               "DRIVE_FAULT", "CAN_ERROR", "LOOP_OVERRUN", "POSE_FAULT", "OUTSIDE_LANE", "INTERNAL"}
+               "DRIVE_FAULT", "CAN_ERROR", "LOOP_OVERRUN", "POSE_FAULT", "OUTSIDE_LANE", "INTERNAL",
+               *FRI_INJECTIONS}
     assert set(CODES) <= covered, f"fault codes without a recovery test: {set(CODES) - covered}"
 
 
@@ -131,7 +147,7 @@ def _run_with(rig: LockstepRig, case: Case, seconds: float) -> None:
 
 @pytest.mark.parametrize("code", CODES)
 def test_fault_is_recoverable_once_its_cause_is_gone(config, code: str) -> None:
-    rig = LockstepRig(config)
+    rig = FriLockstepRig(config) if code in FRI_INJECTIONS else LockstepRig(config)
     try:
         assert rig.start()["accepted"], rig.ctl.last_command_result
         _moving(rig)
@@ -153,6 +169,8 @@ def test_fault_is_recoverable_once_its_cause_is_gone(config, code: str) -> None:
         case.clear()
         rig.wrench = (0.0, 0.0, 0.0)               # the operator lets go while resetting
         rig.run(0.2)
+        if isinstance(rig, FriLockstepRig):         # a restarted session first comes back to MONITORING_READY
+            assert rig.run_until(rig.start_allowed, 5.0), rig.sessions()
         rig.command("reset")
         assert rig.run_until(lambda: rig.state is not ControllerState.FAULT, 3.0), rig.rt._last_result
         assert rig.state is ControllerState.IDLE and rig.rt._last_result["accepted"] is True

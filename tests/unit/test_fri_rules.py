@@ -92,6 +92,64 @@ def test_each_robot_fault_latches_and_stops_in_the_cycle_that_receives_it(config
     assert "right arm" in ctl.fault.message and all(w in ctl.fault.message for w in words), ctl.fault.message
 
 
+#: per FRI fault: the robot's report that causes it (and keeps it), and a recovered session that is no longer
+#: commanding (a Reset needs the cause gone, not the session back where it was at Start)
+PERSIST = [
+    (dict(safety_state=SafetyState.SAFETY_STOP_LEVEL_1), FaultCode.FRI_SAFETY_STOP),
+    (dict(quality=Quality.FAIR, lowest_quality_seen=Quality.FAIR), FaultCode.FRI_QUALITY),
+    (dict(session_state=SessionState.IDLE, lowest_state_seen=SessionState.IDLE), FaultCode.FRI_SESSION),
+    (dict(session_state=SessionState.MONITORING_WAIT, lowest_state_seen=SessionState.MONITORING_WAIT,
+          quality=Quality.GOOD), FaultCode.FRI_SESSION),
+    (dict(malformed_streaks_new=1, malformed_reason="bad_encoding", in_malformed_streak=True), FaultCode.FRI_MALFORMED),
+]
+
+
+@pytest.mark.parametrize("cause, code", PERSIST)
+def test_reset_is_refused_while_the_robot_fault_persists_and_accepted_once_it_is_gone(config, cause, code):
+    ctl, pose = started(config)
+    ctl.step(inputs(ctl, 0.010, both(**cause), pose))
+    assert ctl.fault.code is code
+    persisting = dict(cause, malformed_streaks_new=0) if code is FaultCode.FRI_MALFORMED else cause
+    t = 0.015
+    for _ in range(3):                                   # the cause lasts: every Reset refused, nothing moves
+        out = ctl.step(inputs(ctl, t, both(**persisting), pose))
+        ctl.reset()
+        t += 0.005
+        assert ctl.state is ControllerState.FAULT and ctl.fault.code is code
+        assert ctl.last_command_result["accepted"] is False
+        assert "still present" in ctl.last_command_result["reason"] and "right arm" in ctl.last_command_result["reason"]
+        assert out.wheel_rad_s == pytest.approx([0.0] * 4)
+    recovered = both(session_state=SessionState.MONITORING_READY, lowest_state_seen=SessionState.MONITORING_READY,
+                     quality=Quality.GOOD, lowest_quality_seen=Quality.GOOD)
+    ctl.step(inputs(ctl, t, recovered, pose))
+    ctl.reset()
+    assert ctl.state is ControllerState.IDLE and ctl.last_command_result["accepted"] is True, ctl.last_command_result
+    ctl.step(inputs(ctl, t + 0.005, both(), pose))
+    ctl.start(sorted(ctl.paths)[0], lane_half_width_m=0.5)
+    out = ctl.step(inputs(ctl, t + 0.010, both(), pose))
+    assert out.state is ControllerState.COMANIPULATING and ctl.fault is None
+
+
+def test_an_unrelated_fault_is_not_held_by_a_session_still_coming_up(config):
+    """A non-FRI fault (here ARM_STALE) is reset by its own cause; a session not yet ready refuses the Start."""
+    ctl, pose = started(config)
+    stale = CycleInputs(t_s=0.010, arm_samples={a: sample(ctl, a) for a in ctl.arms},
+                        arm_ages_s={"left": 0.001, "right": 10.0}, pose=pose, fri=both())
+    ctl.step(stale)
+    assert ctl.fault.code is FaultCode.ARM_STALE
+    waiting = both(session_state=SessionState.MONITORING_WAIT, lowest_state_seen=SessionState.MONITORING_WAIT)
+    ctl.step(inputs(ctl, 0.015, waiting, pose))
+    ctl.reset()
+    assert ctl.state is ControllerState.IDLE
+    with pytest.raises(StartRefused, match="right arm: FRI session MONITORING_WAIT"):
+        ctl.start(sorted(ctl.paths)[0], lane_half_width_m=0.5)
+
+
+def test_start_is_refused_during_a_malformed_streak():
+    reason = fri_start_refusal(both(in_malformed_streak=True, malformed_reason="non_finite"), ("left", "right"))
+    assert reason is not None and "right arm" in reason and "non_finite" in reason
+
+
 def test_moving_on_to_commanding_is_no_fault_but_falling_back_is(config):
     ctl = build_controller(config)
     name = sorted(ctl.paths)[0]

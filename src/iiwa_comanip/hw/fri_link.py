@@ -167,6 +167,12 @@ class FriSession:
         self._streak = 0
         self._since_idle = 0                 #: accepted non-IDLE messages of this session (receive multiplier)
 
+    @property
+    def in_malformed_streak(self) -> bool:
+        """The latest ``malformed_streak`` (or more) datagrams from the robot were all malformed: the cause of
+        FRI_MALFORMED persists until a valid message comes (foreign and reordered datagrams do not count)."""
+        return self._streak >= self.malformed_streak
+
     def on_datagram(self, data: bytes, host: str, now_s: float) -> bytes | None:
         """Take one datagram from ``host`` at ``now_s`` [s]; the command to send back to its sender, or None."""
         st = self.stats
@@ -315,8 +321,8 @@ def torque_sources(model: Any, tools: Mapping[str, ToolLike], arms: Sequence[str
 # ============================================================================ shared memory layout
 # ints (int64): the latest message's scalars, then the stats counters, the seen counters, the latency index
 _I_SEQ, _I_STATE, _I_QUALITY, _I_SAFETY, _I_CONTROL, _I_CMDMODE, _I_OPMODE, _I_PERIOD, _I_MULT = range(9)
-_I_HAS_Q, _I_HAS_TM, _I_HAS_TE, _I_HAS_IPO, _I_MALFORMED_REASON = range(9, 14)
-_I_STATS = 14
+_I_HAS_Q, _I_HAS_TM, _I_HAS_TE, _I_HAS_IPO, _I_MALFORMED_REASON, _I_IN_STREAK = range(9, 15)
+_I_STATS = 15
 _I_SEEN = _I_STATS + len(_STAT_NAMES)
 _I_LAT = _I_SEEN + _SEEN
 _N_INTS = _I_LAT + 1
@@ -361,6 +367,7 @@ def _publish(block: _Block, s: FriSession, latency_us: float | None) -> None:
                     ints[i_has] = 1
                     floats[i_f:i_f + N] = values
         ints[_I_MALFORMED_REASON] = _REASON_CODES.index(s.last_malformed)
+        ints[_I_IN_STREAK] = int(s.in_malformed_streak)
         st = s.stats
         for k, name in enumerate(_STAT_NAMES):
             ints[_I_STATS + k] = getattr(st, name)
@@ -518,7 +525,8 @@ class FriArmStatus:
     The latest message's ``session_state``, ``quality``, ``safety_state`` (None: not reported) and modes;
     and over the messages accepted *since the previous poll*: the lowest session state and quality seen,
     the safety states other than NORMAL_OPERATION seen (``"absent"`` when a message did not report one),
-    and how many malformed streaks began (``malformed_streaks_new``, last reason ``malformed_reason``).
+    and how many malformed streaks began (``malformed_streaks_new``, last reason ``malformed_reason``);
+    ``in_malformed_streak``: the streak still lasts (no valid message since, :attr:`FriSession.in_malformed_streak`).
     ``messages``: accepted messages in all.
     """
 
@@ -536,6 +544,7 @@ class FriArmStatus:
     unsafe_seen: tuple[str, ...] = ()
     malformed_streaks_new: int = 0
     malformed_reason: str = ""
+    in_malformed_streak: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         def name(v: Any) -> Any:
@@ -673,7 +682,8 @@ class FriLink:
             view.streaks_prev = st.malformed_streaks
             if accepted == 0:
                 view.status = FriArmStatus(view.arm, 0, None, None, None, malformed_streaks_new=streaks,
-                                           malformed_reason=_REASON_CODES[int(ints[_I_MALFORMED_REASON])])
+                                           malformed_reason=_REASON_CODES[int(ints[_I_MALFORMED_REASON])],
+                                           in_malformed_streak=bool(ints[_I_IN_STREAK]))
                 continue
             states = [i for i in range(5) if d[i] > 0]
             qualities = [i for i in range(4) if d[5 + i] > 0]
@@ -691,7 +701,8 @@ class FriLink:
                 lowest_state_seen=SessionState(min(states)) if states else None,
                 lowest_quality_seen=Quality(min(qualities)) if qualities else None,
                 unsafe_seen=unsafe, malformed_streaks_new=streaks,
-                malformed_reason=_REASON_CODES[int(ints[_I_MALFORMED_REASON])])
+                malformed_reason=_REASON_CODES[int(ints[_I_MALFORMED_REASON])],
+                in_malformed_streak=bool(ints[_I_IN_STREAK]))
             if fresh <= 0:
                 continue
             new += fresh
@@ -730,6 +741,14 @@ class FriLink:
     def inputs(self) -> dict[str, FriSessionStats]:
         """Per-arm counters for the daemon's ``status["inputs"]``: ``{"fri_left": stats, ...}``."""
         return {f"fri_{a}": v.stats for a, v in self._views.items()}
+
+    def peek_counters(self, arm: str) -> FriSessionStats:
+        """The responder's counters of ``arm`` as they are now, without a :meth:`poll` (what the next poll
+        reports as new is left untouched; test rigs wait on them)."""
+        view = self._view(arm)
+        with view.block.lock:
+            ints = np.frombuffer(view.block.ints, dtype=np.int64)[_I_STATS:_I_STATS + len(_STAT_NAMES)].copy()
+        return FriSessionStats(**{name: int(v) for name, v in zip(_STAT_NAMES, ints)})
 
     def reply_latencies_us(self, arm: str) -> np.ndarray:
         """The last (up to :data:`LATENCY_RING`) reply latencies of ``arm`` [us], oldest first."""

@@ -51,8 +51,8 @@ from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.path import Braking, Lane, LaneMode, Path, PathStep
 from iiwa_comanip.limiter import MotionLimiter, MotionLimits
 from iiwa_comanip.runtime.residual import RestResidual
-from iiwa_comanip.runtime.supervisor import (ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits, Supervisor,
-                                             fri_start_refusal)
+from iiwa_comanip.runtime.supervisor import (FRI_FAULTS, ArmCheck, Fault, FaultCode, SafetyInputs, SafetyLimits,
+                                             Supervisor, fri_start_refusal)
 
 if TYPE_CHECKING:
     from iiwa_comanip.model import RobotModel
@@ -454,13 +454,17 @@ class Controller:
                     V_p = ZERO3
                     self.limiter.reset()          # stopped there: the drives are commanded zero from now
 
+        moving_now = comanip or self.state is ControllerState.TEACHING
+        fri_latched = self.state is ControllerState.FAULT and self.fault is not None and self.fault.code in FRI_FAULTS
         fault = self.supervisor.check(SafetyInputs(
             t_s=inp.t_s, arms=arm_checks, malformed_packets=inp.malformed_packets,
             other_finite=pose_finite and all(math.isfinite(c) for c in V_p),
             drive_faults=inp.drive_faults, can_errors=inp.can_errors, overrun_streak=inp.overrun_streak,
             pose_faults=inp.pose_faults, comanipulating=comanip, deviation_m=deviation,
             lane_half_width_m=mission.lane_half_width_m if mission else math.inf, fri=inp.fri,
-            fri_floor=self._fri_floor, moving=comanip or self.state is ControllerState.TEACHING))
+            # the FRI rules: while moving (floor: the state at Start), and while an FRI fault is latched, so a
+            # Reset waits for its cause to be gone (floor MONITORING_READY, the supervisor's default)
+            fri_floor=self._fri_floor if moving_now else {}, moving=moving_now or fri_latched))
         self._conditions_clear = fault is None
         self.condition = fault
         if fault is None and inp.fri is not None:       # a session moving on to commanding raises its floor

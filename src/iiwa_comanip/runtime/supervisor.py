@@ -11,7 +11,10 @@ With the arms over KUKA FRI (``hw/fri.md``), :func:`fri_start_refusal` refuses a
 sessions are MONITORING_READY or a commanding state, at quality GOOD or better and NORMAL_OPERATION;
 while the platform moves (co-manipulating or teaching) the ``FRI_*`` rules look at every message
 received since the previous cycle (:class:`~iiwa_comanip.hw.fri_link.FriArmStatus`), so a fault the
-robot reports for one message only still stops the platform in the cycle that receives it.
+robot reports for one message only still stops the platform in the cycle that receives it. While an
+``FRI_*`` fault is latched the same rules keep judging the sessions, with MONITORING_READY as the lowest
+state allowed: a Reset is refused until the robot is back to NORMAL_OPERATION, quality GOOD or better,
+a session at least MONITORING_READY and no malformed streak (a Start then needs what it always needs).
 
 Rules, in the order they are checked (the first one found is reported):
 
@@ -22,7 +25,8 @@ code                  condition
 ``FRI_SAFETY_STOP``   while moving: an arm's FRI ``safetyState`` is not NORMAL_OPERATION (or not reported)
 ``FRI_QUALITY``       while moving: an arm's FRI connection quality fell below GOOD
 ``FRI_SESSION``       while moving: an arm's FRI session left its state (below the one at Start, e.g. IDLE)
-``FRI_MALFORMED``     while moving: ``malformed_streak`` malformed FRI datagrams in a row from an arm
+``FRI_MALFORMED``     while moving: ``malformed_streak`` malformed FRI datagrams in a row from an arm (and
+                      while no valid message has come since)
 ``ARM_MALFORMED``     the arm link rejected a malformed packet since the last cycle
 ``NON_FINITE``        NaN or inf in q, tau, an estimated wrench, the pose or a commanded twist
 ``FORCE_LIMIT``       an arm's estimated external force ``|F_e|`` > ``max_force_n`` [N]
@@ -73,6 +77,11 @@ class FaultCode(str, Enum):  # noqa: UP042 - str() stays "FaultCode.X" in logs (
     POSE_FAULT = "POSE_FAULT"
     OUTSIDE_LANE = "OUTSIDE_LANE"
     INTERNAL = "INTERNAL"
+
+
+#: the fault codes of the FRI rules (judged while moving, and while one of them is latched)
+FRI_FAULTS = frozenset({FaultCode.FRI_SAFETY_STOP, FaultCode.FRI_QUALITY, FaultCode.FRI_SESSION,
+                        FaultCode.FRI_MALFORMED})
 
 
 @dataclass(frozen=True, slots=True)
@@ -312,6 +321,8 @@ def fri_start_refusal(sessions: Mapping[str, FriArmStatus], arms: Sequence[str])
         if s.session_state not in FRI_START_STATES:
             return (f"{arm} arm: FRI session {s.session_state.name}, needs MONITORING_READY, COMMANDING_WAIT or "
                     "COMMANDING_ACTIVE")
+        if s.in_malformed_streak:
+            return f"{arm} arm: malformed FRI datagrams in a row (last: {s.malformed_reason})"
     return None
 
 
@@ -335,7 +346,7 @@ def _fri_fault(sessions: Mapping[str, FriArmStatus], floor: Mapping[str, Session
                          f"{arm} arm: FRI session left {need.name} "
                          f"(now {low_state.name if low_state is not None else '?'})", t)
     for arm, s in sessions.items():
-        if s.malformed_streaks_new > 0:
+        if s.malformed_streaks_new > 0 or s.in_malformed_streak:
             return Fault(FaultCode.FRI_MALFORMED,
                          f"{arm} arm: malformed FRI datagrams in a row (last: {s.malformed_reason})", t)
     return None
