@@ -46,7 +46,11 @@ def main(config_path: str) -> int:
             print(json.dumps({k: st.get(k) for k in ("state", "faults", "fri", "last_command_result", "forces")}),
                   flush=True)
 
-    options = DaemonOptions(hardware=RealHardware(realtime=False), ui=False, realtime=False, on_cycle=on_cycle)
+    from iiwa_comanip.timescale import scaled
+
+    # the first samples: fri-robot is already sending, but the daemon's FRI responder process only starts now
+    options = DaemonOptions(hardware=RealHardware(realtime=False), ui=False, realtime=False, on_cycle=on_cycle,
+                            arm_wait_s=scaled(5.0))
     return Daemon(load_config(config_path), options).run()
 
 

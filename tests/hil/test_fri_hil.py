@@ -51,6 +51,9 @@ class Rig:
         data["arm_link"]["fri"].update(bind_host="127.0.0.1", left_port=_free_udp_port(),
                                        right_port=_free_udp_port(), left_robot_host="127.0.0.1",
                                        right_robot_host="127.0.0.1")
+        # under software emulation the guest's cores are host threads of a shared machine: the loop may lose
+        # a few periods in a row without the FRI chain being at fault (this rig is not the loop-timing test)
+        data["safety"]["overrun_streak"] = max(data["safety"]["overrun_streak"], 50)
         path.write_text(tomli_w.dumps(data))
         self.config, self.data = path, data
         self.drives = self._peer("drives", [sys.executable, str(HERE / "peer.py"), "drives",
@@ -59,7 +62,7 @@ class Rig:
         self.robot = self._peer("fri-robot", [sys.executable, "-m", "iiwa_comanip", "fri-robot", "--config", str(path),
                                               "--send-period-ms", str(period), "--quality-window",
                                               f"{0.5 * TIME_SCALE:g}", "--answer-deadline-ms",
-                                              f"{max(period, 50 * TIME_SCALE):g}", "--push", "40,0,0"])
+                                              f"{max(period, 100 * TIME_SCALE):g}", "--push", "40,0,0"])
         self.notify = NotifySocket(self._sock_dir / "notify.sock")
         assert self.drives.json(scaled(30.0))["ready"]
         line = self.robot.line(scaled(30.0))

@@ -3,13 +3,12 @@ its responder process) and the daemon's cycle.
 
 Must hold (#13, #18 item 4):
 * the TCP wrench estimated from FRI samples equals the one from the UDP arm link for the same q and tau
-  to 1e-9, for the measured torque and for the external torque with Sunrise load "none" and "tool";
+  to 1e-9, for both torque sources (measured, external) and both Sunrise loads ("none", "tool");
 * every robot fault of the supervisor's FRI rules stops the platform in the cycle that receives it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import socket
@@ -115,7 +114,8 @@ def test_datagrams_from_another_address_are_never_answered(setup):
 
 
 # ------------------------------------------------------------------ Must hold: the same wrench as the UDP link
-@pytest.mark.parametrize("torque, load", [("measured", "none"), ("external", "none"), ("external", "tool")])
+@pytest.mark.parametrize("torque, load", [("measured", "none"), ("measured", "tool"), ("external", "none"),
+                                          ("external", "tool")])
 def test_wrench_from_fri_equals_the_udp_arm_links_to_1e_9(setup, torque, load):
     config, model = setup
     rng = np.random.default_rng(7)
@@ -134,7 +134,8 @@ def test_wrench_from_fri_equals_the_udp_arm_links_to_1e_9(setup, torque, load):
             assert wait_for(collect, 15.0, step_s=0.004), {a: len(v) for a, v in samples.items()}
         finally:
             emu.close()
-    receiver = ArmLinkReceiver("127.0.0.1", 0, arms=ARMS, max_age_s=10.0)
+    # resync_count=1: the first datagram of each arm is taken (the arm link's own start-up guard is not tested here)
+    receiver = ArmLinkReceiver("127.0.0.1", 0, arms=ARMS, max_age_s=10.0, resync_count=1)
     sender = ArmLinkSender("127.0.0.1", receiver.port, arms=ARMS)
     worst = 0.0
     wrong_load = torque_sources(model, config.tools, ARMS, torque="external",
@@ -195,71 +196,44 @@ def _seen(kind: str, link: FriLink, now: float, floor: SessionState) -> bool:
     ("safety-stop", FaultCode.FRI_SAFETY_STOP), ("quality-drop", FaultCode.FRI_QUALITY),
     ("session-idle", FaultCode.FRI_SESSION), ("silence", FaultCode.ARM_STALE), ("malformed", FaultCode.FRI_MALFORMED),
 ])
-def test_each_robot_fault_stops_the_platform_in_the_cycle_that_receives_it(setup, kind, code):
-    from iiwa_comanip.runtime.controller import ControllerState, build_controller
-    from iiwa_comanip.runtime.daemon import Runtime
-    from iiwa_comanip.runtime.hardware import wait_for_arm_samples
-    from iiwa_comanip.sim.mock_hardware import MockWorldParams, open_mock_hardware, relax_for_mock
-    from iiwa_comanip.runtime.loop import RateLoop
-    from iiwa_comanip.runtime.pose import OdometryPose
+def test_each_robot_fault_stops_the_platform_in_the_cycle_that_receives_it(kind, code):
+    """Lock-step on simulated time (``_lockstep_fri``: the Runtime with the real master and mock drives, the
+    FriLink's responder process, the emulator one message per arm and cycle): the first cycle whose poll
+    shows the robot's fault latches it and quick-stops the drives; no cycle before it faults. ``malformed``:
+    the left robot sends garbage instead of its messages; ``silence``: its samples age past the limit."""
+    from _lockstep_fri import FriLockstepRig
 
-    config, model = setup
-    lp, rp = _free_ports(2)
-    cfg = relax_for_mock(config)
-    cfg = dataclasses.replace(cfg, arm_link=dataclasses.replace(
-        cfg.arm_link, protocol="fri", fri=dataclasses.replace(cfg.arm_link.fri, left_port=lp, right_port=rp)))
-    ctl = build_controller(cfg, model)
-    path_name = sorted(ctl.paths)[0]
-    pose0 = tuple(ctl.paths[path_name].poses[0])
-    hw = open_mock_hardware(cfg, model=model, tools=ctl.tools, geometry=ctl.params.geometry,
-                            world=MockWorldParams(start_pose=pose0), arms_link="fri", realtime=False)
-    emu = None
+    from iiwa_comanip.runtime.controller import ControllerState
+
+    rig = FriLockstepRig(load_config(None))
     try:
-        link = hw.arm_link
-        assert isinstance(link, FriLink)
-        emu = Emulator(SimulatedArms(model, cfg.tools, PartParams()), model, link.ports, FriRobotParams(),
-                       push=(30.0, 0.0, 0.0))
-        assert wait_for_arm_samples(link, ctl.arms, 10.0 * SCALE)
-        runtime = Runtime(cfg, ctl, hw, OdometryPose(ctl.params.geometry, pose0))
-        hw.world.start()
-        hw.drives.start()
-        loop = RateLoop(cfg.loop.rate_hz)
-        started = injected = False
-        received_at = None
-        t_end = time.monotonic() + 20.0 * SCALE
-        for tick in loop:
-            out = runtime.loop_cycle(tick, loop)
-            now = time.monotonic()
-            assert now < t_end, (kind, ctl.state, ctl.last_command_result, link.session_status())
-            st = link.session_status()
-            if not started:
-                if all(s.session_state is SessionState.COMMANDING_ACTIVE for s in st.values()):
-                    runtime.apply_command("start", {"path": path_name, "lane_half_width_m": 0.5})
-                    assert ctl.state is ControllerState.COMANIPULATING, ctl.last_command_result
-                    started, t_start = True, now
-                continue
-            if not injected:
-                assert ctl.fault is None, ctl.fault
-                if now - t_start > 0.3:
-                    if kind == "malformed":
-                        for _ in range(3):
-                            emu.robot.socks["left"].sendto(b"\x0a\x05\x08", ("127.0.0.1", lp))
-                    else:
-                        emu.robot.controllers["left"].inject(kind)
-                    injected = True
-                continue
-            if _seen(kind, link, now, SessionState.COMMANDING_ACTIVE):
-                received_at = tick.index
+        assert rig.start()["accepted"], rig.ctl.last_command_result
+        rig.push_along_path()
+        rig.run(0.5)
+        assert rig.state is ControllerState.COMANIPULATING and max(abs(v) for v in rig.wheel_speeds()) > 0.5
+        left = rig.robot.controllers["left"]
+        left.inject("silence" if kind == "malformed" else kind)
+        for cycle in range(1, 200):
+            if kind == "malformed":
+                rig.send_garbage("left")
+            out = rig.cycle()
+            if _seen(kind, rig.link, rig.t, SessionState.COMMANDING_ACTIVE):
                 # the cycle that received the fault latched it and asked the drives to stop
-                assert out.quick_stop and ctl.state is ControllerState.FAULT, (kind, ctl.state, st["left"])
-                assert ctl.fault.code is code and "left" in ctl.fault.message, ctl.fault
+                assert out.quick_stop and rig.state is ControllerState.FAULT, (kind, rig.state, rig.sessions())
+                assert rig.ctl.fault.code is code and "left" in rig.ctl.fault.message, rig.ctl.fault
                 break
-            assert ctl.fault is None, (kind, ctl.fault)          # no fault before the robot's is received
-        assert received_at is not None
+            assert rig.ctl.fault is None, (kind, cycle, rig.ctl.fault)   # nothing faults before it is received
+        else:
+            raise AssertionError(f"{kind}: never received ({rig.sessions()})")
+        if kind == "malformed":
+            assert cycle == 3                     # malformed_streak = 3 garbage datagrams, one per cycle
+        elif kind != "silence":
+            assert cycle == 1                     # the first message that reports it
+        rig.run(0.5)
+        assert rig.wheel_speeds() == pytest.approx([0.0] * 4, abs=1e-6)
+        assert rig.barrier_timeouts == 0 and rig.answer_timeouts == 0
     finally:
-        if emu is not None:
-            emu.close()
-        hw.close()
+        rig.close()
 
 
 def test_one_port_serves_both_arms_told_apart_by_the_robot_host(setup):

@@ -262,3 +262,83 @@ def test_checked_in_fri_pb2_matches_the_proto(tmp_path):
 
     strip_json_names(fresh.message_type)
     assert fresh == checked_in
+
+
+# ------------------------------------------------------------------ another encoder: protoc, another schema
+#: the monitoring and command messages written again for this test only, from the wire facts (hw/fri.md):
+#: names of our own choosing, only the field numbers, types and enum values are KUKA's. ``packed`` makes the
+#: joint arrays packed (proto2 repeated scalars are unpacked unless told), as some robot-side encoders may.
+_FACTS_PROTO = """
+syntax = "proto2";
+package facts;
+message Head {{ required uint32 id = 1; required uint32 seq = 2; required uint32 refl = 3; }}
+message Joints {{ repeated double v = 1 {packed}; }}
+message Stamp {{ required uint32 s = 1; required uint32 ns = 2; }}
+message Robot {{ optional int32 n = 1; optional int32 safety = 2; repeated int32 drive = 5 {packed};
+                optional int32 op = 6; optional int32 control = 7; }}
+message Monitor {{ optional Joints q = 1; optional Joints tm = 2; optional Joints qc = 3; optional Joints tc = 4;
+                  optional Joints te = 5; optional Stamp stamp = 15; }}
+message Conn {{ required int32 state = 1; required int32 quality = 2; optional uint32 period = 3;
+               optional uint32 mult = 4; }}
+message Ipo {{ optional Joints q = 1; optional int32 mode = 10; optional int32 overlay = 11;
+              optional double tracking = 12; }}
+message Extra {{ optional string note = 1; }}
+message Mon {{ required Head head = 1; optional Robot robot = 2; optional Monitor monitor = 3; optional Conn conn = 4;
+              optional Ipo ipo = 5; optional Extra unknown_to_the_client = 9; }}
+message Vec {{ repeated double e = 1 [packed = true]; }}
+message CmdData {{ optional Joints q = 1; optional Vec wrench = 2; optional Joints torque = 3; }}
+message Cmd {{ required Head head = 1; optional CmdData data = 2; }}
+"""
+
+
+def _joints(name: str, xs) -> str:
+    return f"{name} {{ " + " ".join(f"v: {x!r}" for x in xs) + " }"
+
+
+def _protoc(tmp_path: Path, packed: bool, args: list[str], data: bytes) -> bytes:
+    (tmp_path / "facts.proto").write_text(_FACTS_PROTO.format(packed="[packed = true]" if packed else ""))
+    return subprocess.run(["protoc", f"--proto_path={tmp_path}", *args, "facts.proto"], input=data,
+                          capture_output=True, check=True).stdout
+
+
+@pytest.mark.skipif(shutil.which("protoc") is None, reason="protoc (Debian protobuf-compiler) not installed")
+@pytest.mark.parametrize("packed", [False, True], ids=["unpacked", "packed"])
+def test_monitoring_encoded_by_protoc_from_another_schema_decodes_to_the_right_fields(tmp_path, packed):
+    text = f"""
+    head {{ id: 2380098 seq: 4000000000 refl: 12 }}
+    robot {{ n: 7 safety: 2 {" ".join("drive: 2" for _ in range(7))} op: 1 control: 1 }}
+    monitor {{ {_joints("q", Q)} {_joints("tm", TM)} {_joints("qc", IPO)} {_joints("te", TE)}
+              stamp {{ s: 1800000000 ns: 5000 }} }}
+    conn {{ state: 3 quality: 2 period: 2 mult: 3 }}
+    ipo {{ {_joints("q", IPO)} mode: 1 overlay: 1 tracking: 0.5 }}
+    unknown_to_the_client {{ note: "skipped" }}
+    """
+    data = _protoc(tmp_path, packed, ["--encode=facts.Mon"], text.encode())
+    first = struct.pack("<d", Q[0])                             # the joint arrays as protoc wrote them:
+    assert (b"\x0a\x38" + first in data) is packed                # packed: one 56-byte field
+    assert (b"\x09" + first in data) is not packed                 # unpacked: tag 0x09 per element
+    m = fri.decode_monitoring(data)
+    assert m.sequence_counter == 4_000_000_000 and m.reflected_sequence_counter == 12
+    assert m.session_state is fri.SessionState.COMMANDING_WAIT and m.quality is fri.Quality.GOOD
+    assert m.send_period_ms == 2 and m.receive_multiplier == 3
+    assert m.safety_state is fri.SafetyState.SAFETY_STOP_LEVEL_1
+    assert m.operation_mode is fri.OperationMode.T2 and m.control_mode is fri.ControlMode.CARTESIAN_IMPEDANCE
+    assert m.drive_state == (fri.DriveState.ACTIVE,) * 7
+    assert m.client_command_mode is fri.ClientCommandMode.POSITION and m.overlay_type is fri.OverlayType.JOINT
+    assert m.measured_q == Q and m.measured_torque == TM and m.external_torque == TE
+    assert m.commanded_q == IPO and m.ipo_q == IPO and m.commanded_torque is None
+    assert m.timestamp_s == pytest.approx(1_800_000_000.000005, abs=1e-7)
+
+
+@pytest.mark.skipif(shutil.which("protoc") is None, reason="protoc (Debian protobuf-compiler) not installed")
+def test_our_command_decodes_with_protoc_and_another_schema(tmp_path):
+    data = fri.encode_command(2**32 - 1, 77, joint_position=IPO, joint_torque=TE, wrench=(1.0, -2.0, 3.0, 0.5, 0, 6))
+    text = _protoc(tmp_path, False, ["--decode=facts.Cmd"], data).decode()
+    flat = " ".join(text.split())
+    assert flat.startswith("head { id: 212993 seq: 4294967295 refl: 77 }"), flat
+    q = flat[flat.index("q {"):flat.index("}", flat.index("q {"))]
+    assert [float(v) for v in q.split("v: ")[1:]] == list(IPO)
+    tau = flat[flat.index("torque {"):flat.index("}", flat.index("torque {"))]
+    assert [float(v) for v in tau.split("v: ")[1:]] == list(TE)
+    wrench = flat[flat.index("wrench {"):flat.index("}", flat.index("wrench {"))]
+    assert [float(v) for v in wrench.split("e: ")[1:]] == [1.0, -2.0, 3.0, 0.5, 0.0, 6.0]

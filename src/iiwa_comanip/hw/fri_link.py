@@ -53,6 +53,7 @@ from iiwa_comanip.hw import fri
 from iiwa_comanip.hw.fri import (ClientCommandMode, ControlMode, FriMonitoring, Quality, SafetyState, SessionState,
                                  encode_command)
 from iiwa_comanip.hw.udp import seq_newer
+from iiwa_comanip.timescale import scaled
 
 log = logging.getLogger(__name__)
 
@@ -599,7 +600,8 @@ class _ArmView:
 class FriLink:
     """Both arms over FRI, for the loop (see the module docstring); a context manager.
 
-    Starts the responder process and waits until it has bound the ports (``start_timeout_s``); a bind
+    Starts the responder process and waits until it has bound the ports (``start_timeout_s``, times the
+    machine-speed factor of :mod:`iiwa_comanip.timescale`: a fresh interpreter imports numpy and protobuf); a bind
     error or a process that does not come up is a :class:`~iiwa_comanip.errors.FriError`. ``port=0`` in an
     :class:`FriArmConfig` picks a free port (see :attr:`ports`). ``sources``: each arm's
     :class:`TorqueSource` (default: measured torque, sign -1). ``rt_priority``: SCHED_FIFO priority of
@@ -609,6 +611,7 @@ class FriLink:
     def __init__(self, arms: Sequence[FriArmConfig], *, sources: Mapping[str, TorqueSource] | None = None,
                  max_age_s: float = 0.05, malformed_streak: int = 3, rt_priority: int | None = None,
                  start_timeout_s: float = 120.0, lock_wait_s: float = 2e-4) -> None:
+        start_timeout_s = scaled(start_timeout_s)          # a process start: the machine's speed
         if not arms or len({a.arm for a in arms}) != len(arms):
             raise FriError(f"FRI link: arms {[a.arm for a in arms]!r}: at least one, distinct names")
         if not max_age_s > 0:
@@ -772,14 +775,14 @@ class FriLink:
                 self._conn.send("stop")
             except (OSError, ValueError):
                 pass
-            self._proc.join(timeout=2.0)
+            self._proc.join(timeout=scaled(2.0))
         self._kill()
         self._conn.close()
 
     def _kill(self) -> None:
         if self._proc.is_alive():
             self._proc.kill()
-            self._proc.join(timeout=2.0)
+            self._proc.join(timeout=scaled(2.0))
 
     def _view(self, arm: str) -> _ArmView:
         try:
