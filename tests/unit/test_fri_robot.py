@@ -190,3 +190,23 @@ def test_the_deadline_runs_from_when_the_message_left():
     answer(c, m, 1, 21 * MS)                                  # 6 ms after it left: late
     c.quality(30 * MS)
     assert (c.on_time, c.late, c.missed) == (1, 1, 0)
+
+
+def test_a_window_the_emulator_sent_nothing_in_keeps_the_quality_a_silent_client_still_loses_it():
+    """The emulator's own stall (no message sent for longer than the quality window) is not the client's
+    doing: the quality stays; dues the client leaves unanswered still bring it down to POOR."""
+    c = controller()                                          # 5 ms period, 0.25 s window
+    t = 0
+    for k in range(20):                                       # a prompt client
+        m = fri.decode_monitoring(c.monitoring(t))
+        c.sent_at(t)
+        answer(c, m, k, t + MS)
+        t += 5 * MS
+    assert c.quality(t) is Quality.EXCELLENT
+    t += 1000 * MS                                            # the emulator was not scheduled for 1 s
+    assert c.quality(t) is Quality.EXCELLENT and c.state is not SessionState.IDLE
+    for _ in range(80):                                       # now the client stops answering
+        c.monitoring(t)
+        c.sent_at(t)
+        t += 5 * MS
+    assert c.missed > 0 and c.quality(t) is Quality.POOR and c.state is SessionState.IDLE

@@ -20,7 +20,8 @@ Quality (:meth:`EmulatedController.quality`): an answer is due after every ``rec
 message and is on time if it arrives (kernel receive time) before ``receive_multiplier`` send periods
 have passed since the message left (``answer_deadline_ms`` instead, if set); over the dues of the last
 ``quality_window_s``: >= 95 % on time EXCELLENT, >= 80 % GOOD, >= 50 % FAIR, else POOR (no resolved due
-yet: POOR). Only the client is judged, not the emulator's own scheduling: the deadline runs from the
+yet: POOR; a window with nothing to judge, because the emulator itself sent nothing, keeps the quality it
+had). Only the client is judged, not the emulator's own scheduling: the deadline runs from the
 ``sendto`` (:meth:`EmulatedController.sent_at`), and a due is missed only once every answer that reached
 the socket before its deadline has been read (:attr:`EmulatedController.read_until_ns`).
 
@@ -170,6 +171,7 @@ class EmulatedController:
         self._n_in_session = 0
         self._dues: deque[_Due] = deque()
         self._resolved: deque[tuple[int, bool]] = deque()     # (deadline_ns, on time)
+        self._quality = Quality.POOR                           # the client's, before an injected cap
         self._sent: dict[int, _Sent] = {}
         self._sent_order: deque[int] = deque()
 
@@ -200,12 +202,13 @@ class EmulatedController:
         res = self._resolved
         while res and res[0][0] < now_ns - window_ns:
             res.popleft()
-        if not res:
-            q = Quality.POOR
+        if not res:                  # nothing judged in the window: POOR at first, then as it was (the
+            q = self._quality        # emulator itself sent nothing for a window: not the client's doing)
         else:
             ratio = sum(ok for _, ok in res) / len(res)
             q = (Quality.EXCELLENT if ratio >= 0.95 else Quality.GOOD if ratio >= 0.8
                  else Quality.FAIR if ratio >= 0.5 else Quality.POOR)
+        self._quality = q
         if self.injected.quality_drop:
             q = min(q, Quality.FAIR)
         return q
