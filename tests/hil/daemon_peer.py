@@ -48,9 +48,9 @@ def main(config_path: str) -> int:
 
     from iiwa_comanip.timescale import scaled
 
-    # the first samples: fri-robot is already sending, but the daemon's FRI responder process only starts now
+    # the first samples: fri-robot starts beside the daemon (each takes minutes to import under emulation)
     options = DaemonOptions(hardware=RealHardware(realtime=False), ui=False, realtime=False, on_cycle=on_cycle,
-                            arm_wait_s=scaled(5.0))
+                            arm_wait_s=scaled(30.0))
     return Daemon(load_config(config_path), options).run()
 
 

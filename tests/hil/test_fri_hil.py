@@ -54,23 +54,31 @@ class Rig:
         # under software emulation the guest's cores are host threads of a shared machine: the loop may lose
         # a few periods in a row without the FRI chain being at fault (this rig is not the loop-timing test)
         data["safety"]["overrun_streak"] = max(data["safety"]["overrun_streak"], 50)
+        # and a guest stall of a second or two (host load) must not read as a dead master or drive: the CAN
+        # communication timeouts get three times the emulation factor (the arm-sample age stays at its 1 s cap)
+        for key in ("consumer_timeout_ms", "rpdo_timeout_ms"):
+            data["can"][key] = int(data["can"][key] * 3)
         path.write_text(tomli_w.dumps(data))
         self.config, self.data = path, data
-        self.drives = self._peer("drives", [sys.executable, str(HERE / "peer.py"), "drives",
-                                            json.dumps(hil_drive_config())])
+        drives = hil_drive_config()
+        for key in ("master_heartbeat_timeout_s", "drive_heartbeat_timeout_s", "rpdo_timeout_s", "tpdo_timeout_s"):
+            drives[key] *= 3                    # as the daemon's [can] timeouts above
+        self.drives = self._peer("drives", [sys.executable, str(HERE / "peer.py"), "drives", json.dumps(drives)])
         period = int(min(100, max(5, round(5 * TIME_SCALE))))
         self.robot = self._peer("fri-robot", [sys.executable, "-m", "iiwa_comanip", "fri-robot", "--config", str(path),
                                               "--send-period-ms", str(period), "--quality-window",
                                               f"{0.5 * TIME_SCALE:g}", "--answer-deadline-ms",
                                               f"{max(period, 100 * TIME_SCALE):g}", "--push", "40,0,0"])
         self.notify = NotifySocket(self._sock_dir / "notify.sock")
+        # the daemon starts once the drives listen, beside fri-robot (each imports for minutes under software
+        # emulation); it waits for the arms' first samples (daemon_peer.py: 30 s scaled)
         assert self.drives.json(scaled(30.0))["ready"]
-        line = self.robot.line(scaled(30.0))
-        assert line.startswith("fri-robot: sending left,right"), line
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify.path), PYTHONUNBUFFERED="1",
                    IIWA_COMANIP_CAN_TIMEOUT_SCALE=f"{max(1.0, TIME_SCALE):g}")
         env.pop("WATCHDOG_USEC", None)
         self.daemon = self._peer("daemon", [sys.executable, str(HERE / "daemon_peer.py"), str(path)], env)
+        line = self.robot.line(scaled(30.0))
+        assert line.startswith("fri-robot: sending left,right"), line
 
     def _peer(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Peer:
         p = Peer(argv, self.tmp / f"{name}.stderr.log", env)
@@ -129,8 +137,11 @@ def _start_and_move(rig: Rig) -> None:
     if st.get("state") == "FAULT":
         assert rig.robot_says("clear")["ok"]
         assert wait_until(lambda: _sessions_ready(rig), scaled(30.0)), rig.status().get("fri")
-        rig.command("reset")
-        assert wait_until(lambda: rig.status().get("state") == "IDLE", scaled(20.0)), rig.status()
+
+        def reset_pressed() -> bool:            # the operator presses Reset until it is accepted
+            rig.command("reset")
+            return wait_until(lambda: rig.status().get("state") == "IDLE", scaled(2.0)) is not None
+        assert wait_until(reset_pressed, scaled(20.0)), rig.status()
         assert wait_until(lambda: all(s == "OPERATION ENABLED" for s in rig.drives.ask("status")["states"]),
                           scaled(20.0))
     assert wait_until(lambda: _sessions_ready(rig), scaled(30.0)), rig.status().get("fri")
