@@ -27,6 +27,9 @@ import tomli_w
 from _hil import HERE, TIME_SCALE, Peer, hil_drive_config, scaled, wait_until
 from test_daemon_hil import NotifySocket, _free_udp_port, hil_robot_config
 
+#: how often the test asks the daemon and the drives (each question is work on their loops: under emulation
+#: a 50 ms poll would take a good part of the guest's two cores)
+POLL_S = scaled(0.05)
 FAULTS = [("safety-stop", "FRI_SAFETY_STOP"), ("quality-drop", "FRI_QUALITY"), ("session-idle", "FRI_SESSION"),
           ("silence", "ARM_STALE")]
 
@@ -136,17 +139,17 @@ def _start_and_move(rig: Rig) -> None:
     st = rig.status()
     if st.get("state") == "FAULT":
         assert rig.robot_says("clear")["ok"]
-        assert wait_until(lambda: _sessions_ready(rig), scaled(30.0)), rig.status().get("fri")
+        assert wait_until(lambda: _sessions_ready(rig), scaled(30.0), POLL_S), rig.status().get("fri")
 
         def reset_pressed() -> bool:            # the operator presses Reset until it is accepted
             rig.command("reset")
-            return wait_until(lambda: rig.status().get("state") == "IDLE", scaled(2.0)) is not None
-        assert wait_until(reset_pressed, scaled(20.0)), rig.status()
+            return wait_until(lambda: rig.status().get("state") == "IDLE", scaled(2.0), POLL_S) is not None
+        assert wait_until(reset_pressed, scaled(20.0), POLL_S), rig.status()
         assert wait_until(lambda: all(s == "OPERATION ENABLED" for s in rig.drives.ask("status")["states"]),
-                          scaled(20.0))
-    assert wait_until(lambda: _sessions_ready(rig), scaled(30.0)), rig.status().get("fri")
+                          scaled(20.0), POLL_S)
+    assert wait_until(lambda: _sessions_ready(rig), scaled(30.0), POLL_S), rig.status().get("fri")
     rig.command("start straight_demo")
-    st = wait_until(lambda: (s := rig.status()).get("state") == "COMANIPULATING" and s, scaled(20.0))
+    st = wait_until(lambda: (s := rig.status()).get("state") == "COMANIPULATING" and s, scaled(20.0), POLL_S)
     assert st, f"{rig.status().get('last_command_result')}\n{rig.tail()}"
     # the emulated operator pushes the part forward (40 N): the wheels turn (and nothing faults meanwhile)
     seen: dict = {}
@@ -156,7 +159,7 @@ def _start_and_move(rig: Rig) -> None:
         seen["drives"] = rig.drives.ask("status")
         assert seen["daemon"].get("state") == "COMANIPULATING", (seen, rig.robot_says("status"))
         return min(abs(v) for v in seen["drives"]["vel_rad_s"]) > 0.2
-    assert wait_until(moving, scaled(20.0), poll_s=0.5), (seen, rig.robot_says("status"))
+    assert wait_until(moving, scaled(20.0), max(0.5, POLL_S)), (seen, rig.robot_says("status"))
 
 
 #: the module's processes start once (minutes under qemu): the tests' time limit follows the time scale
@@ -165,7 +168,7 @@ LIMIT = pytest.mark.timeout(int(600 + scaled(60.0)))
 
 @LIMIT
 def test_ready_then_start_once_quality_good_and_the_push_moves_the_platform(rig):
-    fri = wait_until(lambda: _sessions_ready(rig), scaled(30.0))
+    fri = wait_until(lambda: _sessions_ready(rig), scaled(30.0), POLL_S)
     assert fri, rig.status().get("fri")
     _start_and_move(rig)
     robot = rig.robot_says("status")["arms"]
@@ -177,12 +180,12 @@ def test_ready_then_start_once_quality_good_and_the_push_moves_the_platform(rig)
 def test_each_injected_robot_fault_stops_the_drives_with_its_reason(rig, kind, code):
     _start_and_move(rig)
     assert rig.robot_says(f"inject {kind} left")["ok"]
-    st = wait_until(lambda: (s := rig.status()).get("state") == "FAULT" and s, scaled(20.0))
+    st = wait_until(lambda: (s := rig.status()).get("state") == "FAULT" and s, scaled(20.0), POLL_S)
     assert st, rig.status()
     fault = st["faults"][0]
     assert fault["code"] == code and "left" in fault["message"], fault
     stopped = wait_until(lambda: (d := rig.drives.ask("status")) and all(v == 0.0 for v in d["vel_rad_s"]) and d,
-                         scaled(20.0))
+                         scaled(20.0), POLL_S)
     assert stopped, rig.drives.ask("status")
     assert all(s != "OPERATION ENABLED" or v == 0.0 for s, v in zip(stopped["states"], stopped["vel_rad_s"]))
     assert rig.robot_says("clear")["ok"]
