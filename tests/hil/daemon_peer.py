@@ -2,9 +2,9 @@
 operator's tablet replaced by line commands on stdin, answered by one JSON line each (the tablet's UI
 server process does not start within its 20 s under qemu software emulation):
 
-    start PATH      Start co-manipulation on PATH (forward, lane half-width 0.5 m)
+    start PATH [ROUTE]  Start co-manipulation on PATH (ROUTE forward (default) or reverse, lane half-width 0.5 m)
     reset           the tablet's Reset
-    status          {"state", "faults", "fri", "last_command_result", "forces"}
+    status          {"state", "faults", "fri", "last_command_result", "forces", "pose"}
 
     python tests/hil/daemon_peer.py CONFIG
 """
@@ -39,11 +39,13 @@ def main(config_path: str) -> int:
             if not words:
                 continue
             if words[0] == "start":
-                runtime.apply_command("start", {"path": words[1], "route": "forward", "lane_half_width_m": 0.5})
+                route = words[2] if len(words) > 2 else "forward"
+                runtime.apply_command("start", {"path": words[1], "route": route, "lane_half_width_m": 0.5})
             elif words[0] == "reset":
                 runtime.apply_command("reset", {})
             st = runtime.status(t)
-            print(json.dumps({k: st.get(k) for k in ("state", "faults", "fri", "last_command_result", "forces")}),
+            print(json.dumps({k: st.get(k) for k in ("state", "faults", "fri", "last_command_result", "forces",
+                                                          "pose")}),
                   flush=True)
 
     from iiwa_comanip.timescale import scaled

@@ -13,6 +13,7 @@ The emulator's send period and quality window and the daemon's loop rate are sca
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -148,18 +149,26 @@ def _start_and_move(rig: Rig) -> None:
         assert wait_until(lambda: all(s == "OPERATION ENABLED" for s in rig.drives.ask("status")["states"]),
                           scaled(20.0), POLL_S)
     assert wait_until(lambda: _sessions_ready(rig), scaled(30.0), POLL_S), rig.status().get("fri")
-    rig.command("start straight_demo")
+    # straight_demo runs 7 m along +x, and the platform stays where a run ended: from its second half the
+    # operator walks it back (the reverse route, pushing -x)
+    pose0 = rig.status()["pose"]
+    route, fx = ("reverse", -40.0) if pose0["x"] > 3.5 else ("forward", 40.0)
+    assert rig.robot_says(f"push {fx:g},0,0")["ok"]
+    rig.command(f"start straight_demo {route}")
     st = wait_until(lambda: (s := rig.status()).get("state") == "COMANIPULATING" and s, scaled(20.0), POLL_S)
     assert st, f"{rig.status().get('last_command_result')}\n{rig.tail()}"
-    # the emulated operator pushes the part forward (40 N): the wheels turn (and nothing faults meanwhile)
+    # the emulated operator pushes the part (40 N): the platform moves. Seen in the daemon's pose, which is the
+    # odometry of the drives' own feedback over vcan0 (the wheels turned), so that a slow poll under emulation
+    # cannot miss it (at 0.4 m/s the whole path takes some 20 s)
     seen: dict = {}
 
-    def moving():
-        seen["daemon"] = rig.status()
-        seen["drives"] = rig.drives.ask("status")
-        assert seen["daemon"].get("state") == "COMANIPULATING", (seen, rig.robot_says("status"))
-        return min(abs(v) for v in seen["drives"]["vel_rad_s"]) > 0.2
-    assert wait_until(moving, scaled(20.0), max(0.5, POLL_S)), (seen, rig.robot_says("status"))
+    def moved():
+        seen["daemon"] = st = rig.status()
+        assert st.get("state") == "COMANIPULATING", (seen, rig.robot_says("status"))
+        seen["moved_m"] = math.hypot(st["pose"]["x"] - pose0["x"], st["pose"]["y"] - pose0["y"])
+        return seen["moved_m"] > 0.2
+    assert wait_until(moved, scaled(20.0), max(0.5, POLL_S)), (seen, rig.robot_says("status"))
+    assert (seen["daemon"]["pose"]["x"] - pose0["x"]) * fx > 0, seen          # the way it is pushed
 
 
 #: the module's processes start once (minutes under qemu): the tests' time limit follows the time scale
