@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -22,17 +24,23 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from iiwa_comanip.inspect_run import describe, load_run, read_mcap
+from iiwa_comanip.pathfile import load_paths
+from iiwa_comanip.resources import config_dir
 from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.sim.simulate import SimOptions, simulate
+from iiwa_comanip.timescale import timeout_scale
 
 pytestmark = pytest.mark.slow
 
+ROOT = Path(__file__).resolve().parents[2]
+
 #: machine-speed timeouts scale with this one factor (loaded CI machines)
-SCALE = float(os.environ.get("IIWA_TEST_TIMEOUT_SCALE", "1"))
+SCALE = timeout_scale()
 LOOP_TOPICS = ("/arms/left/joints", "/arms/right/joints", "/forces", "/twist", "/drives", "/control",
                "/pose/estimate")
 
@@ -87,6 +95,63 @@ def test_simulated_run_mcap_holds_every_channel_at_its_rate(tmp_path: Path) -> N
     assert m.topic("/robot_description")[0].data["data"].lstrip().startswith("<?xml")
     text = describe(load_run(out))
     assert "run.mcap" in text and "/pose/measured" in text and "faults: none" in text
+    # the path and the lane as scene entities: the path's poses, and lane borders at d from the path
+    scene = m.topic("/scene/path")[-1].data
+    (entity,) = scene.entities
+    assert entity.frame_id == "map" and len(entity.lines) == 2
+    path_xy = np.array([(p.x, p.y) for p in entity.lines[0].points])
+    taught = np.array(load_paths(config_dir() / "paths")["straight_demo"].poses)[:, :2]
+    assert np.allclose(path_xy[[0, -1]], taught[[0, -1]]) and len(path_xy) >= 2
+    border = np.array([(p.x, p.y) for p in entity.lines[1].points])
+    assert len(border) > 2 * len(path_xy)
+    _check_lane_outline(path_xy, border, 0.25)
+    # the shipped Foxglove layout shows what the record holds: its 3D topics are channels, each plotted
+    # path names a number (the state: a string) in the last message of its channel
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    assert set(panels["3D!robot"]["topics"]) <= set(counts)
+    plotted = [p["value"] for panel in panels.values() for p in panel.get("paths", [])]
+    assert len(plotted) >= 8
+    for value in plotted:
+        topic, _, field = value.partition(".")
+        leaf = _resolve(m.topic(topic)[-1].data, field)
+        assert isinstance(leaf, str) if field == "state" else math.isfinite(leaf), (value, leaf)
+
+
+def _resolve(data: object, field: str) -> object:
+    """``data["a"]["b"][0]`` for the Foxglove message path ``a.b[0]``."""
+    for name, index in re.findall(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?", field):
+        data = data[name]                                          # type: ignore[index]
+        if index:
+            data = data[int(index)]                                # type: ignore[index]
+    return data
+
+
+def _check_lane_outline(path_xy: np.ndarray, border: np.ndarray, d: float) -> None:
+    """The drawn lane (LineList point pairs) lies inside the lane, and every point of the lane's true
+    border (points at distance ``d`` from the path, sampled around each pose and along each segment)
+    is within the 15-degree chords' error of a drawn piece."""
+    assert (np.array([_distance_to_polyline(q, path_xy) for q in border]) <= d + 1e-6).all()
+    samples = [p + d * np.array([math.cos(a), math.sin(a)]) for p in path_xy for a in np.radians(np.arange(0, 360, 3))]
+    for a, b in zip(path_xy, path_xy[1:]):
+        n = np.array([a[1] - b[1], b[0] - a[0]]) / np.linalg.norm(b - a) * d
+        samples += [a + t * (b - a) + s * n for t in np.linspace(0, 1, 9) for s in (-1, 1)]
+    true_border = [q for q in samples if _distance_to_polyline(q, path_xy) >= d - 1e-9]
+    pieces = border.reshape(-1, 2, 2)
+    tol = d * (1 - math.cos(math.radians(7.5))) + 1e-6
+    for q in true_border:
+        gap = min(_distance_to_polyline(q, piece) for piece in pieces)
+        assert gap <= tol, (q, gap)
+
+
+def _distance_to_polyline(q: np.ndarray, xy: np.ndarray) -> float:
+    """Distance [m] from ``q`` to the polyline through ``xy`` (a hand computation, segment by segment)."""
+    best = math.inf
+    for a, b in zip(xy, xy[1:]):
+        ab = b - a
+        t = 0.0 if not ab.any() else float(np.clip(np.dot(q - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(q - (a + t * ab))))
+    return best
 
 
 def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) -> None:
@@ -97,8 +162,20 @@ def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) 
     cfg = dataclasses.replace(cfg, recorder=dataclasses.replace(cfg.recorder, mcap="fault", mcap_ring_s=2.0,
                                                                 mcap_after_fault_s=1.0))
     run_dir = tmp_path / "run"
-    daemon = Daemon(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=6.0,
-                                       run_dir=run_dir, on_cycle=Injector((("drive-fault", 3.5),))))
+    captured: list[tuple[float, bool]] = []          # (t_s, fault latched) of every cycle the loop captured
+
+    class Watched(Daemon):
+        def _start_recorder(self, *a, **kw):  # type: ignore[no-untyped-def]
+            super()._start_recorder(*a, **kw)
+            capture = self.mcap.capture               # type: ignore[union-attr]
+
+            def watched(t_s, *rest):  # type: ignore[no-untyped-def]
+                captured.append((t_s, rest[5] is not None))
+                capture(t_s, *rest)
+            self.mcap.capture = watched               # type: ignore[union-attr,method-assign]
+
+    daemon = Watched(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=6.0,
+                                        run_dir=run_dir, on_cycle=Injector((("drive-fault", 3.5),))))
     assert daemon.run() == 0
     files = sorted(p.name for p in run_dir.glob("*.mcap"))
     assert files == ["fault-1-DRIVE_FAULT.mcap"]
@@ -111,15 +188,52 @@ def test_fault_mode_writes_the_seconds_before_an_injected_fault(tmp_path: Path) 
     last = m.topic("/control")[-1].log_time_ns
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["mcap"]["files"] == files and summary["fault_counts"] == {"DRIVE_FAULT": 1}
-    # the ring held the last 2 s of cycles, or the whole run if the fault came sooner (a loaded machine can
-    # stall the mock drives into a TPDO-timeout fault before the injected one)
-    expected = min(2.0, (t_fault - summary["mcap"]["start_ns"]) * 1e-9)
-    assert (t_fault - first) * 1e-9 == pytest.approx(expected, abs=0.03)
-    assert 0.95 <= (last - t_fault) * 1e-9 <= 1.05
+    # the file holds exactly the cycles of the 2 s before the fault latched and the 1 s after it, as the loop
+    # ran them (the oracle: the times the loop passed to capture; a loaded machine stalls the loop, and
+    # can stall the mock drives into a TPDO-timeout fault before the injected one: whichever came first)
+    assert summary["mcap"]["dropped"] == 0
+    t0 = captured[0][0]
+    t_f = next(t for t, latched in captured if latched)
+    want = [t - t0 for t, _ in captured if t_f - 2.0 - 1e-9 <= t <= t_f + 1.0 + 1e-9]
+    got = [(x.log_time_ns - summary["mcap"]["start_ns"]) * 1e-9 for x in m.topic("/control")]
+    assert len(got) == len(want) and max(abs(a - b) for a, b in zip(got, want)) < 1e-6, (len(got), len(want))
+    assert (t_fault - summary["mcap"]["start_ns"]) * 1e-9 == pytest.approx(t_f - t0, abs=1e-6)
+    assert (t_fault - first) * 1e-9 <= 2.0 + 1e-6 and (last - t_fault) * 1e-9 <= 1.0 + 1e-6
     before = [x for x in m.topic("/control") if x.log_time_ns < t_fault]
     assert before and all(x.data["state"] != "FAULT" for x in before)
     text = describe(load_run(run_dir))
     assert "fault DRIVE_FAULT" in text and "-1.50" in text and "+0.00" in text   # the seconds before it
+
+
+def test_log_times_start_at_the_first_cycle_not_at_the_recorder_start(tmp_path: Path) -> None:
+    """The record's clock: ``log_time`` of a cycle is the wall clock of the loop's first cycle plus the
+    loop time since. It was the recorder's construction time, which comes before the drives are enabled
+    (seconds on a loaded machine): every message was stamped that much too early, and a SIGKILL seemed to
+    lose those seconds. Ordered, no threshold: enabling began before the first message, which is not
+    later than the first cycle's return."""
+    from iiwa_comanip.runtime.daemon import Daemon, DaemonOptions
+    from iiwa_comanip.sim.mock_hardware import MockHardware
+
+    marks: dict[str, int] = {}
+
+    class SlowEnable(Daemon):
+        def _enable_drives(self, *a, **kw):  # type: ignore[no-untyped-def]
+            time.sleep(0.3)                                   # the recorder exists; the loop has not begun
+            marks["enable"] = time.time_ns()
+            return super()._enable_drives(*a, **kw)
+
+    def first_cycle(rt: object, t: float) -> None:
+        marks.setdefault("first_cycle", time.time_ns())
+
+    cfg = load_config(None)
+    cfg = dataclasses.replace(cfg, recorder=dataclasses.replace(cfg.recorder, mcap="always"))
+    run_dir = tmp_path / "run"
+    assert SlowEnable(cfg, DaemonOptions(hardware=MockHardware(), ui=False, realtime=False, max_time_s=0.5,
+                                         run_dir=run_dir, on_cycle=first_cycle)).run() == 0
+    m = read_mcap(run_dir / "run.mcap")
+    first = m.topic("/control")[0].log_time_ns
+    assert marks["enable"] < first <= marks["first_cycle"], (marks, first)
+    assert json.loads((run_dir / "summary.json").read_text())["mcap"]["start_ns"] == first
 
 
 class _LiveClient(threading.Thread):
