@@ -9,6 +9,7 @@ CI runs a few cases; the ``slow`` sweep runs 6 seeds x both routes x 4 paths on 
 from __future__ import annotations
 
 import csv
+import json
 import math
 import pickle
 from dataclasses import replace
@@ -22,7 +23,7 @@ from iiwa_comanip.resources import config_dir
 from iiwa_comanip.runtime.config import load_config
 from iiwa_comanip.sim.experiment import RunFailed, RunSpec, run_specs
 from iiwa_comanip.sim.guided import draw_guided_subjects
-from iiwa_comanip.sim.simulate import LANE_TOLERANCE_M, SimOptions, simulate
+from iiwa_comanip.sim.simulate import LANE_TOLERANCE_M, SIM_EPOCH_NS, SIM_EPOCH_UTC, SimOptions, simulate
 from iiwa_comanip.sim.turning import TurnHabit
 
 SHIPPED = ("paper_route", "straight_demo")
@@ -84,17 +85,25 @@ def test_guided_operator_arrives_on_a_dense_resampling(config, dense) -> None:
     check(r, 0.25, "straight_demo 0.1 m reverse")
 
 
-def test_same_seed_same_trace_other_seed_other_trace(tmp_path: FsPath) -> None:
-    def run(seed: int, name: str) -> bytes:
+def test_same_seed_same_files_other_seed_other_trace(tmp_path: FsPath) -> None:
+    """trace.csv, summary.json and run.mcap are the same bytes for the same seed, in another directory."""
+    files = ("trace.csv", "summary.json", "run.mcap")
+
+    def run(seed: int, name: str) -> dict[str, bytes]:
         out = tmp_path / name
         assert main(["simulate", "--path", "paper_route", "--operator", "guided", "--lane-half-width", "0.25",
                      "--seed", str(seed), "--max-time", "6", "--arm-link", "0.01,0.05", "--tool-error", "datasheet",
                      "--quiet", "--no-figure", "--out", str(out)]) == 0
-        return (out / "trace.csv").read_bytes()
+        return {f: (out / f).read_bytes() for f in files}
 
     a, b, c = run(4, "a"), run(4, "b"), run(5, "c")
-    assert a == b
-    assert a != c
+    for f in files:
+        assert a[f] == b[f], f
+        assert a[f] != c[f], f
+    summary = json.loads(a["summary.json"])
+    assert summary["started_utc"] == SIM_EPOCH_UTC and summary["run_dir"] == "."
+    assert summary["summary_file"] == "summary.json" and "wall_time_s" not in summary
+    assert summary["mcap"]["start_ns"] == SIM_EPOCH_NS and summary["mcap"]["cycles_written"] > 1000
 
 
 def test_the_arrow_is_what_keeps_the_operator_near_the_path(config, paper0) -> None:

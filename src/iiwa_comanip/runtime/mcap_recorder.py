@@ -40,7 +40,8 @@ Channels (topic: schema; ``log_time`` = ``epoch_ns`` at the first cycle + the ca
 ======================== =========================== ===================================================
 
 The URDF is also an attachment (``robot.urdf``), and the run's facts are MCAP metadata (``run``).
-Chunks are finished and flushed every ``flush_interval_s`` (wall time): a process killed with
+Chunks are finished and flushed every ``flush_interval_s`` (wall time; of the caller's time when an
+``epoch_ns`` is given, as the simulator does, so the same cycles give the same bytes): a process killed with
 SIGKILL leaves a file whose chunks up to then are readable (no summary section;
 :func:`iiwa_comanip.inspect_run.read_mcap` reads such a file).
 """
@@ -327,6 +328,7 @@ class McapRecorder:
         self.backpressure = backpressure
         self.metadata = dict(metadata or {})
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
+        self._wall_epoch = epoch_ns is None     # attachments stamped now (wall) or at the given epoch
         self.stats = McapStats(mode=mode, start_ns=self.epoch_ns)
         self._queue: deque[tuple[Any, ...]] = deque()
         self._ring: deque[tuple[Any, ...]] = deque()     # the cycles of the last ring_s (caller's time)
@@ -340,6 +342,8 @@ class McapRecorder:
         self._file_until_s = math.inf       # fault mode: stop writing the file after this time
         self._faults_written = 0
         self._last_flush = time.monotonic()
+        self._t_rel = 0.0                   # caller's time of the last cycle handled [s] (writer thread)
+        self._last_flush_rel = 0.0
         self._next_tf_s = -math.inf
         self._last_fault: object | None = None
         self._live_server: Any = None
@@ -402,7 +406,7 @@ class McapRecorder:
             self._writer = self.fg.open_mcap(str(path), allow_overwrite=True, context=ctx, writer_options=opts)
             self._file_ch = _Channels(self.fg, ctx, self.arms, self.stats.messages)
             self.stats.files.append(name)
-            now = time.time_ns()
+            now = time.time_ns() if self._wall_epoch else self.epoch_ns
             if self.frames is not None:
                 self._writer.attach(log_time=now, create_time=now, name="robot.urdf", media_type="application/xml",
                                     data=self.frames.urdf_text.encode())
@@ -458,14 +462,24 @@ class McapRecorder:
                     log.exception("recorder: could not record a cycle")
                 finally:
                     self._busy = False
-            self._maybe_flush()
+                self._maybe_flush()
             time.sleep(0.0002)
         self._close_file()
 
     def _maybe_flush(self) -> None:
-        now = time.monotonic()
-        if now - self._last_flush >= self.flush_interval_s:
-            self._last_flush = now
+        """Flush every ``flush_interval_s`` of wall time, or of the caller's time (after a cycle) when the
+        epoch was given (module docstring)."""
+        if self._wall_epoch:
+            now = time.monotonic()
+            due = now - self._last_flush >= self.flush_interval_s
+        else:
+            now = self._t_rel
+            due = now - self._last_flush_rel >= self.flush_interval_s
+        if due:
+            if self._wall_epoch:
+                self._last_flush = now
+            else:
+                self._last_flush_rel = now
             if self._writer is not None:
                 try:
                     self._writer.flush()
@@ -477,6 +491,7 @@ class McapRecorder:
         if self._t0 is None:
             self._t0 = t_s
         t_rel = t_s - self._t0
+        self._t_rel = t_rel
         if self.mode == "fault":
             fault = rec[6]
             if self._writer is None and fault is not None and fault is not self._last_fault:
@@ -696,9 +711,10 @@ def _lane_border(xy: np.ndarray, d: float, arc_step_rad: float = math.radians(15
 
 def open_mcap_recorder(config: Config, run_dir: str | Path, arms: Sequence[str], *, mode: str | None = None,
                        live: tuple[str, int] | None = None, backpressure: bool = False,
-                       metadata: Mapping[str, str] | None = None) -> McapRecorder:
+                       metadata: Mapping[str, str] | None = None, epoch_ns: int | None = None) -> McapRecorder:
     """A :class:`McapRecorder` as ``[recorder]`` says (``mode`` overrides ``recorder.mcap``), with the robot's
-    frames from its URDF (the shipped one unless ``robot.urdf`` names another)."""
+    frames from its URDF (the shipped one unless ``robot.urdf`` names another); ``epoch_ns``: see
+    :class:`McapRecorder` (the simulator's fixed epoch makes its record reproducible)."""
     from iiwa_comanip import __version__, resources
 
     rec = config.recorder
@@ -711,4 +727,5 @@ def open_mcap_recorder(config: Config, run_dir: str | Path, arms: Sequence[str],
     return McapRecorder(run_dir, mode or rec.mcap, arms, config.loop.rate_hz, frames=frames, tcp_frames=tcp,
                         live=live, queue_s=rec.mcap_queue_s, ring_s=rec.mcap_ring_s,
                         after_fault_s=rec.mcap_after_fault_s, tf_rate_hz=rec.mcap_tf_rate_hz,
-                        flush_interval_s=rec.flush_interval_s, backpressure=backpressure, metadata=meta)
+                        flush_interval_s=rec.flush_interval_s, backpressure=backpressure, metadata=meta,
+                        epoch_ns=epoch_ns)

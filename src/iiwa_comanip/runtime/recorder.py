@@ -167,12 +167,16 @@ class Recorder:
     bounds the rows waiting for the writer; ``flush_interval_s`` [s] is how often the writer wakes;
     ``summary_interval_s`` [s] how often it rewrites the provisional summary (``None``: never);
     ``fallback_dir``: where the summary goes if ``run_dir`` cannot take it (``None``:
-    :func:`default_fallback_dir`).
+    :func:`default_fallback_dir`). ``started_utc``: the start stamp written in the summary (``None``: now, on
+    the wall clock; the simulator passes its simulated epoch); ``relative_paths``: the summary names
+    ``run_dir`` as ``"."`` and ``summary_file`` relative to it (a simulated run's summary is then the same
+    bytes wherever it is written).
     """
 
     def __init__(self, run_dir: str | Path, rate_hz: float = 15.0, arms: Sequence[str] = ("left", "right"),
                  queue_size: int = 1024, flush_interval_s: float = 0.2, summary_interval_s: float | None = 0.5,
-                 fallback_dir: str | Path | None = None) -> None:
+                 fallback_dir: str | Path | None = None, started_utc: str | None = None,
+                 relative_paths: bool = False) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.run_dir = Path(run_dir)
@@ -189,7 +193,8 @@ class Recorder:
         self.errors: list[str] = []
         self._error_kinds: set[str] = set()
         self.summary_file: Path | None = None
-        self._started_utc = datetime.now(UTC).isoformat(timespec="seconds")
+        self._started_utc = started_utc or datetime.now(UTC).isoformat(timespec="seconds")
+        self._relative_paths = bool(relative_paths)
         # decimation and statistics (loop thread only)
         self._t_first: float | None = None
         self._t_last = 0.0
@@ -327,12 +332,19 @@ class Recorder:
         n = self.samples
         duration = (self._t_last - self._t_first) if self._t_first is not None else 0.0
         return Summary(
-            run_dir=str(self.run_dir), started_utc=self._started_utc, duration_s=duration, samples=n,
+            run_dir="." if self._relative_paths else str(self.run_dir), started_utc=self._started_utc,
+            duration_s=duration, samples=n,
             deviation_max_m=self._dev_max if n else None, deviation_mean_m=self._dev_mean if n else None,
             deviation_std_m=math.sqrt(self._dev_m2 / n) if n else None,
             progress_final_pct=self._progress_last, dropped=self.dropped, write_errors=self.write_errors,
             rate_hz=self.rate_hz, extra=dict(extra), final=final, errors=list(self.errors),
-            summary_file=str(self.summary_file) if self.summary_file is not None else None)
+            summary_file=self._path_text(self.summary_file) if self.summary_file is not None else None)
+
+    def _path_text(self, target: Path) -> str:
+        """``target`` as the summary names it (relative to ``run_dir`` with ``relative_paths``, when inside it)."""
+        if self._relative_paths and target.parent == self.run_dir:
+            return target.name
+        return str(target)
 
     def _write_summary(self, summary: Summary, provisional: bool = False) -> Summary:
         """``summary.json`` in ``run_dir``, else in the fallback directory (each failure logged and kept)."""
@@ -343,7 +355,7 @@ class Recorder:
             try:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 d = summary.to_dict()
-                d["summary_file"] = str(target)
+                d["summary_file"] = self._path_text(target)
                 tmp = target.with_suffix(".json.tmp")
                 tmp.write_text(json.dumps(d, indent=2, default=str) + "\n", encoding="utf-8")
                 tmp.replace(target)

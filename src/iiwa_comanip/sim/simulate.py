@@ -62,6 +62,10 @@ Design choices (determinism):
   every run reports the pose error of what the controller saw and the drift of odometry alone.
   ``warmup_s``: simulated time the platform stands (no Start, operator not pushing) while the
   source takes its first external poses, as on the robot between power-on and Start.
+* **Records** (``summary.json``, ``trace.csv``, ``run.mcap``) carry simulated time only: the summary's
+  ``started_utc`` and the MCAP epoch are :data:`SIM_EPOCH_UTC`, the summary names its directory ``"."``, and
+  the wall time a run took is in :attr:`SimResult.wall_time_s` (printed, not written), so the same seed and
+  options give byte-identical files wherever they are written.
 * Seeds: the subject (``draw_subjects(seed, 1)`` / ``draw_guided_subjects(seed, 1)``) or the adversarial
   operator, the torque noise of the simulated arms, the localization noise and the disturbances all
   derive from ``seed``.
@@ -109,7 +113,7 @@ from can.interfaces.virtual import VirtualBus
 
 from iiwa_comanip.errors import ConfigError, HardwareError, PathError
 from iiwa_comanip.runtime.pose import PoseEstimate
-from iiwa_comanip.timescale import timeout_scale
+from iiwa_comanip.timescale import scaled
 
 if TYPE_CHECKING:
     from iiwa_comanip.hw.armlink import ArmLinkReceiver, ArmLinkSender
@@ -135,7 +139,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 __all__ = ["SimClock", "CountingVirtualBus", "SimLocalization", "SimOptions", "SimResult", "Simulation",
-           "simulate", "SIM_TIMING", "LOCKSTEP_T0_S", "OPERATORS", "POSE_SOURCES", "LANE_TOLERANCE_M",
+           "simulate", "SIM_TIMING", "LOCKSTEP_T0_S", "SIM_EPOCH_UTC", "SIM_EPOCH_NS",
+           "OPERATORS", "POSE_SOURCES", "LANE_TOLERANCE_M",
            "WALL_CONTACT_M"]
 
 OPERATORS = ("nominal", "guided", "adversarial")
@@ -148,6 +153,10 @@ POSE_SOURCES: tuple[PoseSourceName, ...] = ("plant", "odometry", "external", "fu
 LANE_TOLERANCE_M = 0.01
 #: simulated time at which lock-step begins [s] (start-up must take less wall time than this)
 LOCKSTEP_T0_S = 30.0
+#: a simulated run's records are stamped on simulated time from this epoch (``started_utc`` of
+#: ``summary.json``, the MCAP ``log_time``\ s), never the wall clock: the same seed gives the same bytes
+SIM_EPOCH_UTC = "2000-01-01T00:00:00+00:00"
+SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
 #: drive timing overrides for lock-step runs (see the module docstring): heartbeats relaxed, the
 #: RPDO timeout as configured. 65 s is the largest 16-bit-millisecond consumer time (0x1016).
 SIM_TIMING: dict[str, float] = {"master_heartbeat_timeout_s": 65.0, "drive_heartbeat_timeout_s": 1.0e6}
@@ -474,7 +483,7 @@ class SimResult:
             "lane_excess_m": self.lane_excess_m, "lane_ok": self.lane_excess_m <= LANE_TOLERANCE_M,
             "path": self.path_name, "route": self.route, "operator": self.operator, "seed": self.seed,
             "subject": self.subject, "end_state": self.end_state, "sim_time_s": self.sim_time_s,
-            "cycles": self.cycles, "wall_time_s": round(self.wall_time_s, 3),
+            "cycles": self.cycles,
             "barrier_timeouts": self.barrier_timeouts, "pose_source": self.pose_source,
             "max_pose_error_m": self.max_pose_error_m, "max_pose_error_t_s": self.max_pose_error_t_s,
             "max_pose_yaw_error_deg": self.max_pose_yaw_error_deg,
@@ -539,8 +548,7 @@ class Simulation:
         from iiwa_comanip.sim.mock_hardware import MockDevices
 
         cfg = self.config
-        k = timeout_scale()
-        dcfg = drive_config(cfg, **SIM_TIMING, **{key: s * k for key, s in SIM_BRINGUP_S.items()})
+        dcfg = drive_config(cfg, **SIM_TIMING, **{key: scaled(s) for key, s in SIM_BRINGUP_S.items()})
         channel = f"iiwa-comanip-sim-{id(self):x}-{time.monotonic_ns()}"
         bus = CountingVirtualBus(channel)
         mock_bus = CountingVirtualBus(channel)
@@ -640,7 +648,8 @@ class Simulation:
                 t0 = LOCKSTEP_T0_S
             runtime = Runtime(cfg, controller, rig.hw, world.pose_source)
             if out_dir is not None:
-                recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms)
+                recorder = Recorder(out_dir, rate_hz=cfg.recorder.rate_hz, arms=arms, started_utc=SIM_EPOCH_UTC,
+                                    relative_paths=True)
             mcap = self._mcap(cfg, out_dir, arms, world, runtime)
             self._prime(rig, clock, barriers, world, t0, controller.params.dt_s)
             scores = _Scores(self.path, world, arms, cfg.recorder.rate_hz, recorder, progress)
@@ -675,7 +684,7 @@ class Simulation:
         live = parse_live_bind(opt.foxglove) if opt.foxglove is not None else None
         mode = opt.mcap if out_dir is not None else "off"
         mcap = open_mcap_recorder(cfg, out_dir if out_dir is not None else ".", arms, mode=mode, live=live,
-                                  backpressure=not opt.realtime,
+                                  backpressure=not opt.realtime, epoch_ns=SIM_EPOCH_NS,
                                   metadata={"simulated": "true", "path": self.path_name, "route": opt.route,
                                             "seed": str(opt.seed), "operator": opt.operator})
         runtime.mcap = mcap
@@ -910,6 +919,7 @@ class _Barriers:
         self.emcy_ids = [_EMCY_BASE + n for n in node_ids]
         self.counter = _FrameCounter(rig.drives.network, self.tpdo_ids + self.emcy_ids)
         self.timeouts = 0
+        self.timeout_s = scaled(_BARRIER_TIMEOUT_S)     # wall clock: the machine-speed factor
         self._consecutive = 0
         self._t0 = 0.0
         self._sync_seen = 0
@@ -923,7 +933,7 @@ class _Barriers:
 
     def wait_arms(self, link: ArmLinkReceiver, received0: int, n_arms: int, t: float) -> None:
         """A: poll the arm link (at ``t``) until this cycle's ``n_arms`` datagrams are in."""
-        deadline = time.monotonic() + _BARRIER_TIMEOUT_S
+        deadline = time.monotonic() + self.timeout_s
         while link.stats.received - received0 < n_arms:
             link.poll(t)
             if link.stats.received - received0 >= n_arms:
@@ -943,7 +953,7 @@ class _Barriers:
         for c in self.tpdo_ids:
             tpdo_target[c] += n_sync
         targets.update(tpdo_target)
-        if not counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
+        if not counter.wait_at_least(targets, self.timeout_s):
             self.timeouts += 1
             self._consecutive += 1
             log.warning("simulation: CAN barrier timed out at t = %.3f s", self.clock() - self._t0)
@@ -958,7 +968,7 @@ class _Barriers:
     def wait_emcy(self) -> None:
         """C: every EMCY the mock drives sent (in their step) dispatched by the master."""
         targets = {c: self.rig.mock_bus.sent(c) for c in self.emcy_ids}
-        if not self.counter.wait_at_least(targets, _BARRIER_TIMEOUT_S):
+        if not self.counter.wait_at_least(targets, self.timeout_s):
             self.timeouts += 1
 
 
