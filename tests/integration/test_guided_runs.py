@@ -3,7 +3,7 @@ with the disturbances of ``sim.disturbances``; the experiment's A/B command.
 
 Must hold: the same seed gives byte-identical traces; the guided operator completes >= 95 % of the runs on the
 shipped routes and their 0.1 m resamplings with d = 0.25 m, the true platform never beyond d + 0.01 m.
-CI runs a few cases; the ``slow`` sweep runs 6 seeds x both routes x 4 paths on two worker processes.
+CI runs a few cases; the ``slow`` sweep runs 20 subjects x both routes x 4 paths on two worker processes.
 """
 
 from __future__ import annotations
@@ -85,6 +85,15 @@ def test_guided_operator_arrives_on_a_dense_resampling(config, dense) -> None:
     check(r, 0.25, "straight_demo 0.1 m reverse")
 
 
+def test_guided_operator_arrives_on_the_dense_paper_route_reverse(config, dense) -> None:
+    """The cheap CI variant of the sweep's hardest case: the sharp bend first, poses every 0.1 m."""
+    sub = draw_guided_subjects(11, 3)[2]
+    r = simulate(config, SimOptions(path=str(dense["paper_route"]), lane_half_width_m=0.25, operator="guided",
+                                    seed=7, route="reverse", subject=sub))
+    check(r, 0.25, "paper_route 0.1 m reverse")
+    assert r.final_distance_m <= config.paths.arrival_radius_m
+
+
 def test_same_seed_same_files_other_seed_other_trace(tmp_path: FsPath) -> None:
     """trace.csv, summary.json and run.mcap are the same bytes for the same seed, in another directory."""
     files = ("trace.csv", "summary.json", "run.mcap")
@@ -147,9 +156,11 @@ def test_experiment_compare_writes_the_ab_report(tmp_path: FsPath) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(7200)           # 160 runs on two workers: ~20 min on a loaded 2-core machine (scaled)
 def test_guided_completes_the_shipped_routes_and_resamplings(config, dense) -> None:
-    """Must hold: >= 95 % ARRIVED with d = 0.25 m, the true platform never beyond d + 0.01 m (every run)."""
-    subjects = draw_guided_subjects(11, 6)
+    """Must hold: >= 95 % ARRIVED with d = 0.25 m, the true platform never beyond d + 0.01 m (every run);
+    20 subjects x both routes x the 2 shipped paths and their 0.1 m resamplings."""
+    subjects = draw_guided_subjects(11, 20)
     specs = []
     for path in [*SHIPPED, *(str(f) for f in dense.values())]:
         for route in ("forward", "reverse"):
