@@ -164,7 +164,9 @@ SIM_TIMING: dict[str, float] = {"master_heartbeat_timeout_s": 65.0, "drive_heart
 #: factor (``iiwa_comanip.timescale``): a loaded machine stalls canopen's threads for longer than the
 #: robot's 0.5 s SDO timeout, and these waits never enter a result (lock-step begins after them)
 SIM_BRINGUP_S: dict[str, float] = {"bootup_timeout_s": 10.0, "sdo_timeout_s": 5.0}
-_BARRIER_TIMEOUT_S = 2.0
+#: a barrier wait normally takes well under a millisecond; this bound [s] (times the machine-speed factor) only
+#: catches a stuck thread -- a 2-core machine at load 15-28 once stalled canopen's notifier for more than 2 s
+_BARRIER_TIMEOUT_S = 10.0
 _MAX_CONSECUTIVE_TIMEOUTS = 5
 _EMCY_BASE = 0x80
 _TPDO1_BASE = 0x180
