@@ -14,6 +14,7 @@ from iiwa_comanip.errors import ConfigError
 from iiwa_comanip.hw import fri
 from iiwa_comanip.hw.fri import ClientCommandMode, Quality, SafetyState, SessionState
 from iiwa_comanip.sim.fri_robot import EmulatedController, Endpoint, FriRobot, FriRobotParams
+from iiwa_comanip.timescale import scaled
 
 Q = np.array([0.1, 0.2, 0.3, -1.0, 0.1, 0.5, 0.0])
 TAU = np.arange(1.0, 8.0)
@@ -157,7 +158,7 @@ class _OneArm:
 def test_an_answer_that_came_in_time_is_on_time_even_if_the_emulator_reads_it_after_the_deadline():
     """The emulator may itself wait for the CPU (a loaded machine): an answer the kernel received before its
     deadline is on time however late the emulator reads it; one that never came is missed."""
-    deadline_s = 0.5
+    deadline_s = scaled(2.0)                      # the test's own recv -> send must fit well inside it
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     client.bind(("127.0.0.1", 0))
     client.settimeout(10.0)
