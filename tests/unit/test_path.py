@@ -37,8 +37,11 @@ def polylines(draw: st.DrawFn) -> Path:
 
 
 def point_in_lane(path: Path, d: float, s_frac: float, off_r: float, off_a: float) -> tuple[float, float]:
+    """A point inside the lane of half-width ``d``: within ``0.999 (d - 2 delta)`` of the path point at
+    ``s_frac`` of its length, ``delta`` the walls' deviation from the poses (the enforced lane is
+    ``d - delta`` around the walls, which are within ``delta`` of that point)."""
     px, py = path.point_at(s_frac * path.length_m)
-    r = 0.999 * d * off_r
+    r = 0.999 * (d - 2.0 * path.walls.deviation_m) * off_r
     return px + r * math.cos(off_a), py + r * math.sin(off_a)
 
 
@@ -241,11 +244,13 @@ def test_bad_inputs_do_not_move() -> None:
 # ----------------------------------------------------------------------------------- tracking
 
 
-def push_along(lane: Lane, pose: tuple[float, float, float], speed: float, dt: float, max_steps: int):
+def push_along(lane: Lane, pose: tuple[float, float, float], speed: float, dt: float, max_steps: int,
+               inputs: list[tuple[tuple[float, float, float], tuple[float, float, float]]] | None = None):
     """The operator pushes toward a point of the path 0.8 d ahead of the progress (pure pursuit; a longer
     look-ahead on a hairpin thinner than the lane aims at the return strand beside the platform),
     and lets go within half the arrival radius of the last pose once at the end of the route (then the
-    platform stands: arrival)."""
+    platform stands: arrival). ``inputs``: gets each cycle's ``(pose, V_f)`` (the pose of the last
+    one is where it arrived)."""
     path = lane.path
     fx, fy = path.poses[-1][:2]
     history = []
@@ -259,6 +264,8 @@ def push_along(lane: Lane, pose: tuple[float, float, float], speed: float, dt: f
         at_end = path.length_m - s <= lane.half_width_m + 0.5 * lane.arrival_radius_m
         v = 0.0 if at_end and math.hypot(fx - pose[0], fy - pose[1]) < 0.5 * lane.arrival_radius_m else speed
         V = (v * (c * ux + si * uy), v * (-si * ux + c * uy), 0.3 if v else 0.0)
+        if inputs is not None:
+            inputs.append((pose, V))
         out = lane.step(pose, V, dt)
         history.append(out)
         if out.arrived:

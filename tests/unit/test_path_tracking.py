@@ -84,30 +84,71 @@ def test_resampling_gives_the_same_polyline(path: Path, spacing: float | None, s
     assert b.arc_m[-1] == pytest.approx(dense.length_m) and a.arc_m[-1] == pytest.approx(path.length_m)
 
 
+#: hypothesis finds (pinned): a start 0.999 d from the first pose outside the enforced lane d - delta
+#: (walls 0.57 mm off the poses); a platform driven along the line of a segment into a 90 deg bend,
+#: the cycle where tracking moves on to the next segment chosen by rounding (597 vs 598 cycles, and
+#: twists that differ from that cycle on, arriving 3 mm apart).
+FIND_START = Path.from_poses([
+    (-2.220446049250313e-16, -2.3812232922889825e-113, 2.0686306666966683),
+    (-1.7414392209035503, 3.2041564657826855, 2.0686306666966683),
+    (-3.4141304081196533, 6.356551990326482, 2.0586306666966685),
+    (-2.81521910512698, 6.674340050435131, 0.48783433990177194),
+    (-2.7603476302787286, 6.704162357625808, 0.49783433990177195),
+    (-2.740907710579383, 6.708862306783298, 0.23721595272736284)])
+FIND_BEND = [(0.0, 0.0, 2.0625), (-0.9442568225939204, 1.7630595715927564, 2.0625),
+             (-2.79132003238782, 5.311067110906316, 2.05078125),
+             (-1.90431814755943, 5.77283291335479, 0.47998492320510344)]
+FIND_STEPS = Path.from_poses(FIND_BEND + [(-1.8500799170457367, 5.74177708699735, -0.5200150767948966),
+                                          (-1.829925023710112, 5.729814784506625, -0.5356400767948966)])
+FIND_TWIST = Path.from_poses(FIND_BEND + [(-1.8864866452360773, 5.781890370221498, 0.46998492320510343)])
+
+
 @SETTINGS
 @given(routes(), spacings, st.integers(0, 2**31), st.floats(0.1, 0.6), st.floats(0.0, 1.0), st.floats(-3.0, 3.0))
 @example(path=PAPER, spacing=0.1, seed=0, d=0.5, r=0.0, a=0.0)
 @example(path=PAPER, spacing=None, seed=3, d=0.25, r=0.5, a=1.0)
+@example(path=FIND_START, spacing=None, seed=373, d=0.5368341278564436, r=0.9999999999999999, a=0.507099)
+@example(path=FIND_STEPS, spacing=None, seed=0, d=0.1, r=0.0, a=0.0)
+@example(path=FIND_TWIST, spacing=None, seed=0, d=0.1, r=0.0, a=0.0)
 def test_resampled_run_is_the_same_run(path: Path, spacing: float | None, seed: int, d: float, r: float,
                                        a: float) -> None:
-    """The operator pushes along the path to the end: on the resampled path the run is the same (the
-    trajectory to 1e-6 m, the cycle of arrival), progress is monotone, the lane holds, it arrives at
-    the same place."""
+    """The same lane: fed the inputs (pose, V_f) of the run on the path, the lane of the resampled path
+    gives the same twists and progress to 1e-9 and arrives in the same cycle (it works on the same
+    polyline; only the walls' deviation from the poses, and so the enforced half-width, may differ by
+    rounding: the inserted poses are on the chords to ~1e-16 m).
+
+    The same run, as issue #12 states it: the operator pushing along the resampled path to the end
+    (closed loop) arrives at the same destination, with a time within 2 % of the run on the path; progress
+    is monotone, the lane holds (``push_along``). Not the trajectory to the bit: the operator's target
+    comes from the path's own arc lengths (rounding differs with the sampling), and the tracking moves
+    on at the inside of a bend as soon as the platform is in the next segment's capsule, which a platform
+    driven exactly along a segment's line sits on the edge of (``FIND_STEPS``, ``FIND_TWIST``)."""
     dense = resample(path, random.Random(seed), spacing)
-    runs = []
+    braking = Braking(0.64, 3.0, 0.03, ahead_tolerance_m=0.005)
+    runs, inputs = [], []
     for p in (path, dense):
-        lane = Lane(p, d, arrival_radius_m=0.15, braking=Braking(0.64, 3.0, 0.03, ahead_tolerance_m=0.005))
+        lane = Lane(p, d, arrival_radius_m=0.15, braking=braking)
         x, y = point_in_lane(p, d, 0.0, r, a)
         lane.reset((x, y, 0.0))
         steps = int(3 * (p.length_m + 2 * d) / (0.6 * 0.02)) + 300
-        runs.append(push_along(lane, (x, y, 0.0), 0.6, 0.02, steps))
+        inputs.append([])
+        runs.append(push_along(lane, (x, y, 0.0), 0.6, 0.02, steps, inputs[-1]))
     coarse, fine = runs
     assert fine[-1].arrived and coarse[-1].arrived, path.poses
-    assert len(fine) == len(coarse)
-    for u, v in zip(coarse, fine):
-        assert v.twist == pytest.approx(u.twist, abs=1e-6)
+    # the same lane, open loop: the coarse run's inputs into the resampled path's lane
+    lane = Lane(dense, d, arrival_radius_m=0.15, braking=braking)
+    lane.reset(inputs[0][0][0])
+    for (pose, V), u in zip(inputs[0], coarse):
+        lane.observe(pose)          # as push_along does
+        v = lane.step(pose, V, 0.02)
+        assert v.twist == pytest.approx(u.twist, abs=1e-9) and v.arrived == u.arrived
         assert v.progress == pytest.approx(u.progress, abs=1e-9)
-        assert v.deviation_m == pytest.approx(u.deviation_m, abs=1e-6)
+        assert v.deviation_m == pytest.approx(u.deviation_m, abs=1e-9)
+    # the same run, closed loop: same destination, time within 2 %
+    final = path.poses[-1][:2]
+    for run in inputs:
+        assert math.dist(run[-1][0][:2], final) <= 0.15
+    assert abs(len(fine) - len(coarse)) <= 0.02 * len(coarse)
     for prev, cur in zip(fine, fine[1:]):
         assert cur.progress_m >= prev.progress_m and cur.progress >= prev.progress
     assert fine[-1].progress == coarse[-1].progress == 1.0

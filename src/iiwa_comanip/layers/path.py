@@ -177,11 +177,23 @@ def _wrap(angle_rad: float) -> float:
 class OutsideLaneError(StartRefused):
     """:meth:`Lane.reset` refused a start pose that is not inside the lane (a :class:`StartRefused`)."""
 
-    def __init__(self, deviation_m: float, half_width_m: float) -> None:
+    def __init__(self, deviation_m: float, half_width_m: float, enforced_half_width_m: float | None = None) -> None:
         self.deviation_m = deviation_m
         self.half_width_m = half_width_m
-        super().__init__(f"the platform is {deviation_m:.3f} m from the path, outside the lane of "
-                         f"half-width {half_width_m:.3f} m: bring it into the lane first")
+        #: the radius actually enforced around the walls' polyline (``half_width_m`` minus the walls'
+        #: deviation from the poses, <= 1 mm; module docstring) [m]
+        self.enforced_half_width_m = half_width_m if enforced_half_width_m is None else enforced_half_width_m
+        r = self.enforced_half_width_m
+        excess = deviation_m - r
+        if not math.isfinite(excess):
+            where = "at a non-finite position, outside the lane"
+        else:   # the excess in mm when small: 0.5363 m against a 0.537 m lane must not read as inside
+            how = f"{excess:.3f} m" if excess >= 0.01 else f"{1000.0 * excess:.2f} mm"
+            where = f"{deviation_m:.4f} m from the path, {how} outside the lane"
+        enforced = (f" ({r:.4f} m enforced: the walls follow the poses to {1000.0 * (half_width_m - r):.2f} mm)"
+                    if r < half_width_m else "")
+        super().__init__(f"the platform is {where} of half-width {half_width_m:.3f} m{enforced}: "
+                         "bring it into the lane first")
 
 
 # -------------------------------------------------------------------------------------- the index
@@ -830,10 +842,10 @@ class Lane:
         """
         x, y = float(pose[0]), float(pose[1])
         if not (math.isfinite(x) and math.isfinite(y)):
-            raise OutsideLaneError(math.nan, self.half_width_m)
+            raise OutsideLaneError(math.nan, self.half_width_m, self._r)
         dev = self.distance_to_path(x, y)
         if dev > self._r:
-            raise OutsideLaneError(dev, self.half_width_m)
+            raise OutsideLaneError(dev, self.half_width_m, self._r)
         q = self._q
         if segment is not None:
             kp = min(max(int(segment), 0), self.path.num_segments - 1)
