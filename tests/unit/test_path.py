@@ -153,11 +153,28 @@ def test_reset_refuses_outside_and_picks_first_segment() -> None:
         lane.reset((1.3, 0.5, 0.0))
     assert isinstance(exc.value, StartRefused)
     assert exc.value.deviation_m == pytest.approx(0.5) and "outside the lane" in str(exc.value)
+    assert exc.value.enforced_half_width_m == lane.enforced_half_width_m == 0.3   # walls are the poses
+    assert "0.200 m outside the lane of half-width 0.300 m" in str(exc.value)
     with pytest.raises(OutsideLaneError):
         lane.reset((math.nan, 0.0, 0.0))
     assert lane.reset((1.0, 1.1, 0.0)) == 2           # only the closing segment is near
     assert lane.reset((0.3, 0.1, 0.0)) == 0           # near segments 0 and 2: the lowest index
     assert lane.reset((0.3, 0.1, 0.0), segment=2) == 2  # unless told
+
+
+def test_refused_start_names_the_enforced_lane() -> None:
+    """Walls 0.5 mm off the poses (a 0.5 mm dent at (2, -0.0005) is dropped from them): the enforced lane
+    is d - 0.5 mm; a start 0.2998 m from the path is refused and the message says by how much, not
+    '0.300 m outside the lane of half-width 0.300 m'."""
+    path = Path.from_poses([(0, 0, 0), (2, -0.0005, 0), (4, 0, 0)])
+    lane = Lane(path, 0.3)
+    assert path.walls.pose_index == (0, 2) and path.walls.deviation_m == pytest.approx(0.0005)
+    assert lane.enforced_half_width_m == pytest.approx(0.2995)
+    with pytest.raises(OutsideLaneError) as exc:
+        lane.reset((0.0, 0.2998, 0.0))
+    assert exc.value.half_width_m == 0.3 and exc.value.enforced_half_width_m == pytest.approx(0.2995)
+    assert ("0.2998 m from the path, 0.30 mm outside the lane of half-width 0.300 m (0.2995 m enforced"
+            in str(exc.value))
 
 
 # -------------------------------------------------------------------------------- lane invariants

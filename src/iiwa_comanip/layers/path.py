@@ -824,6 +824,12 @@ class Lane:
     def arrived(self) -> bool:
         return self._arrived
 
+    @property
+    def enforced_half_width_m(self) -> float:
+        """The radius enforced around the walls' polyline [m]: ``half_width_m`` less the walls' deviation
+        from the poses (<= :data:`LANE_TOLERANCE_M`), so the lane is never wider than ``d`` around them."""
+        return self._r
+
     def set_braking(self, braking: Braking | None) -> None:
         """Change the braking margin (e.g. after a profile change)."""
         if braking is not None and not isinstance(braking, Braking):

@@ -308,7 +308,9 @@ class Controller:
         if not lane.contains(x, y):
             dev = lane.distance_to_path(x, y)
             within = f"{d:.2f} m" + (f" less the pose margin {margin:.2f} m" if margin else "")
-            raise StartRefused(f"the platform is {dev:.2f} m from path {path_name!r} ({route}), "
+            excess = dev - lane.enforced_half_width_m     # in mm when small: 0.25 m against 0.25 m is not inside
+            how = f"{excess:.2f} m" if excess >= 0.01 else f"{1000.0 * excess:.1f} mm"
+            raise StartRefused(f"the platform is {dev:.2f} m from path {path_name!r} ({route}), {how} "
                                f"outside the lane of half-width {within}: bring it into the lane first")
         lane.reset(self._pose)
         band = None
