@@ -102,6 +102,23 @@ def test_the_platform_waits_at_a_bend_until_turned() -> None:
     assert vx > 0.1
 
 
+def test_at_a_vertex_the_band_looks_back_along_the_segment_before() -> None:
+    """Outside a 143 deg hairpin the tracked position is clamped at the vertex; motion back along the first
+    segment (forward along the second one's direction by its dot product) moves the band's position back,
+    where the reference leaves the band 4 mm behind: the speed is limited by that room, not let through."""
+    path = Path.from_poses([(0, 0, 0), (1, 0, 0), (1 + math.cos(-2.5), math.sin(-2.5), -2.5)])
+    th = 0.3
+    band = HeadingBand(path, th, ANG, LIN)
+    assert band.reference.at(1.0) == pytest.approx(-1.25)
+    yaw = -1.25 - th + 0.01                     # 0.01 rad inside the lower edge; backward the reference rises
+    pose = (1.05, 0.02, yaw)
+    band.reset(pose, 1.0)
+    wx, wy = -0.1, 0.0                          # back along the first segment, in the map frame
+    c, s = math.cos(yaw), math.sin(yaw)
+    (vx, vy, _), lim = band.limit(pose, (c * wx + s * wy, -s * wx + c * wy, 0.0), 1.0)
+    assert lim and math.hypot(vx, vy) == pytest.approx(LIN.max_speed_m_s(0.01 / 2.5), rel=1e-6)
+
+
 @given(st.floats(-math.pi, math.pi), st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-2.0, 2.0),
        st.floats(0.0, 6.0))
 @settings(max_examples=200, deadline=None)
@@ -166,6 +183,10 @@ def run_band(path: Path, d: float, theta: float, start_r: float, start_e: float,
 @example(Path.from_poses([(0, 0, 0), (4, 0, 0), (4 + 3 * math.cos(1.87), 3 * math.sin(1.87), 0)]),
          0.25, math.radians(20), 0.5, -1.0, 1)        # the paper's 107 deg bend, yaw at the lagging edge
 @example(Path.from_poses([(0, 0, 0), (2, 0, 0), (2, 0.3, 0), (0, 0.3, 0)]), 0.2, math.radians(10), 0.6, 1.0, 2)
+# a 0.11 m path with a 143 deg hairpin in a 0.5 m lane, theta = 0.5 rad: the platform outside the hairpin, its
+# projection clamped at the vertex, moves back along the first segment (the band only looked forward, along the second)
+@example(Path.from_poses([(0, 0, 0), (0.04296875, 0, 0), (-0.013361660468143778, -0.042080072632309444, -2.5)]),
+         0.5, 0.5, 0.34375, -0.5, 50834)
 def test_yaw_never_leaves_the_band(path: Path, d: float, theta: float, start_r: float, start_e: float,
                                    seed: int) -> None:
     worst_e, worst_dev, _ = run_band(path, d, theta, start_r, start_e, seed)

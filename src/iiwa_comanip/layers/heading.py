@@ -22,7 +22,9 @@ linear direction kept):
 
 1. With the linear stopping distance ``D = stop(|v|)`` (the lane's braking model), let ``R`` be the
    arc range the band's position can cover before the platform stops (``[s_b, s_b + D]`` moving
-   forward, ``[s_b - D, s_b]`` backward), and ``[ψ_lo, ψ_hi]`` the range of ``ψ_ref`` over it.
+   forward, ``[s_b - D, s_b]`` backward; both across the tracked segment or toward the tracked
+   position, and, with the tracked position at a vertex, backward if the motion runs back along the
+   segment before it, forward if along the one after it), and ``[ψ_lo, ψ_hi]`` the range of ``ψ_ref`` over it.
 2. ``ω_z`` is limited so that the yaw where a stop of the rotation ends,
    ``ψ_stop = ψ + sign(ω)·stop_ω(|ω|)`` (the angular stopping model: the limiter's angular
    deceleration and jerk and the latency, :func:`iiwa_comanip.limiter.stopping_distance_m`), stays
@@ -56,6 +58,8 @@ __all__ = ["HeadingReference", "AngularBraking", "HeadingBand", "OutsideHeadingB
 
 #: default half-length of the blend of the tangent across a vertex [m]
 DEFAULT_BLEND_M = 1.0
+#: a tracked position this close to a vertex [m] may move onto either adjacent segment
+_AT_VERTEX_M = 1e-9
 
 
 def wrap(angle_rad: float) -> float:
@@ -285,14 +289,21 @@ class HeadingBand:
         # directions the band's position may move in while the platform stops (module docstring)
         c, sn = math.cos(yaw), math.sin(yaw)
         mx, my = c * vx - sn * vy, sn * vx + c * vy
-        # the tracked projection moves along the tracked segment (not along the blended reference)
-        k, _ = self.path.locate(min(max(tracked_m, 0.0), self.path.length_m))
-        tx, ty = self.path.segment_direction(k)
-        along = mx * tx + my * ty
+        # the tracked projection moves along the tracked segment (not along the blended reference); at a
+        # vertex (the projection clamped there, e.g. outside a hairpin) it may move onto either segment:
+        # backward along the one before it, forward along the one after it
+        path = self.path
+        k, t = path.locate(min(max(tracked_m, 0.0), path.length_m))
+        ks = [k]
+        if t <= _AT_VERTEX_M and k > 0:
+            ks.append(k - 1)
+        if t >= path.segment_length_m(k) - _AT_VERTEX_M and k < path.num_segments - 1:
+            ks.append(k + 1)
+        alongs = [mx * tx + my * ty for tx, ty in (path.segment_direction(j) for j in ks)]
         lead = tracked_m - s
-        sideways = abs(along) <= 0.01 * speed         # across the segment: either way
-        fwd = along > 0.0 or lead > 1e-9 or sideways
-        back = along < 0.0 or lead < -1e-9 or sideways
+        sideways = any(abs(a) <= 0.01 * speed for a in alongs)     # across a segment: either way
+        fwd = any(a > 0.0 for a in alongs) or lead > 1e-9 or sideways
+        back = any(a < 0.0 for a in alongs) or lead < -1e-9 or sideways
         stop = lin.stopping_distance_m(speed) if lin is not None else 0.0
         lo, hi = psi0, psi0
         for forward, on in ((True, fwd), (False, back)):
