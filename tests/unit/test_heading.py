@@ -144,8 +144,11 @@ def run_band(path: Path, d: float, theta: float, start_r: float, start_e: float,
     x, y = path.point_at(s0)
     lane.reset((x, y, 0.0))
     band = HeadingBand(path, theta, ANG, LIN)
-    yaw = band.reference.at(lane.observe((x, y, 0.0)).tracked_m) + 0.98 * start_e * theta
-    band.reset((x, y, yaw), lane.observe((x, y, yaw)).tracked_m)
+    # one observe after the reset, as the controller's Start (a second one may move the tracking on: at a
+    # point the path passes twice, reset picks the earlier pass and the tracking then moves on to the later)
+    tracked = lane.observe((x, y, 0.0)).tracked_m
+    yaw = band.reference.at(tracked) + 0.98 * start_e * theta
+    band.reset((x, y, yaw), tracked)
     lim = MotionLimiter(DT, LIM)
     worst_e = worst_dev = -math.inf
     target = (0.0, 0.0, 0.0)
@@ -187,6 +190,12 @@ def run_band(path: Path, d: float, theta: float, start_r: float, start_e: float,
 # projection clamped at the vertex, moves back along the first segment (the band only looked forward, along the second)
 @example(Path.from_poses([(0, 0, 0), (0.04296875, 0, 0), (-0.013361660468143778, -0.042080072632309444, -2.5)]),
          0.5, 0.5, 0.34375, -0.5, 50834)
+# the start: yaw drawn at the first observe's tracked position, band reset at a second observe's (moved on)
+@example(Path.from_poses([(0.0, 0.0, 0.0), (0.0625, 0.0, 0.0), (0.09626889411675874, -0.05259193655049353, -1.0),
+                          (0.07676201115361143, -0.09521525343294736, -2.0),
+                          (0.1427893923173688, 0.06347123169308945, -5.106686068549907),
+                          (0.19588763177206292, 0.006164228702076516, -7.106686068549907)]),
+         0.1328125, 0.1, 0.875, 0.0, 0)
 def test_yaw_never_leaves_the_band(path: Path, d: float, theta: float, start_r: float, start_e: float,
                                    seed: int) -> None:
     worst_e, worst_dev, _ = run_band(path, d, theta, start_r, start_e, seed)
