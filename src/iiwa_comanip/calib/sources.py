@@ -33,13 +33,30 @@ from iiwa_comanip.errors import ArmLinkError, CalibrationError
 if TYPE_CHECKING:
     from iiwa_comanip.hw.armlink import ArmLinkReceiver
     from iiwa_comanip.model import RobotModel, ToolLoad
+    from iiwa_comanip.runtime.config import Config
 
-__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm", "CALIBRATION_MAX_AGE_S"]
+__all__ = ["SimulatedToolArm", "ArmLinkSource", "tool_wrench", "simulated_arm", "CALIBRATION_MAX_AGE_S",
+           "open_calibration_receiver"]
 
 #: transit delay [s] up to which the calibration commands accept an arm-link sample. They time the
 #: samples by the sender's stamps, so delay does not matter to them; only the control loop needs the
 #: link's 50 ms (a calibration PC that polls late, being loaded, must not turn every sample stale)
 CALIBRATION_MAX_AGE_S = 1.0
+
+
+def open_calibration_receiver(config: Config, arms: Sequence[str], bind_host: str | None = None,
+                              port: int | None = None) -> ArmLinkReceiver:
+    """The arm-link receiver of ``calibrate-tool`` / ``calibrate-arm`` on the robot: ``[arm_link]``'s address
+    (or ``bind_host`` / ``port``), sender list, key and sequence checks, samples up to
+    :data:`CALIBRATION_MAX_AGE_S` in transit."""
+    from iiwa_comanip.hw.armlink import ArmLinkReceiver as Receiver
+    from iiwa_comanip.hw.udp import load_key_file
+
+    link = config.arm_link
+    key = load_key_file(link.hmac_key_file) if link.hmac_key_file is not None else None
+    return Receiver(bind_host or link.bind_host, port or link.port, arms=tuple(arms),
+                    max_age_s=CALIBRATION_MAX_AGE_S, allowed_senders=link.allowed_senders, key=key,
+                    max_seq_jump=link.max_seq_jump, resync_count=link.resync_datagrams)
 
 
 def tool_wrench(base_R_tcp: np.ndarray, mass_kg: float, com_m: npt.ArrayLike,

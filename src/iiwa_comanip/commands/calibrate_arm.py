@@ -225,19 +225,11 @@ def run(args: argparse.Namespace) -> int:
 def _measure_on_robot(args: argparse.Namespace, cfg: Config, model: RobotModel, arm: str, poses: np.ndarray,
                       collect: dict[str, Any]) -> list[PoseMeasurement]:
     from iiwa_comanip.calib.samples import collect_pose
-    from iiwa_comanip.calib.sources import CALIBRATION_MAX_AGE_S, ArmLinkSource
+    from iiwa_comanip.calib.sources import ArmLinkSource, open_calibration_receiver
     from iiwa_comanip.commands.calibrate_tool import _fmt_q
-    from iiwa_comanip.hw.armlink import ArmLinkReceiver
-    from iiwa_comanip.hw.udp import load_key_file
 
-    link = cfg.arm_link
-    bind = args.arm_link_bind or link.bind_host
-    port = args.arm_link_port or link.port
-    key = load_key_file(link.hmac_key_file) if link.hmac_key_file is not None else None
     out = []
-    with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names), max_age_s=CALIBRATION_MAX_AGE_S,
-                         allowed_senders=link.allowed_senders, key=key,
-                         max_seq_jump=link.max_seq_jump, resync_count=link.resync_datagrams) as rx:
+    with open_calibration_receiver(cfg, model.arm_names, args.arm_link_bind, args.arm_link_port) as rx:
         source = ArmLinkSource(rx, arm, timeout_s=5.0)
         for i, q in enumerate(poses):
             label = f"pose {i + 1}/{len(poses)}"

@@ -179,17 +179,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"pose {i + 1:2d}/{len(poses)}: {m.n_used} samples, {m.n_moving} moving and "
                   f"{m.n_outliers} outliers rejected")
     else:
-        from iiwa_comanip.calib.sources import CALIBRATION_MAX_AGE_S, ArmLinkSource
-        from iiwa_comanip.hw.armlink import ArmLinkReceiver
-        from iiwa_comanip.hw.udp import load_key_file
+        from iiwa_comanip.calib.sources import ArmLinkSource, open_calibration_receiver
 
-        link = cfg.arm_link
-        bind = args.arm_link_bind or link.bind_host
-        port = args.arm_link_port or link.port
-        key = load_key_file(link.hmac_key_file) if link.hmac_key_file is not None else None
-        with ArmLinkReceiver(bind, port, arms=tuple(model.arm_names), max_age_s=CALIBRATION_MAX_AGE_S,
-                             allowed_senders=link.allowed_senders, key=key,
-                             max_seq_jump=link.max_seq_jump, resync_count=link.resync_datagrams) as rx:
+        with open_calibration_receiver(cfg, model.arm_names, args.arm_link_bind, args.arm_link_port) as rx:
             source = ArmLinkSource(rx, arm, timeout_s=5.0)
             for i, q in enumerate(poses):
                 label = f"pose {i + 1}/{len(poses)}"
