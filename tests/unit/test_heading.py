@@ -93,13 +93,21 @@ def test_the_platform_waits_at_a_bend_until_turned() -> None:
     # the reference reaches +15 deg at s = 3 + 15/45 m: 0.433 m ahead: v <= v_max(0.433)
     (vx, _, _), lim = band.limit((2.9, 0.0, 0.0), (1.0, 0.0, 0.0), 2.9)
     assert lim and vx == pytest.approx(LIN.max_speed_m_s(1.1 + math.radians(15) / (math.pi / 4) - 1.0), rel=1e-9)
+    assert band.turn_needed == (1, pytest.approx(1.0 - vx))          # the path turns left: turn the part left
     # just past that point (the band followed the platform there): outside by 0.15 deg, it may not go on
     band.reset((3.32, 0.0, 0.0), 3.32)
     (vx, vy, _), lim = band.limit((3.34, 0.0, 0.0), (0.5, 0.0, 0.0), 3.34)
     assert band.position_m == pytest.approx(3.34) and band.error_rad < -math.radians(15)
-    assert lim and vx == 0.0 and vy == 0.0
+    assert lim and vx == 0.0 and vy == 0.0 and band.turn_needed == (1, 1.0)
     (vx, _, wz), lim = band.limit((3.34, 0.0, math.radians(20)), (0.5, 0.0, 0.0), 3.34)
     assert vx > 0.1
+    # the mirror image: a -90 deg bend asks for a turn to the right; driving away from the bend holds nothing
+    mirror = HeadingBand(Path.from_poses([(0, 0, 0), (4, 0, -math.pi / 2), (4, -4, -math.pi / 2)]), th, ANG, LIN)
+    mirror.reset((3.32, 0.0, 0.0), 3.32)
+    mirror.limit((3.34, 0.0, 0.0), (0.5, 0.0, 0.0), 3.34)
+    assert mirror.turn_needed == (-1, 1.0)
+    mirror.limit((3.34, 0.0, 0.0), (-0.05, 0.0, 0.0), 3.34)
+    assert mirror.turn_needed == (0, 0.0)
 
 
 def test_at_a_vertex_the_band_looks_back_along_the_segment_before() -> None:

@@ -206,7 +206,8 @@ class HeadingBand:
     State: the band's position ``s_b`` [m] and the last position; :meth:`reset` at Start.
     """
 
-    __slots__ = ("path", "half_width_rad", "angular", "linear", "reference", "_s", "_xy", "_error")
+    __slots__ = ("path", "half_width_rad", "angular", "linear", "reference", "_s", "_xy", "_error", "_turn",
+                 "_held")
 
     def __init__(self, path: Path, half_width_rad: float, angular: AngularBraking, linear: Braking | None = None,
                  blend_m: float = DEFAULT_BLEND_M) -> None:
@@ -223,6 +224,16 @@ class HeadingBand:
         self._s = 0.0
         self._xy = (0.0, 0.0)
         self._error = 0.0
+        self._turn = 0
+        self._held = 0.0
+
+    @property
+    def turn_needed(self) -> tuple[int, float]:
+        """``(direction, held)`` of the last :meth:`limit` with ``update``: the band held the linear speed
+        back by the fraction ``held`` in ``[0, 1]`` (1: stopped) because the path ahead turns away from the
+        yaw; ``direction`` +1 if the operator must turn the part counter-clockwise (left) for it to go on,
+        -1 clockwise (right), 0 if the band did not hold the linear speed back (the "turn the part" cue)."""
+        return self._turn, self._held
 
     @property
     def position_m(self) -> float:
@@ -283,6 +294,7 @@ class HeadingBand:
         e = wrap(yaw - psi0)
         if update:
             self._error = e
+            self._turn, self._held = 0, 0.0
         yaw_u = psi0 + e                                   # the yaw unwrapped next to the reference
         th = max(self.half_width_rad, abs(e))             # outside: |e| must not grow
         speed = math.hypot(vx, vy)
@@ -327,13 +339,19 @@ class HeadingBand:
             band_hi = min(yaw_u, y_stop) + th
             v_ok = math.inf
             horizon = stop + 1e-3
+            probe = psi0
             for forward, on in ((True, fwd), (False, back)):
                 if on:
                     room = ref.room(s, band_lo, band_hi, forward, horizon)
                     if room < horizon:
-                        v_ok = min(v_ok, lin.max_speed_m_s(room) if lin is not None else
-                                   (0.0 if room <= 0.0 else math.inf))
+                        v = lin.max_speed_m_s(room) if lin is not None else (0.0 if room <= 0.0 else math.inf)
+                        if v < v_ok:
+                            v_ok = v
+                            probe = ref.at(s + room + 1e-6 if forward else s - room - 1e-6)
             if speed > v_ok:
                 g = v_ok / speed
                 vx, vy, limited = vx * g, vy * g, True
+                if update:     # where the reference leaves the band: above it, the part must turn left
+                    self._turn = 1 if probe >= 0.5 * (band_lo + band_hi) else -1
+                    self._held = 1.0 - g
         return (vx, vy, wz), limited
