@@ -40,7 +40,7 @@ class FakePopen:
 
 
 def test_cues_are_the_feedback_events():
-    assert CUES == ("start", "destination_reached", "fault", "cancelled")
+    assert CUES == ("start", "destination_reached", "fault", "cancelled", "turn_the_part")
     assert set(TONES) == set(CUES)
 
 
@@ -95,7 +95,7 @@ def test_missing_player_warns_once_and_never_raises(tmp_path, caplog):
         sp = SpeakerAudioBackend(tmp_path, player=["no-such-player-xyz"], popen=popen)
         for cue in CUES * 3:
             assert sp.play(cue) is False
-    assert popen.procs == [] and sp.failed == 12
+    assert popen.procs == [] and sp.failed == 3 * len(CUES)
     assert len([r for r in caplog.records if "no-such-player-xyz" in r.getMessage()]) == 1
 
 

@@ -117,7 +117,7 @@ def test_events_emitted_once_per_transition() -> None:
 
 
 def test_event_values() -> None:
-    assert [e.value for e in FeedbackEvent] == ["start", "destination_reached", "fault", "cancelled"]
+    assert [e.value for e in FeedbackEvent] == ["start", "destination_reached", "fault", "cancelled", "turn_the_part"]
 
 
 # ----------------------------------------------------------------------------- eq. 28's target
@@ -184,3 +184,85 @@ def test_lookahead_rejects_bad_arguments() -> None:
         LookAhead((0.0, 1.0), (0.0,), -1.0, 0.5)
     with pytest.raises(ValueError, match="sharp_bend_rad"):
         LookAhead((0.0, 1.0), (0.0,), 1.0, 0.0)
+
+
+# ----------------------------------------------------------------------------- turn the part
+def run_cue(cue, inputs, dt: float = 0.005, t0: float = 0.0):
+    """``inputs``: a list of ``(seconds, direction, held, pushing)``; returns ``[(t, value, came_on)]``
+    of every cycle at ``dt``."""
+    out = []
+    t = t0
+    for seconds, direction, held, pushing in inputs:
+        for _ in range(int(round(seconds / dt))):
+            out.append((t, cue.update(direction, held, pushing, t), cue.came_on))
+            t += dt
+    return out
+
+
+def test_turn_cue_comes_on_after_the_on_delay_and_once() -> None:
+    from iiwa_comanip.layers.feedback import TurnCue
+
+    cue = TurnCue(min_held=0.5, on_delay_s=0.3, off_delay_s=0.8)
+    trace = run_cue(cue, [(0.2, 0, 0.0, True), (0.5, 1, 0.9, True)])
+    on = [t for t, v, _ in trace if v is not None]
+    assert on and on[0] == pytest.approx(0.2 + 0.3, abs=0.0051)           # asked from 0.2 s, on 0.3 s later
+    assert all(v == "left" for t, v, _ in trace if t >= 0.5 - 1e-9)
+    assert [t for t, _, came in trace if came] == [on[0]]                  # came_on exactly once
+    cue.reset()
+    trace = run_cue(cue, [(0.5, -1, 1.0, True)])
+    assert trace[-1][1] == "right" and sum(c for _, _, c in trace) == 1
+
+
+def test_turn_cue_needs_the_threshold_and_an_unbroken_ask() -> None:
+    from iiwa_comanip.layers.feedback import TurnCue
+
+    cue = TurnCue(min_held=0.5, on_delay_s=0.3, off_delay_s=0.8)
+    assert all(v is None for _, v, _ in run_cue(cue, [(2.0, 1, 0.49, True)]))       # held too little
+    assert all(v is None for _, v, _ in run_cue(cue, [(2.0, 1, math.nan, True)]))
+    # asks of 0.25 s broken by one cycle that does not ask: never on
+    pattern = [(0.25, 1, 1.0, True), (0.005, 0, 0.0, True)] * 8
+    assert all(v is None for _, v, _ in run_cue(cue, pattern))
+
+
+def test_turn_cue_is_off_while_the_operator_does_not_push() -> None:
+    from iiwa_comanip.layers.feedback import TurnCue
+
+    cue = TurnCue(min_held=0.5, on_delay_s=0.3, off_delay_s=0.8)
+    assert all(v is None for _, v, _ in run_cue(cue, [(2.0, 1, 1.0, False)]))       # held, but nobody pushes
+    trace = run_cue(cue, [(1.0, 1, 1.0, True), (2.0, 1, 1.0, False)])
+    assert trace[int(1.0 / 0.005) - 1][1] == "left"
+    off = [t for t, v, _ in trace if t > 1.0 and v is None]
+    assert off and off[0] == pytest.approx(1.0 - 0.005 + 0.8, abs=0.0051)         # let go: off after the off-delay
+
+
+def test_turn_cue_hysteresis_never_flickers_at_the_cycle_rate() -> None:
+    """The band lets the part creep on every other cycle (held 1, 0, 1, 0 ...): the cue stays on; it goes off
+    only after the band has held nothing back for the off-delay, then needs the on-delay again."""
+    from iiwa_comanip.layers.feedback import TurnCue
+
+    cue = TurnCue(min_held=0.5, on_delay_s=0.3, off_delay_s=0.8)
+    run_cue(cue, [(0.5, 1, 1.0, True)])
+    assert cue.value == "left"
+    flicker = run_cue(cue, [(0.005, 1, 1.0, True), (0.005, 0, 0.0, True)] * 200, t0=0.5)
+    assert all(v == "left" for _, v, _ in flicker) and not any(c for _, _, c in flicker)
+    gap = run_cue(cue, [(0.75, 0, 0.0, True), (0.005, 1, 1.0, True), (0.75, 1, 0.3, True)], t0=2.5)
+    assert all(v == "left" for _, v, _ in gap[:-10])                      # a short break: still on
+    later = run_cue(cue, [(1.0, 0, 0.0, True)], t0=4.0)
+    changes = [(v) for (_, v, _), (_, w, _) in zip(later, later[1:]) if v != w]
+    assert later[-1][1] is None and len(changes) == 1                      # one switch off, none back
+    again = run_cue(cue, [(0.2, 1, 1.0, True)], t0=5.0)
+    assert all(v is None for _, v, _ in again)                             # back on only after the on-delay
+
+
+def test_turn_cue_direction_change_and_validation() -> None:
+    from iiwa_comanip.layers.feedback import TurnCue
+
+    cue = TurnCue(min_held=0.5, on_delay_s=0.0, off_delay_s=0.5)
+    assert cue.update(1, 1.0, True, 0.0) == "left" and cue.came_on            # no on-delay: at once
+    assert cue.update(1, 1.0, True, 0.005) == "left" and not cue.came_on
+    assert cue.update(-1, 1.0, True, 0.01) == "right" and cue.came_on         # the other way: a new cue
+    cue.reset()
+    assert cue.value is None and cue.update(0, 0.0, True, 0.02) is None
+    for bad in ({"min_held": 0.0}, {"min_held": 1.5}, {"on_delay_s": -1.0}, {"off_delay_s": math.inf}):
+        with pytest.raises(ValueError):
+            TurnCue(**bad)

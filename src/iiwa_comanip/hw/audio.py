@@ -1,4 +1,5 @@
-"""Audio cue backends: ``start``, ``destination_reached`` (paper sec. 3.4), ``fault``, ``cancelled``.
+"""Audio cue backends: ``start``, ``destination_reached`` (paper sec. 3.4), ``fault``, ``cancelled``,
+``turn_the_part`` (the heading band holds the platform at a bend: :class:`~iiwa_comanip.layers.feedback.TurnCue`).
 
 The cues are :class:`iiwa_comanip.layers.feedback.FeedbackEvent` values (a backend also takes
 their strings). A backend has two methods::
@@ -44,6 +45,7 @@ TONES: dict[str, tuple[tuple[float, float], ...]] = {
     "destination_reached": ((523.3, 0.12), (659.3, 0.12), (784.0, 0.30)),                   # major arpeggio
     "fault": ((330.0, 0.18), (0.0, 0.06), (330.0, 0.18), (0.0, 0.06), (330.0, 0.18)),        # low triple beep
     "cancelled": ((660.0, 0.14), (440.0, 0.24)),                                            # falling pair
+    "turn_the_part": ((587.3, 0.10), (784.0, 0.10), (587.3, 0.10), (784.0, 0.16)),           # alternating pair
 }
 
 

@@ -18,8 +18,14 @@ Two cues (sec. 3.4):
   moves forward/backward, the side ones while it moves left/right (sec. 4). Speeds within
   ``dead_band_m_s`` of zero light nothing; a pure rotation lights nothing (the paper has no cue for it).
 
-Audio cues mark the start and the arrival (sec. 3.4); :class:`FeedbackEvent` names them (plus fault
-and cancel) and :class:`EventEdges` turns persistent conditions into one event per transition.
+Audio cues mark the start and the arrival (sec. 3.4); :class:`FeedbackEvent` names them (plus fault,
+cancel and "turn the part") and :class:`EventEdges` turns persistent conditions into one event per
+transition.
+
+- *Turn the part* (ours, with the optional heading band of ``layers/heading.py``): at a bend the band
+  holds the linear speed back until the operator turns the part; :class:`TurnCue` turns the band's
+  ``turn_needed`` into a steady ``"left"`` / ``"right"`` / ``None`` for the projector, the tablet and
+  the audio cue (on-delay and off-delay: it never flickers at the cycle rate).
 """
 
 from __future__ import annotations
@@ -168,14 +174,87 @@ class LedPattern:
         return _LED_STATES[(front, rear, left, right)]
 
 
+# --------------------------------------------------------------------------- turn the part
+#: the words of :class:`TurnCue`'s output for the band's direction (+1 counter-clockwise, -1 clockwise)
+TURN_WORDS: dict[int, str] = {1: "left", -1: "right"}
+
+
+class TurnCue:
+    """The "turn the part" cue: which way the operator must turn the part for the platform to go on.
+
+    Inputs each cycle (:meth:`update`): the heading band's ``turn_needed`` (``direction`` +1: turn
+    counter-clockwise, -1: clockwise, 0: the band holds nothing back; ``held`` in ``[0, 1]``, the
+    fraction of the linear speed it cut), whether the operator is *pushing* (the requested linear speed,
+    the force layer's filtered twist ``|V_f|``, above the LEDs' dead band: the caller decides) and the
+    caller's clock ``t_s`` [s]. The rule:
+
+    - a cycle *asks* for direction ``w`` when ``pushing and direction != 0 and held >= min_held``;
+    - the cue comes **on** (``value`` becomes ``"left"`` / ``"right"``) once the cycles have asked for
+      the same direction without a break for at least ``on_delay_s`` (0: at once); :attr:`came_on` is
+      true for that one update (and for a change of direction, which needs the same on-delay);
+    - it goes **off** (``None``) once no cycle has asked for its direction for ``off_delay_s``
+      (so a band that lets the part creep on for a few cycles, or a push that wavers, does not make the
+      cue flicker). Letting go of the part is "not asking": the cue goes off after ``off_delay_s``.
+
+    Explicit state, no threads, no time calls. A clock that goes backwards restarts both delays from
+    that time (the cue keeps its value). NaN ``held`` never asks.
+    """
+
+    __slots__ = ("min_held", "on_delay_s", "off_delay_s", "value", "came_on", "_want", "_want_t", "_asked_t")
+
+    def __init__(self, min_held: float = 0.5, on_delay_s: float = 0.3, off_delay_s: float = 0.8) -> None:
+        if not (math.isfinite(min_held) and 0.0 < min_held <= 1.0):
+            raise ValueError(f"TurnCue min_held = {min_held!r}: a fraction in (0, 1]")
+        for name, v in (("on_delay_s", on_delay_s), ("off_delay_s", off_delay_s)):
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"TurnCue {name} = {v!r}: a finite number >= 0 [s]")
+        self.min_held = float(min_held)
+        self.on_delay_s = float(on_delay_s)
+        self.off_delay_s = float(off_delay_s)
+        #: the cue: None, "left" or "right"
+        self.value: str | None = None
+        #: the last update switched the cue on (or to the other direction): play the cue once
+        self.came_on = False
+        self._want: str | None = None      # the direction asked for without a break since _want_t
+        self._want_t = 0.0
+        self._asked_t = 0.0                # last time a cycle asked for the cue's own direction
+
+    def reset(self) -> None:
+        self.value = None
+        self.came_on = False
+        self._want = None
+
+    def update(self, direction: int, held: float, pushing: bool, t_s: float) -> str | None:
+        """The cue after this cycle (class docstring)."""
+        self.came_on = False
+        ask = TURN_WORDS.get(direction) if (pushing and held >= self.min_held) else None
+        if t_s < self._want_t or t_s < self._asked_t:        # the clock went back: restart the delays
+            self._want_t = self._asked_t = t_s
+        if ask is not None and ask == self.value:
+            self._asked_t = t_s
+            self._want = None
+        elif ask is not None:
+            if self._want != ask:
+                self._want, self._want_t = ask, t_s
+            if t_s - self._want_t >= self.on_delay_s:
+                self.value, self.came_on, self._asked_t, self._want = ask, True, t_s, None
+        else:
+            self._want = None
+        if self.value is not None and ask != self.value and t_s - self._asked_t >= self.off_delay_s:
+            self.value = None
+        return self.value
+
+
 # --------------------------------------------------------------------------- events
 class FeedbackEvent(str, Enum):  # noqa: UP042 - str() stays "FeedbackEvent.X" in logs (StrEnum: "X")
-    """Cues for audio and UI (sec. 3.4: start and destination reached; fault and cancel are ours)."""
+    """Cues for audio and UI (sec. 3.4: start and destination reached; fault, cancel and "turn the part"
+    (:class:`TurnCue` came on) are ours)."""
 
     START = "start"
     DESTINATION_REACHED = "destination_reached"
     FAULT = "fault"
     CANCELLED = "cancelled"
+    TURN_THE_PART = "turn_the_part"
 
 
 _NO_EVENTS: tuple[FeedbackEvent, ...] = ()

@@ -345,6 +345,13 @@ class PathsSection:
     heading_blend_m: float = opt(1.0, doc="the heading band's tangent turns across each vertex over this arc "
                                  "length on either side (at most half of each segment)", unit="m", lo=0.0,
                                  hi=10.0, lo_open=True)
+    turn_cue_min_held: float = opt(0.5, doc="\"turn the part\" cue (projector, tablet, sound): on when the "
+                                   "heading band cuts the linear speed by at least this fraction while the "
+                                   "operator pushes (the requested speed above leds.dead_band_m_s) ...",
+                                   lo=0.0, hi=1.0, lo_open=True)
+    turn_cue_on_delay_s: float = opt(0.3, doc="... for at least this long ...", unit="s", lo=0.0, hi=10.0)
+    turn_cue_off_delay_s: float = opt(0.8, doc="... and off once the band has not held it back for this long",
+                                      unit="s", lo=0.0, hi=10.0)
     paths: Mapping[str, Any] = derived(factory=lambda: types.MappingProxyType({}))
 
 

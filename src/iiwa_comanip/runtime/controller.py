@@ -45,7 +45,7 @@ import numpy as np
 from iiwa_comanip.errors import ModelError, StartRefused
 from iiwa_comanip.kinematics import mecanum
 from iiwa_comanip.layers import feedback
-from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState, LookAhead
+from iiwa_comanip.layers.feedback import FeedbackEvent, LedPattern, LedState, LookAhead, TurnCue
 from iiwa_comanip.layers.filter import MovingAverage
 from iiwa_comanip.layers.force import ForceLayer, ForceProfile, ToolParams
 from iiwa_comanip.layers.heading import AngularBraking, HeadingBand
@@ -119,6 +119,12 @@ class ControllerParams:
     max_lane_half_width_m: float = 2.0
     led_dead_band_m_s: float = 0.03
     led_blink_period_s: float = 0.5
+    #: the "turn the part" cue (``feedback.TurnCue``): on once the heading band has cut the linear speed by
+    #: at least this fraction [0-1] for ``turn_cue_on_delay_s`` [s] while the operator pushes (the filtered
+    #: force twist ``|V_f|`` above ``led_dead_band_m_s``), off ``turn_cue_off_delay_s`` [s] after it stops
+    turn_cue_min_held: float = 0.5
+    turn_cue_on_delay_s: float = 0.3
+    turn_cue_off_delay_s: float = 0.8
     require_vacuum: bool = False
     #: braking model of the lane's wall margin (V_p, before the limiter): fraction of the profile's
     #: acceleration limit assumed available for braking, and the latency [s] between a command and
@@ -178,6 +184,9 @@ class CycleOutputs:
     next_index: int = 0
     #: the heading band's reference ψ_ref at its position [rad] (None: no band); yaw - it = the heading error
     heading_ref_rad: float | None = None
+    #: "turn the part": "left" (counter-clockwise) / "right" (clockwise) while the heading band holds the
+    #: platform at a bend (``feedback.TurnCue``); None otherwise
+    turn_cue: str | None = None
     #: per arm: the estimated TCP wrench ``[F [N]; T [Nm]]`` in the TCP frame (model output, for the record)
     tcp_wrenches: dict[str, np.ndarray] = field(default_factory=dict)
     F_e: np.ndarray | Sequence[float] = ZERO3         #: fused operator force in the base frame [N] (eq. 5)
@@ -222,6 +231,8 @@ class Controller:
         self.limiter = MotionLimiter(params.dt_s, self._limits(profile))
         self._guard_braking = self._drive_braking()
         self.leds = LedPattern(params.led_dead_band_m_s, params.led_blink_period_s)
+        #: "turn the part" (CycleOutputs.turn_cue, status["turn_cue"], FeedbackEvent.TURN_THE_PART)
+        self.turn_cue = TurnCue(params.turn_cue_min_held, params.turn_cue_on_delay_s, params.turn_cue_off_delay_s)
         self.supervisor = Supervisor(params.safety)
         #: each arm's compensated wrench at rest while idle (status["arm_residual"], run summary)
         self.rest_residual = RestResidual(self.arms, window_samples=max(1, round(1.0 / params.dt_s)))
@@ -323,6 +334,7 @@ class Controller:
                           math.radians(self.params.sharp_bend_deg))
         self.mission = _Mission(path_name, route, path, lane, float(d), arrow, band)
         self.filter.reset()
+        self.turn_cue.reset()
         self._transition(ControllerState.COMANIPULATING,
                          f"start: path {path_name} {route}, profile {self.profile_name}, d = {d:.2f} m"
                          + (f", heading band ±{band_deg:g} deg" if band is not None else ""))
@@ -469,6 +481,12 @@ class Controller:
                 V_p = ps.twist
                 if mission.band is not None:       # the heading band (layers/heading.py) on V_p
                     V_p, _ = mission.band.limit(inp.pose, V_p, ps.tracked_m)
+                    turn, held = mission.band.turn_needed
+                    # pushing: the operator's requested speed (filtered force twist) shows on the LEDs
+                    pushing = math.hypot(V_f[0], V_f[1]) > p.led_dead_band_m_s
+                    self.turn_cue.update(turn, held, pushing, inp.t_s)
+                    if self.turn_cue.came_on:
+                        self._events.append(FeedbackEvent.TURN_THE_PART)
             else:
                 ps = mission.lane.observe(inp.pose) if hasattr(mission.lane, "observe") else None
                 if ps is not None and mission.band is not None:
@@ -486,6 +504,8 @@ class Controller:
                     V_p = ZERO3
                     self.limiter.reset()          # stopped there: the drives are commanded zero from now
 
+        if self.state is not ControllerState.COMANIPULATING or mission is None or mission.band is None:
+            self.turn_cue.reset()              # no band holding anything: cancel, fault, arrival, no band
         moving_now = comanip or self.state is ControllerState.TEACHING
         fri_latched = self.state is ControllerState.FAULT and self.fault is not None and self.fault.code in FRI_FAULTS
         fault = self.supervisor.check(SafetyInputs(
@@ -542,7 +562,7 @@ class Controller:
                            progress=progress, deviation_m=deviation, arrow=arrow, next_index=next_index,
                            heading_ref_rad=(mission.band.reference.at(mission.band.position_m)
                                             if mission is not None and mission.band is not None else None),
-                           tcp_wrenches=wrenches, F_e=F_e, T_e=T_e)
+                           turn_cue=self.turn_cue.value, tcp_wrenches=wrenches, F_e=F_e, T_e=T_e)
         self.last_output = out
         return out
 
@@ -575,6 +595,7 @@ class Controller:
             "lane_half_width_m": m.lane_half_width_m if m else None,
             "heading_band_deg": math.degrees(m.band.half_width_rad) if m and m.band else None,
             "heading_error_deg": (round(math.degrees(m.band.error_at(yaw)), 2) if m and m.band else None),
+            "turn_cue": out.turn_cue if out else None,
             "progress_pct": round(100.0 * out.progress, 2) if out else 0.0,
             "deviation_m": round(out.deviation_m, 4) if out else 0.0,
             "pose": {"x": x, "y": y, "yaw": yaw},
@@ -697,6 +718,8 @@ def build_controller(config: Config, model: RobotModel | None = None) -> Control
         pose_margin_m=config.paths.pose_margin_m,
         heading_band_deg=config.paths.heading_band_deg, heading_blend_m=config.paths.heading_blend_m,
         drive_decel_rad_s2=config.can.profile_decel_rad_s2,
-        led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s)
+        led_dead_band_m_s=config.leds.dead_band_m_s, led_blink_period_s=config.leds.blink_period_s,
+        turn_cue_min_held=config.paths.turn_cue_min_held, turn_cue_on_delay_s=config.paths.turn_cue_on_delay_s,
+        turn_cue_off_delay_s=config.paths.turn_cue_off_delay_s)
     return Controller(model, config.tools, config.profiles.profiles, config.paths.paths, params,
                       default_profile=config.profiles.default)

@@ -67,7 +67,8 @@ log = logging.getLogger(__name__)
 
 #: how the browser names the cue events
 CUE_KIND = {FeedbackEvent.START: "start", FeedbackEvent.DESTINATION_REACHED: "arrived",
-            FeedbackEvent.CANCELLED: "cancelled", FeedbackEvent.FAULT: "fault"}
+            FeedbackEvent.CANCELLED: "cancelled", FeedbackEvent.FAULT: "fault",
+            FeedbackEvent.TURN_THE_PART: "turn"}
 _CAN_CODES = {DriveFaultCode.CAN_SEND, DriveFaultCode.BUS_ERROR}
 _STILL = (0.0, 0.0, 0.0, 0.0)
 #: exit code of a run that stopped normally but whose record (trace, summary or MCAP) could not be written

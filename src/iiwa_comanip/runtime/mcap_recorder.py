@@ -26,7 +26,7 @@ Channels (topic: schema; ``log_time`` = ``epoch_ns`` at the first cycle + the ca
                                                            fused F_e [N], T_e [Nm] (eq. 1-6)
 ``/twist``               JSON ``iiwa_comanip.Twists``      V (eq. 7-10), V_f (eq. 11), V_p (eq. 27), limiter output
 ``/drives``              JSON ``iiwa_comanip.Drives``      wheel commands and feedback [rad/s], CiA 402 states
-``/control``             JSON ``iiwa_comanip.Control``     state, progress, deviation, arrow (eq. 28), LEDs, pose
+``/control``             JSON ``iiwa_comanip.Control``     state, progress, deviation, arrow (eq. 28), LEDs, turn cue, pose
                                                            source's age / correction / faults
 ``/pose/estimate``       ``foxglove.PoseInFrame``          the pose source's estimate (frame ``map``)
 ``/pose/measured``       ``foxglove.PoseInFrame``          each new raw external pose (frame ``map``)
@@ -99,6 +99,8 @@ _SCHEMAS: dict[str, dict[str, Any]] = {
         "lane_half_width_m": _NUM,
         "arrow": {"type": "object", "properties": {"angle_rad": _NUM, "distance_m": _NUM}},
         "leds": {"type": "object", "properties": {k: {"type": "boolean"} for k in ("front", "rear", "left", "right")}},
+        "turn_cue": {"type": ["string", "null"],
+                     "description": "turn the part (the heading band holds the platform at a bend)"},
         "pose": {"type": "object", "properties": {"x": _NUM, "y": _NUM, "yaw": _NUM}},
         "pose_external_age_s": _NUM, "pose_correction_m": _NUM,
         "pose_faults": {"type": "array", "items": {"type": "string"}},
@@ -576,6 +578,7 @@ class McapRecorder:
             "arrow": {"angle_rad": arrow.angle_rad, "distance_m": arrow.distance_m} if arrow is not None else None,
             "leds": {"front": bool(leds.front), "rear": bool(leds.rear), "left": bool(leds.left),
                      "right": bool(leds.right)},
+            "turn_cue": getattr(out, "turn_cue", None),
             "pose": {"x": _finite(est.x), "y": _finite(est.y), "yaw": _finite(est.yaw)},
             "pose_external_age_s": _finite(est.external_age_s), "pose_correction_m": est.correction_m,
             "pose_faults": list(est.faults),

@@ -142,7 +142,7 @@ class LoopStats(TypedDict):
 
 class CueEvent(TypedDict):
     """A cue the browser plays once: ``seq`` grows by one per event; ``kind`` is one of
-    ``start``, ``arrived``, ``cancelled``, ``fault``; ``stamp`` [s] is the loop clock."""
+    ``start``, ``arrived``, ``cancelled``, ``fault``, ``turn`` (turn the part); ``stamp`` [s] is the loop clock."""
     seq: int
     kind: str
     stamp: float
@@ -185,6 +185,9 @@ class UiStatus(TypedDict, total=False):
     arm_residual: dict[str, ArmResidual | None]   #: per arm; None when not idle or just moved
     stamp: float
     inputs: dict[str, dict[str, int]]    # reject counters per input (arm_link, pose_stream, ...)
+    heading_band_deg: float | None       #: the heading band's half-width [deg] (None: no band)
+    heading_error_deg: float | None      #: the yaw relative to the band's reference [deg]
+    turn_cue: str | None                 #: "left" / "right": turn the part (layers.feedback.TurnCue); None
 
 
 # --------------------------------------------------------------------------- config
