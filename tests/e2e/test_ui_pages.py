@@ -160,6 +160,46 @@ def test_refused_start_is_shown(rig: Rig, page) -> None:
     assert rig.status()["state"] == "IDLE"
 
 
+def test_heading_band_is_sent_only_when_filled_in(rig: Rig, page) -> None:
+    """The Start form's heading band: a number goes to /api/start as heading_band_deg (0 too: off); empty is
+    not sent (the path file's band, else the daemon's default); a number out of range is not sent at all."""
+    for typed, expected in (("12.5", 12.5), ("0", 0.0), ("", None)):
+        ctrl = rig.reset()
+        open_tablet(page, rig.url)
+        assert page.get_attribute("#band", "placeholder") == "path's default"
+        assert "Heading band ±deg (0 = off)" in page.locator("#band-label").inner_text()
+        page.fill("#band", typed)
+        page.click("#start")
+        wait_state(page, "COMANIPULATING")
+        with rig.loop.lock:
+            args = dict(ctrl.start_args or {})
+        assert args.get("heading_band_deg") == expected and (expected is not None or "heading_band_deg" not in args)
+        assert args["path"] == "hall-a"
+    ctrl = rig.reset()
+    open_tablet(page, rig.url)
+    page.fill("#band", "180")
+    page.click("#start")
+    assert page.locator("#message").inner_text().startswith("Heading band: a number of degrees from 0 (off)")
+    time.sleep(0.2)
+    with rig.loop.lock:
+        assert ctrl.state == "IDLE" and ctrl.start_args is None                  # nothing reached the robot
+
+
+def test_heading_band_refusal_is_shown_as_the_other_refusals(rig: Rig, page) -> None:
+    """The controller refuses a Start whose yaw is outside the band (OutsideHeadingBandError's text)."""
+    from iiwa_comanip.layers.heading import OutsideHeadingBandError
+
+    reason = OutsideHeadingBandError(math.radians(22.0), math.radians(15.0)).reason
+    rig.reset(refuse_start=reason)
+    open_tablet(page, rig.url)
+    page.fill("#band", "15")
+    page.click("#start")
+    page.wait_for_function("() => document.getElementById('message').textContent.startsWith('start refused')")
+    assert page.locator("#message").inner_text() == "start refused: " + reason
+    assert "outside the heading band of ±15.0 deg" in reason
+    assert rig.status()["state"] == "IDLE"
+
+
 def test_wrong_token_in_the_browser_changes_nothing(rig: Rig, page) -> None:
     rig.reset()
     open_tablet(page, rig.url, token="not-the-token")
@@ -251,6 +291,63 @@ def test_projector_arrow_points_along_eq28(browser, rotation_deg: int, flip: boo
             httpx.post(rig.url + "/api/cancel", headers={"Authorization": f"Bearer {TOKEN}"})
             page.wait_for_function("() => document.body.dataset.state === 'CANCELLED'")
             assert page.locator("#arrow").is_hidden()
+    finally:
+        ctx.close()
+        rig.close()
+
+
+def floor_turn_sense(page, rotation_deg: int, flip: bool) -> int:
+    """The drawn curved arrow's sense of rotation on the floor, around the ring's centre: +1 counter-clockwise
+    (the part turned left), -1 clockwise; measured on the screen, the mounting undone (a rotation keeps the
+    sense, a mirror reverses it)."""
+    c = page.evaluate("""() => {
+        const r = id => { const b = document.getElementById(id).getBoundingClientRect();
+                          return [b.x + b.width / 2, b.y + b.height / 2]; };
+        return {c: r('ring'), a: r('turn-from'), b: r('turn-to')};
+    }""")
+    # screen (right, down) -> picture (right, up)
+    ax, ay = c["a"][0] - c["c"][0], -(c["a"][1] - c["c"][1])
+    bx, by = c["b"][0] - c["c"][0], -(c["b"][1] - c["c"][1])
+    sense = 1 if ax * by - ay * bx > 0 else -1          # from the arrow's start to its head
+    return -sense if flip else sense
+
+
+@pytest.mark.parametrize("rotation_deg,flip", [(0, False), (90, True)])
+def test_projector_turn_the_part_overlay(browser, rotation_deg: int, flip: bool) -> None:
+    """status turn_cue: a curved arrow turning the right way on the floor, and the words; hidden otherwise."""
+    rig = Rig(projector_rotation_deg=rotation_deg, projector_flip=flip)
+    ctx = browser.new_context(viewport={"width": 800, "height": 600})
+    try:
+        page = ctx.new_page()
+        page.goto(rig.url + "/projector")
+        ctrl = rig.reset()
+        page.wait_for_function("() => document.body.dataset.state === 'IDLE'")
+        with rig.loop.lock:
+            ctrl.set_turn_cue("left")                    # not carrying: nothing to turn
+        time.sleep(0.2)
+        assert page.locator("#turn").is_hidden()
+        r = httpx.post(rig.url + "/api/start", json={"path": "hall-a", "route": "forward"},
+                       headers={"Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 202
+        for cue, sense in (("left", 1), ("right", -1)):
+            with rig.loop.lock:
+                ctrl.set_turn_cue(cue)
+            page.wait_for_function("d => document.getElementById('turn').dataset.direction === d", arg=cue)
+            assert page.locator("#turn").is_visible() and page.locator("#turn-text").is_visible()
+            assert page.locator("#turn-text").text_content() == f"Turn the part {cue}"
+            assert floor_turn_sense(page, rotation_deg, flip) == sense
+            assert page.locator("#arrow").is_visible()       # the arrow stays: where to go once turned
+            assert page.locator("#distance").text_content() == ""   # the words take its line while it waits
+            for sel in ("#turn-text", "#turn-shape"):
+                b = page.locator(sel).bounding_box()
+                assert b is not None and b["x"] >= 0 and b["y"] >= 0 and b["x"] + b["width"] <= 800 \
+                    and b["y"] + b["height"] <= 600, f"{sel} off screen: {b}"
+            shot(page, f"projector-turn-{cue}-rot{rotation_deg}-flip{int(flip)}")
+        with rig.loop.lock:
+            ctrl.set_turn_cue(None)
+        page.wait_for_function("() => document.getElementById('turn').classList.contains('hidden')")
+        assert page.locator("#turn-text").text_content() == ""
+        page.wait_for_function("() => document.getElementById('distance').textContent !== ''")
     finally:
         ctx.close()
         rig.close()

@@ -302,8 +302,32 @@ def test_tablet_layout_on_a_10_inch_tablet(rig: Rig, browser, orientation: str) 
         wait_state(page, "COMANIPULATING")
         page.wait_for_function("() => document.getElementById('map-trail').getAttribute('points').split(' ').length"
                                " >= 8")
-        check_layout(page, size, ("#start", "#cancel", "#map", "#state", "#v-push", "#v-next", "#profile", "#lane"))
+        check_layout(page, size, ("#start", "#cancel", "#map", "#state", "#v-push", "#v-next", "#profile", "#lane",
+                                  "#band"))
+        assert page.locator("#turn-cue").is_hidden()
         shot(page, f"tablet-{orientation}", doc=True)
+
+        # the heading band holds the robot at a bend: "turn the part" in the header, everything still on screen
+        with rig.loop.lock:
+            ctrl.set_turn_cue("left")
+        page.wait_for_function("() => document.getElementById('turn-cue').dataset.direction === 'left'")
+        assert page.locator("#turn-cue").inner_text() == "⟲ Turn the part left"
+        assert page.locator("#hint").inner_text() == "The robot waits: turn the part counter-clockwise."
+        page.wait_for_function("() => (document.body.dataset.cues || '').split(',').includes('turn')")
+        check_layout(page, size, ("#turn-cue", "#state", "#link", "#start", "#cancel", "#map", "#v-next", "#band",
+                                  "#lane"))
+        assert_apart(page, ("#state", "#turn-cue", "#hint", "#link", "#details-open", "#token-toggle"))
+        assert_apart(page, ("#path", "#route", "#profile", "#lane", "#band", "#start", "#reset", "#message",
+                            "#v-next"))
+        with rig.loop.lock:
+            ctrl.set_turn_cue("right")
+        page.wait_for_function("() => document.getElementById('turn-cue').dataset.direction === 'right'")
+        assert page.locator("#turn-cue").inner_text() == "⟳ Turn the part right"
+        shot(page, f"tablet-turn-{orientation}")
+        with rig.loop.lock:
+            ctrl.set_turn_cue(None)
+        page.wait_for_function("() => document.getElementById('turn-cue').classList.contains('hidden')")
+        assert page.locator("#hint").inner_text() == "Push the part where you want to go."
 
         with rig.loop.lock:
             ctrl.inject_fault("DRIVE_FAULT", "drive node 2: EMCY 0x2310 (over-current), statusword 0x021F")
@@ -319,6 +343,17 @@ def test_tablet_layout_on_a_10_inch_tablet(rig: Rig, browser, orientation: str) 
     assert errors == []
 
 
+def assert_apart(page, selectors: tuple[str, ...]) -> None:
+    """The visible ones of these elements do not overlap on the screen (1 px of slack)."""
+    boxes = [(sel, page.locator(sel).bounding_box()) for sel in selectors if page.locator(sel).is_visible()]
+    for i, (a, ba) in enumerate(boxes):
+        for b, bb in boxes[i + 1:]:
+            assert ba is not None and bb is not None
+            overlap_x = min(ba["x"] + ba["width"], bb["x"] + bb["width"]) - max(ba["x"], bb["x"])
+            overlap_y = min(ba["y"] + ba["height"], bb["y"] + bb["height"]) - max(ba["y"], bb["y"])
+            assert overlap_x <= 1 or overlap_y <= 1, f"{a} overlaps {b}: {ba} {bb}"
+
+
 def check_layout(page, size: dict[str, int], visible: tuple[str, ...]) -> None:
     dims = page.evaluate("() => [document.documentElement.scrollWidth, document.documentElement.scrollHeight]")
     assert dims[0] <= size["width"] and dims[1] <= size["height"], f"the page scrolls: {dims} in {size}"
@@ -331,7 +366,7 @@ def check_layout(page, size: dict[str, int], visible: tuple[str, ...]) -> None:
         inside = page.evaluate("([sel, id]) => document.querySelector(sel).contains(document.getElementById(id)) "
                                "|| document.getElementById(id).contains(document.querySelector(sel))", [sel, target])
         assert inside, f"{sel} is covered by #{target}"
-    for sel in ("#start", "#reset", "#cancel", "#path", "#route", "#profile", "#lane", "#details-open"):
+    for sel in ("#start", "#reset", "#cancel", "#path", "#route", "#profile", "#lane", "#band", "#details-open"):
         b = page.locator(sel).bounding_box()
         assert b is not None and b["height"] >= 44 and b["width"] >= 44, f"{sel} too small to tap: {b}"
     m = page.locator("#map").bounding_box()

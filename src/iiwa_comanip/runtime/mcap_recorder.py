@@ -26,8 +26,8 @@ Channels (topic: schema; ``log_time`` = ``epoch_ns`` at the first cycle + the ca
                                                            fused F_e [N], T_e [Nm] (eq. 1-6)
 ``/twist``               JSON ``iiwa_comanip.Twists``      V (eq. 7-10), V_f (eq. 11), V_p (eq. 27), limiter output
 ``/drives``              JSON ``iiwa_comanip.Drives``      wheel commands and feedback [rad/s], CiA 402 states
-``/control``             JSON ``iiwa_comanip.Control``     state, progress, deviation, arrow (eq. 28), LEDs, turn cue, pose
-                                                           source's age / correction / faults
+``/control``             JSON ``iiwa_comanip.Control``     state, progress, deviation, arrow (eq. 28), LEDs, pose
+                                                           source's age / correction / faults, turn cue
 ``/pose/estimate``       ``foxglove.PoseInFrame``          the pose source's estimate (frame ``map``)
 ``/pose/measured``       ``foxglove.PoseInFrame``          each new raw external pose (frame ``map``)
 ``/log``                 ``foxglove.Log``                  state changes (info) and faults (error)

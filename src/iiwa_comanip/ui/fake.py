@@ -35,7 +35,12 @@ def eq28(pose: tuple[float, float, float], next_xy: tuple[float, float]) -> tupl
 
 @dataclass
 class FakeController:
-    """Explicit state, one :meth:`step` per tick; ``refuse_start`` makes Start fail with that reason."""
+    """Explicit state, one :meth:`step` per tick; ``refuse_start`` makes Start fail with that reason.
+
+    ``turn_cue`` (``"left"`` / ``"right"`` / None) is published as the status' ``turn_cue`` while
+    comanipulating (the controller's "turn the part" cue); :meth:`set_turn_cue` also emits its ``turn``
+    event as the daemon does when the cue comes on. ``start_args``: the arguments of the last Start taken
+    (what the tablet sent, e.g. ``heading_band_deg`` only when the operator filled it in)."""
     paths: dict[str, list[tuple[float, float]]]
     profiles: list[str]
     pose: tuple[float, float, float] = (1.0, 2.0, 0.5)
@@ -55,6 +60,8 @@ class FakeController:
     t_s: float = 0.0
     travelled_m: float = 0.0
     arm_samples: int = 0
+    turn_cue: str | None = None
+    start_args: dict[str, Any] | None = None
     _event_seq: int = 0
 
     def _event(self, kind: str) -> None:
@@ -70,6 +77,7 @@ class FakeController:
                 return self._result(cmd, f"cannot start in {self.state}")
             if self.refuse_start:
                 return self._result(cmd, self.refuse_start)
+            self.start_args = dict(cmd.args)
             self.state, self.path, self.route = "COMANIPULATING", cmd.args["path"], cmd.args["route"]
             self.profile = cmd.args.get("profile") or self.profile or self.profiles[0]
             if cmd.args.get("lane_half_width_m") is not None:
@@ -91,6 +99,12 @@ class FakeController:
         elif cmd.kind == "profile":
             self.profile = cmd.args["profile"]
         self._result(cmd)
+
+    def set_turn_cue(self, cue: str | None) -> None:
+        """The "turn the part" cue on (``"left"`` / ``"right"``, with its ``turn`` event) or off (None)."""
+        if cue is not None and cue != self.turn_cue:
+            self._event("turn")
+        self.turn_cue = cue
 
     def inject_fault(self, code: str, message: str) -> None:
         """Latch a fault as the controller would (``code`` a :class:`FaultCode` value; the operator's
@@ -157,6 +171,7 @@ class FakeController:
             "forces": ({"left": [9.5, 1.5, -11.0], "right": [8.5, -0.5, -12.0]} if moving
                        else {"left": [0.3, 0.1, -0.4], "right": [-0.2, 0.2, -0.3]}),
             "arrow": {"angle_rad": angle, "distance_m": dist, "next_index": 1},
+            "turn_cue": self.turn_cue if moving else None,
             "movement": {"angle_rad": 0.0, "speed_m_s": abs(vx)},
             "leds": {"front": moving and vx > 0, "rear": False, "left": False, "right": False},
             "faults": list(self.faults),

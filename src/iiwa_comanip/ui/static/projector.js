@@ -1,5 +1,6 @@
 // Projector page: the arrow of eq. 28 (direction to the next path pose, robot frame) and the
-// movement direction (V_p), drawn on the floor in front of the robot.
+// movement direction (V_p), drawn on the floor in front of the robot; "turn the part left/right" (status
+// turn_cue: the heading band holds the robot at a bend) as a curved arrow and words.
 //
 // Drawing convention: robot-frame angle theta is counter-clockwise from x forward; x forward is
 // "up" on the picture and y left is "left", so theta is also counter-clockwise on the picture.
@@ -25,7 +26,12 @@ const els = {
   arrived: document.getElementById("arrived"),
   fault: document.getElementById("fault"),
   distance: document.getElementById("distance"),
+  turn: document.getElementById("turn"),
+  turnShape: document.getElementById("turn-shape"),
+  turnText: document.getElementById("turn-text"),
 };
+// status turn_cue: the heading band holds the robot at a bend until the part is turned this way
+const TURN_TEXT = { left: "Turn the part left", right: "Turn the part right" };
 
 function show(el, on) { el.classList.toggle("hidden", !on); }
 
@@ -60,6 +66,13 @@ function render(st) {
     els.movement.setAttribute("transform", "rotate(" + (-mdeg) + ")");
     els.movement.dataset.angleDeg = mdeg.toFixed(3);
   }
+  const turn = state === "COMANIPULATING" && TURN_TEXT[st.turn_cue] ? st.turn_cue : "";
+  show(els.turn, !!turn);
+  els.turn.dataset.direction = turn;
+  els.turnText.textContent = turn ? TURN_TEXT[turn] : "";
+  // the shape is drawn counter-clockwise (left); mirrored left-right it is clockwise (right)
+  els.turnShape.setAttribute("transform", turn === "right" ? "scale(-1,1)" : "");
+  if (turn) els.distance.textContent = "";   // the words take the distance's line while the robot waits
   show(els.arrived, state === "ARRIVED");
   show(els.fault, state === "FAULT");
 }

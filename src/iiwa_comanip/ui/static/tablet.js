@@ -1,7 +1,8 @@
-// Tablet page: choose path / route / profile / lane width, Start, Cancel (always on screen),
+// Tablet page: choose path / route / profile / lane width / heading band, Start, Cancel (always on screen),
 // Reset after a fault; the live state in the operator's words, a map of the path, the lane, the
 // robot, its trail and the next target; the technical figures behind "Details"; audio cues on
-// start and destination reached.
+// start, destination reached and "turn the part" (shown in the header while the heading band holds the
+// robot at a bend: status turn_cue).
 //
 // Link: values are shown only while fresh statuses arrive (common.js: the loop's stamp advancing
 // within ui.link_timeout_s). Otherwise a full-screen "no link" banner covers the page, every value
@@ -24,6 +25,10 @@ const STATE_TEXT = {
   FAULT: ["Stopped", "A fault stopped the robot."],
   TEACHING: ["Teaching", "The robot is recording a path."],
   UNKNOWN: ["…", "Waiting for the robot…"],
+};
+const TURN_TEXT = {     // status turn_cue: [the cue, the hint]
+  left: ["⟲ Turn the part left", "The robot waits: turn the part counter-clockwise."],
+  right: ["⟳ Turn the part right", "The robot waits: turn the part clockwise."],
 };
 const RESIDUAL_LIMIT_N = 1.5;   // arm team: above this at rest with nobody touching, calibrate the arm
 
@@ -70,6 +75,7 @@ document.addEventListener("pointerdown", unlockAudio, { capture: true });
 
 const CUES = {
   start: [[660, 0.0, 0.15], [880, 0.18, 0.2]],                  // rising pair
+  turn: [[587, 0.0, 0.1], [784, 0.12, 0.1], [587, 0.24, 0.1], [784, 0.36, 0.16]],  // turn the part
   arrived: [[523, 0.0, 0.18], [659, 0.2, 0.18], [784, 0.4, 0.35]], // C-E-G chime
 };
 function playCue(kind) {
@@ -148,6 +154,16 @@ $("start").onclick = () => {
       return;
     }
     body.lane_half_width_m = d;
+  }
+  // heading band: sent only when filled in (empty: the path file's, else the daemon's default; 0: off)
+  const band = $("band").value.trim();
+  if (band !== "") {
+    const deg = Number(band);
+    if (!(isNum(deg) && deg >= 0 && deg < 180)) {
+      say("Heading band: a number of degrees from 0 (off) to below 180, or empty for the path's default.");
+      return;
+    }
+    body.heading_band_deg = deg;
   }
   command("start", body);
 };
@@ -309,7 +325,12 @@ function render(st) {
   const words = STATE_TEXT[state] || [state, ""];
   $("state").textContent = live ? words[0] : "NO LINK";
   $("state").dataset.code = state;
-  $("hint").textContent = live ? words[1] : "No link to the robot.";
+  // turn the part: the heading band holds the robot at a bend until the operator turns the part
+  const turn = live && state === "COMANIPULATING" && TURN_TEXT[st.turn_cue] ? st.turn_cue : "";
+  $("turn-cue").classList.toggle("hidden", !turn);
+  $("turn-cue").dataset.direction = turn;
+  $("turn-cue").textContent = turn ? TURN_TEXT[turn][0] : "";
+  $("hint").textContent = !live ? "No link to the robot." : turn ? TURN_TEXT[turn][1] : words[1];
   $("v-path").textContent = st.path ? st.path + " (" + (st.route || "?") + ", " + (st.profile || "?") + ")" : "–";
 
   const pct = isNum(st.progress_pct) ? st.progress_pct : null;
