@@ -29,6 +29,10 @@ The arrow (eq. 28) points at :class:`~iiwa_comanip.layers.feedback.LookAhead`'s 
 path without its collinear poses: the first vertex at least ``lookahead_m`` ahead of the progress,
 never past the next bend of ``sharp_bend_deg`` or more; ``CycleOutputs.next_index`` is its index
 among the path's poses.
+
+With a heading band, "turn the part" (``CycleOutputs.turn_cue``, ``FeedbackEvent.TURN_THE_PART`` once when it
+comes on) is :class:`~iiwa_comanip.layers.feedback.TurnCue` on the band's ``turn_needed`` after its
+``limit`` on V_p, "pushing" being the filtered force twist above the LEDs' dead band.
 """
 
 from __future__ import annotations
