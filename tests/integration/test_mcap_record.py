@@ -90,6 +90,8 @@ def test_simulated_run_mcap_holds_every_channel_at_its_rate(tmp_path: Path) -> N
     assert {"base_link", "left_tcp", "right_tcp", "left_link_7"} <= children
     forces = m.topic("/forces")[-1].data
     assert set(forces["arms"]) == {"left", "right"} and len(forces["F_e_n"]) == 3
+    control = m.topic("/control")[-1].data
+    assert "turn_cue" in control and control["turn_cue"] is None       # no heading band: never "turn the part"
     logs = [x.data.message for x in m.topic("/log")]
     assert logs[0] == "state IDLE" and "state IDLE -> COMANIPULATING" in logs
     assert m.topic("/robot_description")[0].data["data"].lstrip().startswith("<?xml")
