@@ -12,9 +12,13 @@ band turns with the path instead of jumping at every vertex (a path taught dense
 gives a reference that follows the curve's tangent).
 
 **The band's position** ``s_b``: the lane's tracked arc length, followed at most as fast as the
-platform moves (``|Δs_b| <= |Δp|`` per cycle). The tracking may jump ahead by up to ``2 d`` at the
-inside of a bend; the band's reference never jumps, it catches up as the platform moves, so the
-reference's rate is bounded by ``|ψ_ref'| · |v|``.
+platform moves (``|Δs_b| <= |Δp|`` per cycle), and only in a direction (forward or backward along
+the path) the last :meth:`HeadingBand.limit` looked in (step 1 below). The tracking may jump ahead
+by up to ``2 d`` at the inside of a bend, or back to an earlier pass of a path that comes back near
+itself; the band's reference never jumps, it catches up as the platform moves, so the reference's
+rate is bounded by ``|ψ_ref'| · |v|``, and it moves only over arc the limits have checked (a jump
+back the last limit did not foresee is followed from the next cycle on, once a limit has looked
+back).
 
 **The limits** (:meth:`HeadingBand.limit`), the lane's braking awareness applied to the yaw, never
 adding motion the operator did not ask for (``|ω_out| <= |ω_in|``, ``|v_out| <= |v_in|``, the
@@ -207,7 +211,7 @@ class HeadingBand:
     """
 
     __slots__ = ("path", "half_width_rad", "angular", "linear", "reference", "_s", "_xy", "_error", "_turn",
-                 "_held")
+                 "_held", "_dirs")
 
     def __init__(self, path: Path, half_width_rad: float, angular: AngularBraking, linear: Braking | None = None,
                  blend_m: float = DEFAULT_BLEND_M) -> None:
@@ -226,6 +230,7 @@ class HeadingBand:
         self._error = 0.0
         self._turn = 0
         self._held = 0.0
+        self._dirs = (True, True)
 
     @property
     def turn_needed(self) -> tuple[int, float]:
@@ -257,6 +262,7 @@ class HeadingBand:
             raise OutsideHeadingBandError(math.nan, self.half_width_rad)
         self._s = float(tracked_m)
         self._xy = (x, y)
+        self._dirs = (True, True)
         e = self.error_at(yaw)
         if abs(e) > self.half_width_rad:
             raise OutsideHeadingBandError(e, self.half_width_rad)
@@ -264,13 +270,17 @@ class HeadingBand:
         return e
 
     def follow(self, pose: Sequence[float], tracked_m: float) -> None:
-        """Move the band's position toward ``tracked_m`` by at most the distance the platform moved."""
+        """Move the band's position toward ``tracked_m`` by at most the distance the platform moved, and
+        only in a direction the last :meth:`limit` looked in (both after :meth:`reset`)."""
         x, y = float(pose[0]), float(pose[1])
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(tracked_m)):
             return
         moved = math.hypot(x - self._xy[0], y - self._xy[1])
         self._xy = (x, y)
         ds = tracked_m - self._s
+        if not self._dirs[0 if ds > 0.0 else 1]:
+            return               # only where the last limit looked (the tracking may jump back, e.g. at a
+            #                      vertex of a path that comes back near itself): the next limit looks there
         self._s += ds if abs(ds) <= moved else math.copysign(moved, ds)
 
     def limit(self, pose: Sequence[float], twist: Sequence[float], tracked_m: float,
@@ -316,6 +326,7 @@ class HeadingBand:
         sideways = any(abs(a) <= 0.01 * speed for a in alongs)     # across a segment: either way
         fwd = any(a > 0.0 for a in alongs) or lead > 1e-9 or sideways
         back = any(a < 0.0 for a in alongs) or lead < -1e-9 or sideways
+        self._dirs = (fwd, back)
         stop = lin.stopping_distance_m(speed) if lin is not None else 0.0
         lo, hi = psi0, psi0
         for forward, on in ((True, fwd), (False, back)):
