@@ -93,3 +93,76 @@ def test_every_event_has_a_browser_kind_and_a_sound() -> None:
 
     assert set(CUE_KIND) == set(FeedbackEvent) and CUE_KIND[FeedbackEvent.TURN_THE_PART] == "turn"
     assert FeedbackEvent.TURN_THE_PART.value in TONES
+
+
+@pytest.fixture(scope="module")
+def twisting_config(tmp_path_factory):
+    """The shipped config with ``torque_about_midpoint`` in every profile (a twist of the part turns the
+    platform, as in tests/integration/test_path_runs.py)."""
+    import re
+    import shutil
+
+    from iiwa_comanip.resources import config_dir
+
+    d = tmp_path_factory.mktemp("twist") / "config"
+    shutil.copytree(config_dir(), d)
+    prof = d / "profiles.toml"
+    text, n = re.subn(r"^(\[profile\.[^\]]+\]\n)", r"\1torque_about_midpoint = true\n", prof.read_text(),
+                      flags=re.MULTILINE)
+    assert n >= 2
+    prof.write_text(text)
+    return load_config(d / "robot.toml")
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_turning_the_part_as_cued_clears_the_cue_and_the_platform_goes_on(twisting_config, sign: int) -> None:
+    """The operator pushes straight on, waits for the cue, then twists the part the way it says (a torque
+    about the vertical of the cue's sign) until the platform faces the next segment, and pushes on: the cue
+    goes off, the platform rounds the bend and comes 2 m along the next segment, in the band all the way."""
+    config = twisting_config
+    path = bend(sign)
+    band_deg = 15.0
+    ctl = build_controller(config)
+    path.prepare()
+    ctl.paths["bend"] = path
+    plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
+    arms = SimulatedArms(ctl.model, config.tools, PartParams(), torque_noise_nm=0.2, rng=np.random.default_rng(7))
+    dt = ctl.params.dt_s
+    cue_seen_k = cue_off_k = None
+    worst_e_deg = 0.0
+    twisting = False
+    for k in range(int(round(30.0 / dt))):
+        t = k * dt
+        out = ctl.last_output
+        if out is not None and out.turn_cue is not None and cue_seen_k is None:
+            assert out.turn_cue == ("left" if sign > 0 else "right")
+            cue_seen_k, twisting = k, True
+        yaw = plant.true_pose[2]
+        if twisting and abs(wrap_deg(math.degrees(yaw) - sign * 90.0)) < 5.0:
+            twisting = False                              # facing the next segment: push on, no twist
+        # the push along the platform's own x (the operator walks behind the part), a twist while cued
+        tz = sign * 12.0 if twisting else 0.0
+        wrench = (60.0, 0.0, tz) if t >= 0.1 else (0.0, 0.0, 0.0)
+        samples = {a: Sample(q, tau) for a, (q, tau) in arms.sample(wrench).items()}
+        out = ctl.step(CycleInputs(t_s=t, arm_samples=samples, arm_ages_s={a: 0.004 for a in samples},
+                                   pose=plant.true_pose))
+        if k == int(round(0.05 / dt)):
+            ctl.start("bend", "forward", "transit", 0.4, heading_band_deg=band_deg)
+        if cue_seen_k is not None and cue_off_k is None and out.turn_cue is None:
+            cue_off_k = k
+        if out.heading_ref_rad is not None:
+            worst_e_deg = max(worst_e_deg, abs(wrap_deg(math.degrees(plant.true_pose[2] - out.heading_ref_rad))))
+        plant.command(out.wheel_rad_s)
+        plant.step(dt)
+        if sign * plant.true_pose[1] > 2.0:
+            break
+    assert ctl.fault is None
+    assert cue_seen_k is not None, "the platform never waited for a turn at the bend"
+    assert cue_off_k is not None and cue_off_k > cue_seen_k, "the cue stayed on after the part was turned"
+    x, y, _ = plant.true_pose
+    assert sign * y > 2.0 and abs(x - 4.0) <= 0.4 + 0.01   # 2 m along the second segment, in its lane
+    assert worst_e_deg <= band_deg + 0.5
+
+
+def wrap_deg(a: float) -> float:
+    return math.degrees(math.remainder(math.radians(a), math.tau))
