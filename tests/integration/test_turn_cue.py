@@ -33,18 +33,25 @@ def bend(sign: int) -> Path:
     return Path.from_poses([(0.0, 0.0, 0.0), (4.0, 0.0, sign * math.pi / 2), (4.0, sign * 4.0, sign * math.pi / 2)])
 
 
-def run_push(config, path: Path, band_deg: float | None, seconds: float = 14.0, push_n: float = 60.0):
-    """A straight push along the first segment in the base frame, no twist, from the path's start."""
+def run_push(config, path: Path, band_deg: float | None, seconds: float = 14.0, push_n: float = 60.0,
+             operator=None, until=None, seed: int = 5):
+    """From the path's start: ``operator(t, ctl, plant) -> wrench`` (fx, fy, tz) at the grip, base frame,
+    each cycle (default: a straight push of ``push_n`` along the platform's x from 0.1 s, no twist), until
+    ``seconds`` or ``until(plant)``. Returns the controller and its outputs."""
     ctl = build_controller(config)
     path.prepare()
     ctl.paths["bend"] = path
     plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
-    arms = SimulatedArms(ctl.model, config.tools, PartParams(), torque_noise_nm=0.2, rng=np.random.default_rng(5))
+    arms = SimulatedArms(ctl.model, config.tools, PartParams(), torque_noise_nm=0.2,
+                         rng=np.random.default_rng(seed))
     dt = ctl.params.dt_s
     outs = []
     for k in range(int(round(seconds / dt))):
         t = k * dt
-        wrench = (push_n, 0.0, 0.0) if t >= 0.1 else (0.0, 0.0, 0.0)
+        if operator is not None:
+            wrench = operator(t, ctl, plant)
+        else:
+            wrench = (push_n, 0.0, 0.0) if t >= 0.1 else (0.0, 0.0, 0.0)
         samples = {a: Sample(q, tau) for a, (q, tau) in arms.sample(wrench).items()}
         out = ctl.step(CycleInputs(t_s=t, arm_samples=samples, arm_ages_s={a: 0.004 for a in samples},
                                    pose=plant.true_pose))
@@ -53,6 +60,8 @@ def run_push(config, path: Path, band_deg: float | None, seconds: float = 14.0, 
         plant.command(out.wheel_rad_s)
         plant.step(dt)
         outs.append(out)
+        if until is not None and until(plant):
+            break
     return ctl, outs
 
 
@@ -119,49 +128,35 @@ def test_turning_the_part_as_cued_clears_the_cue_and_the_platform_goes_on(twisti
     """The operator pushes straight on, waits for the cue, then twists the part the way it says (a torque
     about the vertical of the cue's sign) until the platform faces the next segment, and pushes on: the cue
     goes off, the platform rounds the bend and comes 2 m along the next segment, in the band all the way."""
-    config = twisting_config
-    path = bend(sign)
     band_deg = 15.0
-    ctl = build_controller(config)
-    path.prepare()
-    ctl.paths["bend"] = path
-    plant = PlatformPlant(PlatformParams.from_geometry(ctl.params.geometry), path.poses[0])
-    arms = SimulatedArms(ctl.model, config.tools, PartParams(), torque_noise_nm=0.2, rng=np.random.default_rng(7))
-    dt = ctl.params.dt_s
-    cue_seen_k = cue_off_k = None
-    worst_e_deg = 0.0
-    twisting = False
-    for k in range(int(round(30.0 / dt))):
-        t = k * dt
+    word = "left" if sign > 0 else "right"
+    seen: list[int] = []              # the cycles the operator saw the cue on (the last output)
+    errors_deg: list[float] = []      # the true yaw against the band's reference, each cycle
+    twisting = [False]
+
+    def operator(t: float, ctl, plant) -> tuple[float, float, float]:
         out = ctl.last_output
-        if out is not None and out.turn_cue is not None and cue_seen_k is None:
-            assert out.turn_cue == ("left" if sign > 0 else "right")
-            cue_seen_k, twisting = k, True
-        yaw = plant.true_pose[2]
-        if twisting and abs(wrap_deg(math.degrees(yaw) - sign * 90.0)) < 5.0:
-            twisting = False                              # facing the next segment: push on, no twist
+        if out is not None and out.heading_ref_rad is not None:
+            errors_deg.append(abs(wrap_deg(math.degrees(plant.true_pose[2] - out.heading_ref_rad))))
+        if out is not None and out.turn_cue is not None and not seen:
+            assert out.turn_cue == word
+            seen.append(round(t / ctl.params.dt_s))
+            twisting[0] = True
+        if twisting[0] and abs(wrap_deg(math.degrees(plant.true_pose[2]) - sign * 90.0)) < 5.0:
+            twisting[0] = False                           # facing the next segment: push on, no twist
         # the push along the platform's own x (the operator walks behind the part), a twist while cued
-        tz = sign * 12.0 if twisting else 0.0
-        wrench = (60.0, 0.0, tz) if t >= 0.1 else (0.0, 0.0, 0.0)
-        samples = {a: Sample(q, tau) for a, (q, tau) in arms.sample(wrench).items()}
-        out = ctl.step(CycleInputs(t_s=t, arm_samples=samples, arm_ages_s={a: 0.004 for a in samples},
-                                   pose=plant.true_pose))
-        if k == int(round(0.05 / dt)):
-            ctl.start("bend", "forward", "transit", 0.4, heading_band_deg=band_deg)
-        if cue_seen_k is not None and cue_off_k is None and out.turn_cue is None:
-            cue_off_k = k
-        if out.heading_ref_rad is not None:
-            worst_e_deg = max(worst_e_deg, abs(wrap_deg(math.degrees(plant.true_pose[2] - out.heading_ref_rad))))
-        plant.command(out.wheel_rad_s)
-        plant.step(dt)
-        if sign * plant.true_pose[1] > 2.0:
-            break
+        return (60.0, 0.0, sign * 12.0 if twisting[0] else 0.0) if t >= 0.1 else (0.0, 0.0, 0.0)
+
+    ctl, outs = run_push(twisting_config, bend(sign), band_deg, seconds=30.0, operator=operator, seed=7,
+                         until=lambda plant: sign * plant.true_pose[1] > 2.0)
     assert ctl.fault is None
-    assert cue_seen_k is not None, "the platform never waited for a turn at the bend"
-    assert cue_off_k is not None and cue_off_k > cue_seen_k, "the cue stayed on after the part was turned"
-    x, y, _ = plant.true_pose
-    assert sign * y > 2.0 and abs(x - 4.0) <= 0.4 + 0.01   # 2 m along the second segment, in its lane
-    assert worst_e_deg <= band_deg + 0.5
+    assert seen, "the platform never waited for a turn at the bend"
+    off = [k for k in range(seen[0], len(outs)) if outs[k].turn_cue is None]
+    assert off, "the cue stayed on after the part was turned"
+    assert {o.turn_cue for o in outs} == {None, word}
+    x, y, _ = ctl.pose
+    assert sign * y > 1.99 and abs(x - 4.0) <= 0.4 + 0.01   # 2 m along the second segment (the last input), in its lane
+    assert max(errors_deg) <= band_deg + 0.5
 
 
 def wrap_deg(a: float) -> float:
