@@ -4,6 +4,7 @@ session states and quality, injections; and the fri-robot command's --inject par
 from __future__ import annotations
 
 import socket
+import sys
 import time
 
 import numpy as np
@@ -13,7 +14,8 @@ from iiwa_comanip.commands.fri_robot import parse_inject
 from iiwa_comanip.errors import ConfigError
 from iiwa_comanip.hw import fri
 from iiwa_comanip.hw.fri import ClientCommandMode, Quality, SafetyState, SessionState
-from iiwa_comanip.sim.fri_robot import EmulatedController, Endpoint, FriRobot, FriRobotParams
+from iiwa_comanip.sim.fri_robot import (EmulatedController, Endpoint, FriRobot, FriRobotParams, _kernel_stamp_ns,
+                                        _wait_for_kernel_stamps)
 from iiwa_comanip.timescale import scaled
 
 Q = np.array([0.1, 0.2, 0.3, -1.0, 0.1, 0.5, 0.0])
@@ -153,6 +155,27 @@ class _OneArm:
 
     def tcp_jacobian(self, arm: str, q) -> np.ndarray:
         return J
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_TIMESTAMPNS is Linux's")
+def test_the_emulator_waits_for_kernel_receive_stamps() -> None:
+    """Linux turns receive stamps on by deferred work for the first socket that asks; until then a datagram
+    is stamped when read (a CI run once judged an on-time answer late that way). After the wait, a datagram
+    read 50 ms after it was sent carries a stamp from before its read: the kernel's, not the read's."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        s.setsockopt(socket.SOL_SOCKET, 35, 1)        # SO_TIMESTAMPNS
+        assert _wait_for_kernel_stamps(s, timeout_s=scaled(5.0))
+        s.sendto(b"answer", s.getsockname())
+        time.sleep(0.05)
+        before_read_ns = time.time_ns()
+        data, anc, _flags, _addr = s.recvmsg(64, socket.CMSG_SPACE(16))
+        stamp = _kernel_stamp_ns(anc)
+        assert data == b"answer" and stamp is not None and stamp < before_read_ns
+    finally:
+        s.close()
 
 
 def test_an_answer_that_came_in_time_is_on_time_even_if_the_emulator_reads_it_after_the_deadline():

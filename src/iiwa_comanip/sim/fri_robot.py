@@ -23,7 +23,11 @@ have passed since the message left (``answer_deadline_ms`` instead, if set); ove
 yet: POOR; a window with nothing to judge, because the emulator itself sent nothing, keeps the quality it
 had). Only the client is judged, not the emulator's own scheduling: the deadline runs from the
 ``sendto`` (:meth:`EmulatedController.sent_at`), and a due is missed only once every answer that reached
-the socket before its deadline has been read (:attr:`EmulatedController.read_until_ns`).
+the socket before its deadline has been read (:attr:`EmulatedController.read_until_ns`). The kernel's
+receive stamps (``SO_TIMESTAMPNS``) are on only after Linux has run its deferred work for the first
+socket of the machine that asks for them; until then a datagram is stamped when it is read, so an
+answer that came in time but was read late would count as late: the emulator waits at construction
+until a probe datagram to itself comes back stamped before its read (:func:`_wait_for_kernel_stamps`).
 
 Session states: MONITORING_WAIT until the quality is GOOD -> MONITORING_READY -> after
 ``commanding_after_s`` the application starts its motion: COMMANDING_WAIT -> after
@@ -126,6 +130,48 @@ class Injected:
     quality_drop: bool = False
     silence: bool = False
     idle: bool = False
+
+
+def _kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int | None:
+    """The ``SO_TIMESTAMPNS`` receive time [ns, CLOCK_REALTIME] in ``recvmsg``'s ancillary data, if any."""
+    for level, kind, raw in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+            sec, nsec = struct.unpack_from("@qq", raw)
+            return sec * 1_000_000_000 + nsec
+    return None
+
+
+def _wait_for_kernel_stamps(sock: socket.socket, timeout_s: float = 2.0, gap_s: float = 0.002) -> bool:
+    """Wait until ``sock`` (non-blocking, ``SO_TIMESTAMPNS`` set) gets receive stamps from the kernel.
+
+    Linux turns receive stamping on through deferred work when the first socket of the machine asks for it;
+    until then a datagram is stamped when it is read. A probe sent to the socket itself and read ``gap_s``
+    later carries a stamp before the read once stamping is on. Returns whether it is (False after
+    ``timeout_s``: the stamps are read times, answers read late count as late). Other datagrams read here
+    are dropped (none is expected before the first monitoring message is sent)."""
+    probe = b"iiwa-comanip fri-robot stamp probe"
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            sock.sendto(probe, sock.getsockname())
+        except OSError:
+            return False
+        time.sleep(gap_s)
+        before_read = time.time_ns()
+        stamp = None
+        while True:
+            try:
+                data, anc, _flags, _addr = sock.recvmsg(64, socket.CMSG_SPACE(16))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                return False
+            if data == probe:
+                stamp = _kernel_stamp_ns(anc)
+        if stamp is not None and stamp < before_read:
+            return True
+        if time.monotonic() >= end:
+            return False
 
 
 class EmulatedController:
@@ -434,6 +480,9 @@ class FriRobot:
         except BaseException:
             self.close()
             raise
+        if _KERNEL_STAMPS:
+            for s in self.socks.values():
+                _wait_for_kernel_stamps(s)
         self._sel = selectors.DefaultSelector()
         for arm, s in self.socks.items():
             self._sel.register(s, selectors.EVENT_READ, arm)
@@ -485,11 +534,7 @@ class FriRobot:
                     break
                 except OSError:
                     break
-                rx = None
-                for level, kind, raw in anc:
-                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
-                        sec, nsec = struct.unpack_from("@qq", raw)
-                        rx = sec * 1_000_000_000 + nsec
+                rx = _kernel_stamp_ns(anc)
                 c.on_command(data, rx if rx is not None else time.time_ns())
             c.read_until_ns = cutoff
 
