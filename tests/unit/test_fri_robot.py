@@ -14,8 +14,8 @@ from iiwa_comanip.commands.fri_robot import parse_inject
 from iiwa_comanip.errors import ConfigError
 from iiwa_comanip.hw import fri
 from iiwa_comanip.hw.fri import ClientCommandMode, Quality, SafetyState, SessionState
-from iiwa_comanip.sim.fri_robot import (EmulatedController, Endpoint, FriRobot, FriRobotParams, _kernel_stamp_ns,
-                                        _wait_for_kernel_stamps)
+from iiwa_comanip.hw.fri_link import kernel_rx_ns
+from iiwa_comanip.sim.fri_robot import EmulatedController, Endpoint, FriRobot, FriRobotParams, _wait_for_kernel_stamps
 from iiwa_comanip.timescale import scaled
 
 Q = np.array([0.1, 0.2, 0.3, -1.0, 0.1, 0.5, 0.0])
@@ -172,7 +172,7 @@ def test_the_emulator_waits_for_kernel_receive_stamps() -> None:
         time.sleep(0.05)
         before_read_ns = time.time_ns()
         data, anc, _flags, _addr = s.recvmsg(64, socket.CMSG_SPACE(16))
-        stamp = _kernel_stamp_ns(anc)
+        stamp = kernel_rx_ns(anc)
         assert data == b"answer" and stamp is not None and stamp < before_read_ns
     finally:
         s.close()

@@ -58,7 +58,7 @@ from iiwa_comanip.timescale import scaled
 log = logging.getLogger(__name__)
 
 __all__ = ["FriArmConfig", "FriArmStatus", "FriLink", "FriLinkStats", "FriSample", "FriSession",
-           "FriSessionStats", "TorqueSource", "torque_sources"]
+           "FriSessionStats", "TorqueSource", "kernel_rx_ns", "torque_sources"]
 
 N = fri.N_JOINTS
 LATENCY_RING = 16384
@@ -390,7 +390,8 @@ class FriArmConfig:
     robot_host: str | None
 
 
-def _kernel_rx_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
+def kernel_rx_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
+    """The ``SO_TIMESTAMPNS`` receive time [ns, CLOCK_REALTIME] in ``recvmsg``'s ancillary data, if any."""
     for level, kind, data in ancdata:
         if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
             sec, nsec = struct.unpack_from("@qq", data)
@@ -479,7 +480,7 @@ def _responder_main(arms: Sequence[FriArmConfig], blocks: Sequence[_Block], conn
                     except OSError:
                         sessions[first].stats.socket_errors += 1
                         break
-                    rx_ns = _kernel_rx_ns(anc) if anc else None
+                    rx_ns = kernel_rx_ns(anc) if anc else None
                     if rx_ns is None:
                         rx_ns = time_ns()
                     if flags & socket.MSG_TRUNC:

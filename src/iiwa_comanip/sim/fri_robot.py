@@ -51,7 +51,6 @@ from __future__ import annotations
 import math
 import selectors
 import socket
-import struct
 import sys
 import time
 from collections import deque
@@ -66,6 +65,7 @@ from iiwa_comanip.errors import ConfigError
 from iiwa_comanip.hw import fri
 from iiwa_comanip.hw import fri_pb2 as pb
 from iiwa_comanip.hw.fri import ClientCommandMode, ControlMode, Quality, SafetyState, SessionState
+from iiwa_comanip.hw.fri_link import kernel_rx_ns
 
 __all__ = ["EmulatedController", "FriRobot", "FriRobotParams", "INJECTIONS"]
 
@@ -132,15 +132,6 @@ class Injected:
     idle: bool = False
 
 
-def _kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int | None:
-    """The ``SO_TIMESTAMPNS`` receive time [ns, CLOCK_REALTIME] in ``recvmsg``'s ancillary data, if any."""
-    for level, kind, raw in anc:
-        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
-            sec, nsec = struct.unpack_from("@qq", raw)
-            return sec * 1_000_000_000 + nsec
-    return None
-
-
 def _wait_for_kernel_stamps(sock: socket.socket, timeout_s: float = 2.0, gap_s: float = 0.002) -> bool:
     """Wait until ``sock`` (non-blocking, ``SO_TIMESTAMPNS`` set) gets receive stamps from the kernel.
 
@@ -167,7 +158,7 @@ def _wait_for_kernel_stamps(sock: socket.socket, timeout_s: float = 2.0, gap_s: 
             except OSError:
                 return False
             if data == probe:
-                stamp = _kernel_stamp_ns(anc)
+                stamp = kernel_rx_ns(anc)
         if stamp is not None and stamp < before_read:
             return True
         if time.monotonic() >= end:
@@ -534,7 +525,7 @@ class FriRobot:
                     break
                 except OSError:
                     break
-                rx = _kernel_stamp_ns(anc)
+                rx = kernel_rx_ns(anc)
                 c.on_command(data, rx if rx is not None else time.time_ns())
             c.read_until_ns = cutoff
 
