@@ -4,9 +4,10 @@ with ``teach-path --hw sim`` ARRIVE, stopped within the arrival radius of the la
 platform never further than d + 0.01 m from the path; inserting collinear poses changes neither the
 arrival nor the time (within 2 %).
 
-CI's cheap variant is seed 0 of the resampled paths on both routes and lane widths; the ``slow`` sweep
-adds the shipped paths themselves (seed 0) and seeds 1-2 of both, and the time comparison on both paths
-and lane widths. With the heading band on (``layers/heading.py``, the operator twisting the part at
+CI's cheap variant is seed 0 of the resampled paths on both routes and lane widths; the sweep (marker
+``sweep``, off by default: ``.venv/bin/python -m pytest -m sweep``) adds the shipped paths themselves
+(seeds 0-2) and seeds 1-2 of the resampled ones, the time comparison on both paths and lane widths, and
+six heading band runs. With the heading band on (``layers/heading.py``, the operator twisting the part at
 bends: ``torque_about_midpoint`` in the profile so the twist turns the platform) the run still arrives
 and the true yaw stays within the band.
 """
@@ -97,6 +98,7 @@ def test_dense_shipped_paths_arrive(config, dense_files, name: str, d: float, ro
 
 
 @pytest.mark.slow
+@pytest.mark.sweep
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("route", ["forward", "reverse"])
 @pytest.mark.parametrize("d", [0.25, 0.5])
@@ -120,6 +122,7 @@ def test_collinear_poses_change_neither_arrival_nor_time(config, dense_files) ->
 
 
 @pytest.mark.slow
+@pytest.mark.sweep
 @pytest.mark.parametrize("seed", [1, 2])
 @pytest.mark.parametrize("route", ["forward", "reverse"])
 @pytest.mark.parametrize("d", [0.25, 0.5])
@@ -129,6 +132,7 @@ def test_dense_shipped_paths_arrive_sweep(config, dense_files, name: str, d: flo
 
 
 @pytest.mark.slow
+@pytest.mark.sweep
 @pytest.mark.parametrize("seed", [1, 2])
 @pytest.mark.parametrize("d", [0.25, 0.5])
 def test_collinear_poses_time_sweep(config, dense_files, d: float, seed: int) -> None:
@@ -176,6 +180,7 @@ def test_heading_band_run_stays_in_the_band_and_arrives(twisting_config) -> None
 
 
 @pytest.mark.slow
+@pytest.mark.sweep
 @pytest.mark.parametrize(("name", "route", "d", "band", "seed"), [
     ("paper_route", "reverse", 0.25, 30.0, 0), ("paper_route", "forward", 0.5, 30.0, 1),
     ("paper_route", "forward", 0.25, 30.0, 2), ("paper_route", "reverse", 0.5, 20.0, 2),
