@@ -142,22 +142,6 @@ def test_collinear_poses_time_sweep(config, dense_files, d: float, seed: int) ->
         assert abs(dense.time_s - base.time_s) <= 0.02 * base.time_s, (name, base.time_s, dense.time_s)
 
 
-@pytest.fixture(scope="module")
-def twisting_config(tmp_path_factory):
-    """The shipped config with ``torque_about_midpoint`` in every profile: the simulated operator's twist
-    (opposite arm forces) turns the platform."""
-    import shutil
-
-    d = tmp_path_factory.mktemp("twist") / "config"
-    shutil.copytree(config_dir(), d)
-    prof = d / "profiles.toml"
-    text, n = re.subn(r"^(\[profile\.[^\]]+\]\n)", r"\1torque_about_midpoint = true\n", prof.read_text(),
-                      flags=re.MULTILINE)
-    assert n >= 2 and "torque_about_midpoint = true\ntorque_about_midpoint" not in text
-    prof.write_text(text)
-    return load_config(d / "robot.toml")
-
-
 def check_band(config, path: str, d: float, band_deg: float, seed: int = 0, route: str = "forward"):
     r = simulate(config, SimOptions(path=path, lane_half_width_m=d, seed=seed, route=route, heading_band_deg=band_deg))
     label = (path, d, band_deg, seed, route)
@@ -198,7 +182,6 @@ def test_demo_says_how_far_from_the_destination_it_stopped(tmp_path: FsPath,
     within the arrival radius (it used to roll on 0.34-0.46 m after ARRIVED and stop 0.27-0.39 m away). The
     arrival itself is checked in simulated time above."""
     import json
-    import re
 
     run_dir = tmp_path / "demo"
     rc = main(["demo", "--no-ui", "--max-time", "80", "--run-dir", str(run_dir)])

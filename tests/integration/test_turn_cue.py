@@ -104,25 +104,6 @@ def test_every_event_has_a_browser_kind_and_a_sound() -> None:
     assert FeedbackEvent.TURN_THE_PART.value in TONES
 
 
-@pytest.fixture(scope="module")
-def twisting_config(tmp_path_factory):
-    """The shipped config with ``torque_about_midpoint`` in every profile (a twist of the part turns the
-    platform, as in tests/integration/test_path_runs.py)."""
-    import re
-    import shutil
-
-    from iiwa_comanip.resources import config_dir
-
-    d = tmp_path_factory.mktemp("twist") / "config"
-    shutil.copytree(config_dir(), d)
-    prof = d / "profiles.toml"
-    text, n = re.subn(r"^(\[profile\.[^\]]+\]\n)", r"\1torque_about_midpoint = true\n", prof.read_text(),
-                      flags=re.MULTILINE)
-    assert n >= 2
-    prof.write_text(text)
-    return load_config(d / "robot.toml")
-
-
 @pytest.mark.parametrize("sign", [1, -1])
 def test_turning_the_part_as_cued_clears_the_cue_and_the_platform_goes_on(twisting_config, sign: int) -> None:
     """The operator pushes straight on, waits for the cue, then twists the part the way it says (a torque
